@@ -1,0 +1,140 @@
+"""Expert-trajectory options: fixed waypoint sequences played as external agents (algorithm.md §9, envs.md 2.10).
+
+An expert option plays, from its start node and a direction fixed when it starts, waypoints A_1 .. A_W, each held
+``hold`` actions (the RodManipulator reference: A1 A1 A2 A2 A3 A3 A4 A4, so T = 8). The controller ends the option after
+``option_length`` actions (its ``option_lengths``), or earlier at a node change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["ExpertTrajectoryAgent", "rod_manipulator_direction", "rod_manipulator_expert_table"]
+
+_DIRECTION_KEY = ("option", "direction")
+
+
+class ExpertTrajectoryAgent(TensorDictModuleBase):
+    """Plays ``table[start_node, direction, steps // hold]``, batched over environments.
+
+    Reads ``observation``, ``("option", "start_node")`` and ``("option", "steps")`` [N] (actions already taken in the
+    option, 0 on its first), and ``("option", "direction")`` [N] when present. The direction is computed by
+    ``direction_fn`` on the option's first step (``steps == 0``) and taken from ``("option", "direction")`` on the
+    later ones, so it stays fixed for the whole option as in the reference's training loop (``update_dir`` once at
+    option start). It is written to ``("option", "direction")`` and ``("next", "option", "direction")`` for the
+    collector to carry; where the key is not carried, the direction is recomputed at every step (the reference's
+    evaluation behaviour). Steps past the last waypoint keep the last waypoint.
+
+    Args:
+        table: Waypoint actions, shape [num_nodes, num_directions, num_waypoints, action_dim].
+
+    Keyword Args:
+        hold: Actions each waypoint is held.
+        direction_fn: Maps ``observation`` [N, obs_dim] to direction indices [N] (int64 in [0, num_directions));
+            None: always direction 0.
+
+    Example:
+        >>> agent = ExpertTrajectoryAgent(rod_manipulator_expert_table(), hold=2,
+        ...                               direction_fn=rod_manipulator_direction)
+        >>> agent.option_length
+        8
+    """
+
+    def __init__(
+        self,
+        table: torch.Tensor,
+        *,
+        hold: int = 2,
+        direction_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> None:
+        super().__init__()
+        table = torch.as_tensor(table)
+        if table.ndim != 4 or 0 in table.shape:
+            raise ValueError("table must have shape [num_nodes, num_directions, num_waypoints, action_dim], got "
+                             f"{list(table.shape)}.")
+        if not torch.isfinite(table).all():
+            raise ValueError("table holds non-finite actions.")
+        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
+            raise ValueError(f"hold must be a positive integer, got {hold!r}.")
+        if direction_fn is not None and not callable(direction_fn):
+            raise TypeError(f"direction_fn must be callable, got {direction_fn!r}.")
+        self.register_buffer("table", table.float())
+        self.hold = hold
+        self.direction_fn = direction_fn
+        self.num_nodes, self.num_directions, self.num_waypoints, self.action_dim = table.shape
+        self.in_keys = ["observation", ("option", "start_node"), ("option", "steps"), _DIRECTION_KEY]
+        self.out_keys = ["action", _DIRECTION_KEY, ("next", *_DIRECTION_KEY)]
+
+    @property
+    def option_length(self) -> int:
+        """Length of one expert option [actions]: num_waypoints * hold."""
+        return self.num_waypoints * self.hold
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the expert action [N, action_dim] and the option's direction [N] for every environment."""
+        start = tensordict.get(("option", "start_node")).long()
+        steps = tensordict.get(("option", "steps")).long()
+        if start.shape != steps.shape or start.ndim != 1:
+            raise ValueError(f"('option', 'start_node') and ('option', 'steps') must both have shape [N], got "
+                             f"{list(start.shape)} and {list(steps.shape)}.")
+        if self.direction_fn is None:
+            fresh = torch.zeros_like(start)
+        else:
+            fresh = torch.as_tensor(self.direction_fn(tensordict.get("observation"))).long().reshape(start.shape)
+        carried = tensordict.get(_DIRECTION_KEY, None)
+        direction = fresh if carried is None else torch.where(steps == 0, fresh, carried.long().reshape(start.shape))
+        if bool(((start < 0) | (start >= self.num_nodes) | (direction < 0) | (direction >= self.num_directions)
+                 | (steps < 0)).any()):
+            raise ValueError(f"start nodes must lie in [0, {self.num_nodes}), directions in [0, "
+                             f"{self.num_directions}) and steps must be non-negative.")
+        waypoint = torch.div(steps, self.hold, rounding_mode="floor").clamp(max=self.num_waypoints - 1)
+        tensordict.set("action", self.table[start, direction, waypoint])
+        tensordict.set(_DIRECTION_KEY, direction)
+        tensordict.set(("next", *_DIRECTION_KEY), direction)
+        return tensordict
+
+
+def rod_manipulator_direction(observation: torch.Tensor) -> torch.Tensor:
+    """The reference's ``dir``: +1 (index 0) if tot_ang <= goal, -1 (index 1) if tot_ang > goal.
+
+    Args:
+        observation: RodManipulator observations [N, 23]; tot_ang [deg] at index -2, the goal angle [deg] at -1.
+
+    Returns:
+        Direction indices, int64 [N].
+    """
+    return (observation[..., -2] > observation[..., -1]).long()
+
+
+# (a2, a3, a8) of A1..A4 (algorithm.md §9); directions: index 0 for dir = +1, 1 for dir = -1.
+_APPROACH = (((-1.0, 0.0, -1.0), (0.7, 0.0, -1.0), (0.7, 0.0, 0.7), (0.3, 0.0, 0.7)),
+             ((1.0, 0.0, -1.0), (-0.7, 0.0, -1.0), (-0.7, 0.0, 0.7), (-0.3, 0.0, 0.7)))
+_ROWS = {
+    1: (((0.7, -0.7, -1.0), (-0.7, -0.5, -1.0), (-0.3, -0.3, 0.8), (-0.3, 0.1, 0.8)),
+        ((0.7, -0.7, -1.0), (-0.7, 1.0, -0.7), (-0.3, 1.0, 0.8), (-0.3, 0.3, 1.0))),
+    3: (((-0.7, -0.7, -1.0), (0.7, 1.0, -0.7), (0.3, 1.0, 0.8), (0.3, 0.3, 1.0)),
+        ((-0.7, -0.7, -1.0), (0.7, -0.5, -1.0), (0.3, -0.3, 0.8), (0.3, 0.1, 0.8))),
+}
+
+
+def rod_manipulator_expert_table(num_nodes: int = 5) -> torch.Tensor:
+    """The reference RodManipulator expert waypoints (``Reconfiguration.get_action``), shape [num_nodes, 2, 4, 9].
+
+    Nodes 1 (reconfiguration 1 -> 4) and 3 (3 -> 2) have their own rows; every other node uses the "approach" rows.
+    Only a2, a3 (finger 0's mid frame roll and pitch), a6 = -a2, a7 = -a3 (finger 1, mirrored) and a8 (base height)
+    are non-zero. Direction index 0 is dir = +1, index 1 is dir = -1 (:func:`rod_manipulator_direction`).
+
+    Args:
+        num_nodes: Nodes of the graph (at least 4, so that nodes 1 and 3 exist).
+    """
+    if isinstance(num_nodes, bool) or not isinstance(num_nodes, int) or num_nodes < 4:
+        raise ValueError(f"num_nodes must be an integer >= 4 (nodes 1 and 3 have their own rows), got {num_nodes!r}.")
+    rows = torch.tensor([_ROWS.get(node, _APPROACH) for node in range(num_nodes)])  # [num_nodes, 2, 4, 3]
+    table = torch.zeros(num_nodes, 2, 4, 9)
+    table[..., 2], table[..., 3], table[..., 8] = rows[..., 0], rows[..., 1], rows[..., 2]
+    table[..., 6], table[..., 7] = -rows[..., 0], -rows[..., 1]
+    return table
