@@ -1,1 +1,28 @@
-"""Placeholder: filled in by its issue."""
+"""CartStemContact: a clamped elastic stem on a sliding cart, bent around diamond obstacles to reach a goal x.
+
+Modules: ``kernels`` (Warp kernels), ``sim`` (``CartStemContactSim``, Warp arrays only), ``task`` (reset
+distribution, observation, reward, rule label; pure torch), ``env`` (``CartStemContactEnv``, TorchRL), ``gym``
+(``CartStemContactGymEnv``, Gymnasium) and ``render`` (RGB frames, GIF/MP4). Classes load on first use so that
+importing the package pulls in neither TorchRL nor Warp.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .env import CartStemContactEnv
+    from .gym import CartStemContactGymEnv
+
+__all__ = ["CartStemContactEnv", "CartStemContactGymEnv"]
+
+_LAZY = {"CartStemContactEnv": ".env", "CartStemContactGymEnv": ".gym"}
+
+
+def __getattr__(name: str) -> Any:
+    """Import ``env`` or ``gym`` only when their class is asked for."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,373 @@
+"""CartStemContactEnv: the batched TorchRL face of the CartStemContact Warp simulator.
+
+The simulator state stays in Warp arrays on the env's device; this class reads them through zero-copy
+``wp.to_torch`` views and writes commands through ``wp.from_torch``, so a step moves no data between host and device.
+The task (reset distribution, action scaling, observation, reward, termination, the rule label) is
+:mod:`cgraph_envs.cart_stem_contact.task`; the episode bookkeeping (goal, M, action counter) is held here as
+``[num_envs]`` tensors and updated with masks, never with Python loops over environments.
+
+Example:
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> env = CartStemContactEnv(4, seed=0)
+    >>> check_env_specs(env)
+    >>> env.reset()["observation"].shape
+    torch.Size([4, 8])
+"""
+
+from __future__ import annotations
+
+import contextlib
+import secrets
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .render import render_frame
+from .task import (
+    FIRST_LAGGED_GOAL_X,
+    OBSTACLE_HALF_DIAGONAL,
+    OBSTACLE_Z,
+    PIN_KEYS,
+    RESET_MODES,
+    ResetMode,
+    action_to_command,
+    compute_reward,
+    compute_success,
+    config_rule,
+    make_observation,
+    sample_reset,
+)
+
+__all__ = ["CartStemContactEnv", "NONFINITE_POLICIES"]
+
+NONFINITE_POLICIES: tuple[str, ...] = ("raise", "reset")
+"""What a step does when the simulation of some environments turns non-finite."""
+
+
+class CartStemContactEnv(EnvBase):
+    """Batched CartStemContact (``envs.md`` 1, project decisions 1-6) as a TorchRL environment.
+
+    One action per environment is a cart target divided by the episode's ``max_move`` M; it drives the simulator
+    for 30 substeps of 0.01 s. Outputs per step (all ``[num_envs, ...]``): ``observation`` [8] (cm), ``reward`` [1],
+    ``done``/``terminated``/``truncated`` [1] (terminated on success, truncated after ``max_episode_steps``
+    actions), ``contact`` (simulated contact label: 0 left, 1 none, 2 right), ``config_rule`` (the paper's geometric
+    label), ``tip`` [2] (x, z in cm), ``success`` [1], ``max_move`` [1] (cm), and with ``linearisation=True``
+    ``tip_sensitivity`` [1] (d x_tip / d x_cart with the active contacts kept).
+
+    ``reset`` honours a ``"_reset"`` mask [num_envs, 1] (the other environments are left bitwise untouched) and
+    optional pinning entries ``x_left``, ``x_right``, ``x_cart``, ``x_goal`` [num_envs] in cm, NaN meaning "sample".
+
+    Args:
+        num_envs: Number of environments simulated together (the batch size).
+
+    Keyword Args:
+        device: Torch device of the tensors and of the Warp simulator ("cpu", "cuda:0").
+        reset_mode: "fixed" (default: start clamped to [x_left + 3, x_right - 3], no goal lag) or "sofagym2022"
+            (the reference's sign-flip clamp and goal-lag bug, ``envs.md`` 1.8).
+        max_episode_steps: Actions per episode before ``truncated``.
+        linearisation: Also output ``tip_sensitivity`` after every reset and step (for the QP internal agent).
+        params: Simulator parameters (``CartStemContactParams``); the defaults are the paper's V2 scene.
+        seed: Seed of the env's own generator; ``None`` draws one from the OS.
+        on_nonfinite: "raise" (default): a step that leaves some simulation non-finite raises ``RuntimeError``
+            naming the environments (reset them to go on). "reset": those environments are reset inside the step,
+            returned with ``truncated`` and a ``nonfinite`` [num_envs, 1] flag, so no NaN ever reaches the output
+            (this draws a reset sample every step, so its random stream differs from "raise").
+
+    Raises:
+        ValueError: A bad argument (non-positive sizes, unknown mode or policy).
+
+    Host syncs: a step reads one flag to reject NaN/inf actions (the contract's ``ValueError``) and, with
+    ``on_nonfinite="raise"``, one flag for the divergence check; nothing else leaves the device.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        device: str | torch.device = "cpu",
+        reset_mode: ResetMode = "fixed",
+        max_episode_steps: int = 30,
+        linearisation: bool = False,
+        params: Any = None,
+        seed: int | None = None,
+        on_nonfinite: Literal["raise", "reset"] = "raise",
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if reset_mode not in RESET_MODES:
+            raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {reset_mode!r}")
+        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+        if on_nonfinite not in NONFINITE_POLICIES:
+            raise ValueError(f"on_nonfinite must be one of {NONFINITE_POLICIES}, got {on_nonfinite!r}")
+        device = torch.device(device)
+        if device.type == "cuda" and device.index is None:
+            device = torch.device("cuda", torch.cuda.current_device())
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.reset_mode = reset_mode
+        self.max_episode_steps = max_episode_steps
+        self.linearisation = linearisation
+        self.on_nonfinite = on_nonfinite
+
+        import warp as wp  # imported here so that `import cgraph_envs` stays cheap
+
+        wp.config.quiet = True  # before the simulator module initialises Warp: no banner in every script
+        from .sim import CartStemContactSim
+
+        self._wp = wp
+        self.sim = CartStemContactSim(num_envs, device=str(device), params=params)
+        self._views: dict[str, tuple[Any, torch.Tensor]] = {}
+        self._generator = torch.Generator(device=device)
+        self._x_goal = torch.zeros(num_envs, device=device)
+        self._max_move = torch.ones(num_envs, device=device)
+        self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
+        self._lagged_goal_x = torch.full((num_envs,), FIRST_LAGGED_GOAL_X, device=device)
+        self._make_specs()
+        self._set_seed(seed)
+        self.reset_tensors()
+
+    # ----------------------------------------------------------------------------------------------- specs, seeding
+    def _make_specs(self) -> None:
+        n, device = self.num_envs, self.device
+        observations = {
+            "observation": Unbounded((n, 8), dtype=torch.float32, device=device),
+            "contact": Categorical(3, (n,), dtype=torch.int64, device=device),
+            "config_rule": Categorical(3, (n,), dtype=torch.int64, device=device),
+            "tip": Unbounded((n, 2), dtype=torch.float32, device=device),
+            "success": Categorical(2, (n, 1), dtype=torch.bool, device=device),
+            "max_move": Unbounded((n, 1), dtype=torch.float32, device=device),
+        }
+        if self.linearisation:
+            observations["tip_sensitivity"] = Unbounded((n, 1), dtype=torch.float32, device=device)
+        if self.on_nonfinite == "reset":
+            observations["nonfinite"] = Categorical(2, (n, 1), dtype=torch.bool, device=device)
+        self.observation_spec = Composite(observations, shape=(n,), device=device)
+        self.action_spec = Bounded(-1.0, 1.0, (n, 1), dtype=torch.float32, device=device)
+        self.reward_spec = Unbounded((n, 1), dtype=torch.float32, device=device)
+        flag = Categorical(2, (n, 1), dtype=torch.bool, device=device)
+        self.done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=device
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Reseed the env's generator and restart the goal-lag chain, so a seed fixes the whole episode sequence."""
+        self._generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
+        self._lagged_goal_x.fill_(FIRST_LAGGED_GOAL_X)
+
+    # ------------------------------------------------------------------------------------------ Warp <-> torch glue
+    def _view(self, name: str) -> torch.Tensor:
+        """Zero-copy torch view of the simulator array ``name`` (re-wrapped only if the sim replaced the array)."""
+        array = getattr(self.sim, name)
+        cached = self._views.get(name)
+        if cached is None or cached[0] is not array:
+            cached = (array, self._wp.to_torch(array, requires_grad=False))
+            self._views[name] = cached
+        return cached[1]
+
+    def _to_warp(self, tensor: torch.Tensor, like: str) -> Any:
+        """Wrap ``tensor`` (contiguous, on the env device) as a Warp array of the same dtype as ``sim.<like>``."""
+        return self._wp.from_torch(tensor.contiguous(), dtype=getattr(self.sim, like).dtype)
+
+    def _mask_to_warp(self, mask: torch.Tensor) -> Any:
+        return self._wp.from_torch(mask.to(torch.int32).contiguous(), dtype=self._wp.int32)
+
+    def _warp_stream(self) -> contextlib.AbstractContextManager:
+        """Launch Warp work on torch's current stream, so tensors freed by torch are not reused too early."""
+        if self.device.type != "cuda":
+            return contextlib.nullcontext()
+        return self._wp.ScopedStream(self._wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+
+    # -------------------------------------------------------------------------------------------- tensor interface
+    def reset_tensors(
+        self, mask: torch.Tensor | None = None, *, pins: dict[str, torch.Tensor] | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Reset the masked environments and return the outputs of all of them, without a TensorDict.
+
+        This is what :meth:`reset` does; the single-env Gymnasium face and the benchmark call it directly.
+
+        Args:
+            mask: Which environments to reset, bool [num_envs] (or [num_envs, 1]); ``None`` resets all.
+
+        Keyword Args:
+            pins: Optional ``{name: [num_envs] tensor}`` for names in ``PIN_KEYS`` [cm], NaN = sample.
+
+        Returns:
+            The output entries (``observation``, ``contact``, ... and the done flags, all False where reset).
+        """
+        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+        if pins:
+            pins = {key: torch.as_tensor(value, device=self.device) for key, value in pins.items()}
+        self._reset_masked(mask, pins)
+        nonfinite = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        return self._outputs(nonfinite=nonfinite, after_step=False)
+
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Advance every environment by one action and return the outputs, without a TensorDict.
+
+        This is what :meth:`step` does. A NaN/inf action raises before anything changes.
+
+        Args:
+            action: Actions in [-1, 1] (clipped), shape [num_envs, 1].
+
+        Returns:
+            The output entries, including ``reward`` and the done flags.
+
+        Raises:
+            ValueError: Some action is NaN or infinite (the message names the environments); the state is unchanged.
+            RuntimeError: With ``on_nonfinite="raise"``, the simulation of some environments became non-finite.
+        """
+        action = action.to(self.device)
+        command = action_to_command(action, self._max_move)
+        with self._warp_stream():
+            self.sim.step(self._to_warp(command, "base_x"))
+        self._steps += 1
+        nonfinite = self._view("nonfinite").reshape(self.num_envs) != 0
+        if self.on_nonfinite == "raise":
+            if bool(nonfinite.any()):
+                bad = torch.nonzero(nonfinite).flatten().tolist()
+                raise RuntimeError(
+                    f"the simulation of environment(s) {bad} became non-finite; reset them (\"_reset\" mask) to go on"
+                )
+        else:
+            self._reset_masked(nonfinite, None)
+        return self._outputs(nonfinite=nonfinite, after_step=True)
+
+    # ---------------------------------------------------------------------------------------------- TorchRL hooks
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask, pins = None, None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", None)
+            present = [key for key in PIN_KEYS if key in tensordict.keys()]
+            pins = {key: tensordict.get(key) for key in present} or None
+        return TensorDict(self.reset_tensors(mask, pins=pins), batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return TensorDict(self.step_tensors(tensordict.get("action")), batch_size=self.batch_size, device=self.device)
+
+    # ------------------------------------------------------------------------------------------------- internals
+    def _full_mask(self) -> torch.Tensor:
+        return torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+
+    def _reset_masked(self, mask: torch.Tensor, pins: dict[str, torch.Tensor] | None) -> None:
+        """Sample a scene for every env, apply it where ``mask`` is True; the other envs keep every bit."""
+        sample = sample_reset(self._generator, self.num_envs, mode=self.reset_mode, lagged_goal_x=self._lagged_goal_x,
+                              pins=pins)
+        if pins:
+            crossed = mask & ~(sample.x_left < sample.x_right)
+            if bool(crossed.any()):
+                raise ValueError(f"reset needs x_left < x_right; pinned values break it for environment(s) "
+                                 f"{torch.nonzero(crossed).flatten().tolist()}")
+        obstacle_x = torch.stack([sample.x_left, sample.x_right], dim=-1)
+        with self._warp_stream():
+            self.sim.reset(self._to_warp(sample.x_cart, "base_x"), self._to_warp(obstacle_x, "obstacle_x"),
+                           self._mask_to_warp(mask))
+        self._x_goal = torch.where(mask, sample.x_goal, self._x_goal)
+        self._max_move = torch.where(mask, sample.max_move, self._max_move)
+        self._steps = torch.where(mask, 0, self._steps)
+        self._lagged_goal_x = torch.where(mask, sample.sampled_goal_x, self._lagged_goal_x)
+
+    def _outputs(self, *, nonfinite: torch.Tensor, after_step: bool) -> dict[str, torch.Tensor]:
+        """Assemble the output entries from the simulator views; every entry is a fresh tensor, not a view.
+
+        After a step: ``terminated`` on success, ``truncated`` once ``max_episode_steps`` actions are done (both may
+        hold at once) or where a non-finite simulation was reset, and the ``reward``. After a reset the done flags
+        are all False, as TorchRL requires.
+        """
+        if self.linearisation:
+            with self._warp_stream():
+                self.sim.compute_tip_sensitivity()
+        nodes = self._view("nodes").reshape(self.num_envs, -1, 2)
+        obstacle_x = self._view("obstacle_x").reshape(self.num_envs, 2)
+        tip = nodes[:, -1].clone()
+        observation = make_observation(self._view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
+        out = {
+            "observation": observation,
+            "contact": self._view("contact").reshape(-1).to(torch.int64),
+            "config_rule": config_rule(observation),
+            "tip": tip,
+            "success": compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
+            "max_move": self._max_move.unsqueeze(-1).clone(),
+        }
+        nonfinite = nonfinite.unsqueeze(-1)
+        if after_step:
+            out["terminated"] = out["success"] & ~nonfinite
+            out["truncated"] = (self._steps >= self.max_episode_steps).unsqueeze(-1) | nonfinite
+            out["reward"] = compute_reward(tip[:, 0], self._x_goal, self._max_move).unsqueeze(-1)
+        else:
+            out["terminated"] = out["truncated"] = torch.zeros_like(nonfinite)
+        out["done"] = out["terminated"] | out["truncated"]
+        if self.linearisation:
+            out["tip_sensitivity"] = self._view("tip_sensitivity").reshape(-1, 1).clone()
+        if self.on_nonfinite == "reset":
+            out["nonfinite"] = nonfinite
+        return out
+
+    # ------------------------------------------------------------------------------------------ state and render
+    def save_state(self) -> dict[str, Any]:
+        """Snapshot of every environment: the simulator state plus the episode bookkeeping (goal, M, counter).
+
+        Returns:
+            ``{"sim": sim.save_state(), "x_goal", "max_move", "steps", "lagged_goal_x"}`` (tensors are copies).
+        """
+        return {
+            "sim": self.sim.save_state(),
+            "x_goal": self._x_goal.clone(),
+            "max_move": self._max_move.clone(),
+            "steps": self._steps.clone(),
+            "lagged_goal_x": self._lagged_goal_x.clone(),
+        }
+
+    def restore_state(self, state: dict[str, Any], *, mask: torch.Tensor | None = None) -> None:
+        """Bring back a :meth:`save_state` snapshot for the masked environments (all if ``mask`` is None).
+
+        Args:
+            state: A snapshot of this env (same ``num_envs`` and device).
+
+        Keyword Args:
+            mask: Which environments to restore, bool [num_envs]; the others keep every bit.
+        """
+        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+        with self._warp_stream():
+            self.sim.restore_state(state["sim"], self._mask_to_warp(mask))
+        self._x_goal = torch.where(mask, state["x_goal"], self._x_goal)
+        self._max_move = torch.where(mask, state["max_move"], self._max_move)
+        self._steps = torch.where(mask, state["steps"], self._steps)
+        self._lagged_goal_x = torch.where(mask, state["lagged_goal_x"], self._lagged_goal_x)
+
+    def beam_nodes(self) -> torch.Tensor:
+        """Beam centreline of every environment, (x, z) in cm from the base (row 0) to the tip: a copy, [N, K, 2]."""
+        return self._view("nodes").reshape(self.num_envs, -1, 2).clone()
+
+    def render(self, env_index: int = 0, *, width: int = 480, height: int = 480) -> np.ndarray:
+        """RGB picture of one environment (see :func:`~cgraph_envs.cart_stem_contact.render.render_frame`).
+
+        The touched obstacle's inner corner (from the simulated ``contact`` label) is drawn as the contact point.
+
+        Args:
+            env_index: Which environment to draw.
+
+        Keyword Args:
+            width: Image width [px].
+            height: Image height [px].
+
+        Returns:
+            uint8 array [height, width, 3].
+        """
+        if not 0 <= env_index < self.num_envs:
+            raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
+        nodes = self._view("nodes").reshape(self.num_envs, -1, 2)[env_index].cpu().numpy().copy()
+        obstacle_x = self._view("obstacle_x").reshape(self.num_envs, 2)[env_index].cpu().numpy()
+        contact = int(self._view("contact").reshape(-1)[env_index])
+        contacts = None
+        if contact in (0, 2):
+            side = 1.0 if contact == 0 else -1.0
+            contacts = np.array([[obstacle_x[contact // 2] + side * OBSTACLE_HALF_DIAGONAL, OBSTACLE_Z]])
+        return render_frame(nodes, obstacle_x, float(self._x_goal[env_index]), contacts=contacts, width=width,
+                            height=height)
