@@ -1,1 +1,15 @@
-"""Placeholder: filled in by its issue."""
+"""Losses: stacked SAC with neighbour bootstrapping, and the supervised Selector."""
+
+from __future__ import annotations
+
+from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater, soft_update
+from cgraph_trl.objectives.selector import SelectorLoss, SelectorReport, train_selector
+
+__all__ = [
+    "SelectorLoss",
+    "SelectorReport",
+    "StackedSACLoss",
+    "StackedSACUpdater",
+    "soft_update",
+    "train_selector",
+]

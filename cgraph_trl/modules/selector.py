@@ -1,0 +1,171 @@
+"""Selectors: which node (configuration space) each environment is in.
+
+The learned :class:`AttentionSelector` attends from an encoding of the state to the node identifiers (paper Eq.
+attention); :class:`RuleSelector` wraps any batched labelling function (the paper's geometric rule, the simulator's
+contact label), so that a hand-written labeller plugs in where the learned one would.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MLP
+
+from cgraph_trl.graph import ConfigurationGraph
+
+__all__ = ["AttentionSelector", "ContactLabelSelector", "RuleSelector", "cart_stem_contact_rule"]
+
+
+class AttentionSelector(TensorDictModuleBase):
+    """Learned Selector: logits = F(s) h^T / sqrt(d) over the nodes, node = argmax.
+
+    F is an MLP obs -> d (the keys of paper Eq. attention); the graph's identifiers h [num_nodes, d] are the queries
+    and are trained with F by :class:`~cgraph_trl.objectives.selector.SelectorLoss` (paper mode).
+
+    Args:
+        graph: The configuration graph (its identifiers are registered as this module's parameters too).
+        obs_dim: Observation width.
+        num_cells: Hidden width of F.
+        depth: Hidden layers of F.
+        observation_key: Input observation [N, obs_dim].
+        node_key: Output node [N] int64.
+        probs_key: Output node probabilities [N, num_nodes].
+
+    Example:
+        >>> graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
+        >>> selector = AttentionSelector(graph, 8, num_cells=16)
+        >>> selector.logits(torch.randn(5, 8)).shape
+        torch.Size([5, 3])
+    """
+
+    def __init__(
+        self,
+        graph: ConfigurationGraph,
+        obs_dim: int,
+        *,
+        num_cells: int = 256,
+        depth: int = 3,
+        observation_key: NestedKey = "observation",
+        node_key: NestedKey = "node",
+        probs_key: NestedKey = "node_probs",
+    ) -> None:
+        super().__init__()
+        self.graph = graph
+        self.encoder = MLP(
+            in_features=obs_dim, out_features=graph.identifier_dim, num_cells=[num_cells] * depth,
+            activation_class=nn.ReLU,
+        )
+        self.scale = 1.0 / math.sqrt(graph.identifier_dim)
+        self.observation_key = observation_key
+        self.node_key = node_key
+        self.probs_key = probs_key
+        self.in_keys = [observation_key]
+        self.out_keys = [node_key, probs_key]
+
+    def logits(self, observation: torch.Tensor) -> torch.Tensor:
+        """Attention logits F(s) h^T / sqrt(d), shape [*B, num_nodes], for observations [*B, obs_dim]."""
+        return self.encoder(observation) @ self.graph.identifiers.T * self.scale
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the node (argmax) and the softmax probabilities."""
+        logits = self.logits(tensordict.get(self.observation_key))
+        tensordict.set(self.node_key, logits.argmax(dim=-1))
+        tensordict.set(self.probs_key, torch.softmax(logits, dim=-1))
+        return tensordict
+
+
+class RuleSelector(TensorDictModuleBase):
+    """A Selector given by a batched labelling function of tensordict entries.
+
+    Args:
+        fn: Called as ``fn(*[tensordict[key] for key in in_keys])``; returns node labels int64 [N] in [0, num_nodes).
+        in_keys: The entries ``fn`` reads.
+        num_nodes: Number of nodes (width of the one-hot probabilities).
+        node_key: Output node [N] int64.
+        probs_key: Output one-hot probabilities [N, num_nodes].
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> selector = RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=3)
+        >>> obs = torch.tensor([[-4.0, -4.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0]])
+        >>> selector(TensorDict({"observation": obs}, [1]))["node"].tolist()
+        [0]
+    """
+
+    def __init__(
+        self,
+        fn: Callable[..., torch.Tensor],
+        *,
+        in_keys: Sequence[NestedKey],
+        num_nodes: int,
+        node_key: NestedKey = "node",
+        probs_key: NestedKey = "node_probs",
+    ) -> None:
+        super().__init__()
+        if not callable(fn):
+            raise TypeError(f"RuleSelector needs a callable, got {fn!r}.")
+        self.fn = fn
+        self.num_nodes = num_nodes
+        self.node_key = node_key
+        self.probs_key = probs_key
+        self.in_keys = list(in_keys)
+        self.out_keys = [node_key, probs_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the rule's node and its one-hot probabilities."""
+        node = self.fn(*(tensordict.get(key) for key in self.in_keys)).long()
+        tensordict.set(self.node_key, node)
+        tensordict.set(self.probs_key, nn.functional.one_hot(node, self.num_nodes).float())
+        return tensordict
+
+
+def cart_stem_contact_rule(observation: torch.Tensor) -> torch.Tensor:
+    """The paper's geometric labels of CartStemContact observations.
+
+    With L = 0.5 sqrt((2 o_4)^2 + (2 o_6)^2) (half-diagonal of the rotated square obstacle, 2.83 cm for the
+    default sizes): node 0 if x_cart <= x_left + L, else node 2 if x_cart >= x_right - L, else node 1.
+
+    Args:
+        observation: [*B, 8] rows ``[x_cart, x_tip, x_left, x_right, 2, 1, 2, x_goal]`` (cm).
+
+    Returns:
+        Node labels, int64 [*B].
+    """
+    x_cart, x_left, x_right = observation[..., 0], observation[..., 2], observation[..., 3]
+    half_diagonal = 0.5 * torch.sqrt((2.0 * observation[..., 4]) ** 2 + (2.0 * observation[..., 6]) ** 2)
+    node = torch.ones_like(x_cart, dtype=torch.int64)
+    node = torch.where(x_cart >= x_right - half_diagonal, 2, node)
+    return torch.where(x_cart <= x_left + half_diagonal, 0, node)
+
+
+def _contact_label(contact: torch.Tensor) -> torch.Tensor:
+    """The simulator's contact label is already the node (0 left, 1 none, 2 right)."""
+    return contact
+
+
+class ContactLabelSelector(RuleSelector):
+    """Selector reading the environment's simulated contact label (CartStemContact ``"contact"``: 0, 1, 2).
+
+    Args:
+        contact_key: Input contact label [N] int64.
+        num_nodes: Number of nodes.
+        node_key: Output node [N] int64.
+        probs_key: Output one-hot probabilities [N, num_nodes].
+    """
+
+    def __init__(
+        self,
+        *,
+        contact_key: NestedKey = "contact",
+        num_nodes: int = 3,
+        node_key: NestedKey = "node",
+        probs_key: NestedKey = "node_probs",
+    ) -> None:
+        super().__init__(_contact_label, in_keys=[contact_key], num_nodes=num_nodes, node_key=node_key,
+                         probs_key=probs_key)

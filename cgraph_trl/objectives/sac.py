@@ -1,0 +1,401 @@
+"""SAC for K stacked agents of one kind, with the reference's neighbour bootstrapping.
+
+One loss serves the internal agents (continuous actions), the external agents (observation [s | goal code], no
+bootstrapping) and the Evaluators (action p on the padded simplex): the actors share one interface
+(:mod:`cgraph_trl.modules.sac`). Batches are TensorDicts of batch size [K, B], row k sampled from agent k's buffer.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from cgraph_trl.modules.sac import StackedTwinQ
+from cgraph_trl.modules.stacked import gather_stacks
+
+__all__ = ["StackedAdam", "StackedSACLoss", "StackedSACUpdater", "soft_update"]
+
+
+class StackedSACLoss(nn.Module):
+    """SAC losses of K independent agents, computed for all of them at once.
+
+    Critic target for a sample of agent i with next node j:
+    y = r + gamma (1 - done) (min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a' | s')), a' ~ pi_j(s'),
+    where j = ("next", "node") with ``neighbour_bootstrap=True`` (reference §5.2: a boundary transition is bootstrapped
+    from node j's actor and target critics, node i's temperature multiplies node j's log-prob) and j = i otherwise.
+    The bootstrapped version evaluates every agent's actor and target critics on all K B next states and gathers each
+    sample's j (no per-sample loop).
+
+    Losses per agent k (each a mean over its batch; summing them over k keeps each agent's gradient its own):
+    critic MSE(Q_1, y) + MSE(Q_2, y); actor mean(alpha_k log pi - min_m Q_m(s, a~)) with the critics frozen;
+    temperature -log alpha_k mean(log pi + target_entropy_k) with log pi detached. ``ready`` [K] bool zeroes the
+    losses (hence the gradients) of agents whose buffer is not ready.
+
+    Args:
+        actor: A stacked actor (StackedTanhGaussianActor or StackedEvaluatorActor).
+        critic: The matching StackedTwinQ (observation_dim = actor input, action_dim = actor action_dim).
+        target_entropy: Per-agent target entropy [K] or one float; "auto" takes ``actor.default_target_entropy()``
+            (-action_dim, or -|N_i| for Evaluators).
+        gamma: Discount of the bootstrap.
+        neighbour_bootstrap: Bootstrap from the next node's agent (internal agents, Evaluators).
+        alpha_init: Initial temperature (log alpha starts at log alpha_init; reference 1).
+
+    Example:
+        >>> from cgraph_trl.modules.sac import StackedTanhGaussianActor
+        >>> actor = StackedTanhGaussianActor(3, 8, 1, num_cells=16)
+        >>> loss = StackedSACLoss(actor, StackedTwinQ(3, 8, 1, num_cells=16), neighbour_bootstrap=True)
+        >>> batch = TensorDict({
+        ...     "observation": torch.randn(3, 4, 8), "action": torch.rand(3, 4, 1), "reward": torch.randn(3, 4, 1),
+        ...     ("next", "observation"): torch.randn(3, 4, 8), ("next", "done"): torch.zeros(3, 4, 1, dtype=torch.bool),
+        ...     ("next", "node"): torch.randint(3, (3, 4))}, [3, 4])
+        >>> loss(batch)["loss_qvalue"].shape
+        torch.Size([3])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Batch entries read by the loss (override with :meth:`set_keys`).
+
+        Attributes:
+            observation: s [K, B, obs].
+            action: a [K, B, A] (p for Evaluators).
+            reward: r [K, B, 1] (option returns for Evaluator option transitions).
+            next_observation: s' [K, B, obs].
+            done: Terminal flag [K, B, 1] (False on time-outs).
+            next_node: j [K, B] int64, read only with neighbour bootstrapping.
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        next_observation: NestedKey = ("next", "observation")
+        done: NestedKey = ("next", "done")
+        next_node: NestedKey = ("next", "node")
+
+    def __init__(
+        self,
+        actor: nn.Module,
+        critic: StackedTwinQ,
+        *,
+        target_entropy: float | torch.Tensor | str = "auto",
+        gamma: float = 0.99,
+        neighbour_bootstrap: bool = False,
+        alpha_init: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if critic.num_stacks != actor.num_stacks or critic.action_dim != actor.action_dim:
+            raise ValueError(
+                f"critic ({critic.num_stacks} stacks, action_dim {critic.action_dim}) does not match actor "
+                f"({actor.num_stacks} stacks, action_dim {actor.action_dim})."
+            )
+        if critic.observation_dim != actor.in_features:
+            raise ValueError(f"critic observation_dim {critic.observation_dim} != actor input {actor.in_features}.")
+        if alpha_init <= 0:
+            raise ValueError(f"alpha_init must be > 0, got {alpha_init}.")
+        self.actor = actor
+        self.critic = critic
+        self.target_critic = copy.deepcopy(critic).requires_grad_(False)
+        self.num_stacks = actor.num_stacks
+        self.gamma = gamma
+        self.neighbour_bootstrap = neighbour_bootstrap
+        if isinstance(target_entropy, str):
+            if target_entropy != "auto":
+                raise ValueError(f"target_entropy must be a number, a tensor or 'auto', got {target_entropy!r}.")
+            target_entropy = actor.default_target_entropy()
+        target_entropy = torch.as_tensor(target_entropy, dtype=torch.get_default_dtype())
+        self.register_buffer("target_entropy", target_entropy.expand(self.num_stacks).clone())
+        self.log_alpha = nn.Parameter(torch.full((self.num_stacks,), float(torch.tensor(alpha_init).log())))
+        self.tensor_keys = self._AcceptedKeys()
+
+    def set_keys(self, **keys: NestedKey) -> StackedSACLoss:
+        """Rename batch entries, e.g. ``loss.set_keys(reward=("option", "return"))``; returns self."""
+        self.tensor_keys = dataclasses.replace(self.tensor_keys, **keys)
+        return self
+
+    def _check_batch(self, batch: TensorDictBase) -> None:
+        """Fail clearly on a batch that is not [K, B]."""
+        if batch.batch_dims != 2 or batch.batch_size[0] != self.num_stacks:
+            raise ValueError(f"StackedSACLoss expects a batch of size [{self.num_stacks}, B], got {batch.batch_size}.")
+
+    def ready_mask(self, ready: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+        """ready as bool [K] (all True when None)."""
+        if ready is None:
+            return torch.ones(self.num_stacks, dtype=torch.bool, device=like.device)
+        if ready.shape != (self.num_stacks,):
+            raise ValueError(f"ready must have shape [{self.num_stacks}], got {tuple(ready.shape)}.")
+        return ready.to(device=like.device, dtype=torch.bool)
+
+    @torch.no_grad()
+    def next_value(self, batch: TensorDictBase) -> torch.Tensor:
+        """Soft value min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a'|s') of every sample, shape [K, B]."""
+        next_observation = batch.get(self.tensor_keys.next_observation)
+        num_stacks, batch_size = batch.batch_size
+        if self.neighbour_bootstrap:
+            flat = next_observation.reshape(num_stacks * batch_size, -1)
+            action, log_prob = self.actor(flat)
+            q_value = self.target_critic(flat, action).amin(dim=0)
+            next_node = batch.get(self.tensor_keys.next_node).reshape(num_stacks * batch_size)
+            q_value = gather_stacks(q_value, next_node).view(num_stacks, batch_size)
+            log_prob = gather_stacks(log_prob, next_node).view(num_stacks, batch_size)
+        else:
+            action, log_prob = self.actor(next_observation)
+            q_value = self.target_critic(next_observation, action).amin(dim=0)
+        return q_value - self.log_alpha.exp()[:, None] * log_prob
+
+    @torch.no_grad()
+    def target_value(self, batch: TensorDictBase) -> torch.Tensor:
+        """Critic target y = r + gamma (1 - done) V(s'), shape [K, B]."""
+        reward = batch.get(self.tensor_keys.reward).squeeze(-1)
+        not_done = (~batch.get(self.tensor_keys.done).squeeze(-1)).to(reward.dtype)
+        return reward + self.gamma * not_done * self.next_value(batch)
+
+    def qvalue_loss(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-agent critic loss MSE(Q_1, y) + MSE(Q_2, y), shape [K] (zero where not ready)."""
+        self._check_batch(batch)
+        target = self.target_value(batch)
+        q_value = self.critic(batch.get(self.tensor_keys.observation), batch.get(self.tensor_keys.action))
+        loss = (q_value - target).pow(2).mean(dim=-1).sum(dim=0)
+        return torch.where(self.ready_mask(ready, loss), loss, torch.zeros_like(loss))
+
+    def actor_losses(
+        self, batch: TensorDictBase, ready: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-agent actor and temperature losses and entropy estimates, each [K] (losses zero where not ready).
+
+        The critics are evaluated with detached parameters, so the actor loss gives no critic gradient.
+        """
+        self._check_batch(batch)
+        observation = batch.get(self.tensor_keys.observation)
+        action, log_prob = self.actor(observation)
+        frozen = {name: param.detach() for name, param in self.critic.named_parameters()}
+        q_value = torch.func.functional_call(self.critic, frozen, (observation, action)).amin(dim=0)
+        alpha = self.log_alpha.exp().detach()[:, None]
+        loss_actor = (alpha * log_prob - q_value).mean(dim=-1)
+        loss_alpha = -(self.log_alpha[:, None] * (log_prob.detach() + self.target_entropy[:, None])).mean(dim=-1)
+        ready = self.ready_mask(ready, loss_actor)
+        zero = torch.zeros_like(loss_actor)
+        return torch.where(ready, loss_actor, zero), torch.where(ready, loss_alpha, zero), -log_prob.detach().mean(-1)
+
+    def forward(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> TensorDict:
+        """All per-agent losses at the current parameters (torchrl's SACLoss convention), as a TensorDict [K].
+
+        Entries: loss_qvalue, loss_actor, loss_alpha, alpha, entropy. Sum the losses for one joint backward; the
+        :class:`StackedSACUpdater` instead steps the critics first, as the reference does.
+        """
+        loss_qvalue = self.qvalue_loss(batch, ready)
+        loss_actor, loss_alpha, entropy = self.actor_losses(batch, ready)
+        return TensorDict(
+            {
+                "loss_qvalue": loss_qvalue,
+                "loss_actor": loss_actor,
+                "loss_alpha": loss_alpha,
+                "alpha": self.log_alpha.exp().detach(),
+                "entropy": entropy,
+            },
+            batch_size=[self.num_stacks],
+        )
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float, ready: torch.Tensor | None = None) -> None:
+    """Polyak averaging target <- (1 - tau) target + tau source, on all parameters at once (``torch._foreach``).
+
+    Args:
+        target: The target network, updated in place.
+        source: The online network of the same structure.
+        tau: Averaging coefficient.
+        ready: Optional bool [K] for stacked networks (leading dimension a multiple of K, row r belonging to agent
+            r mod K): rows of agents with ready False are left bitwise unchanged.
+    """
+    targets, sources = list(target.parameters()), list(source.parameters())
+    if ready is None:
+        torch._foreach_lerp_(targets, sources, tau)
+        return
+    weight = tau * ready.to(targets[0].dtype)
+    weights = [weight.repeat(p.shape[0] // ready.numel()).view((-1,) + (1,) * (p.dim() - 1)) for p in targets]
+    torch._foreach_lerp_(targets, sources, weights)
+
+
+class StackedAdam:
+    """Adam over stacked parameters with one step count per agent, so K stacked agents behave as K optimisers.
+
+    ``torch.optim.Adam`` keeps one step count per tensor: an agent whose first update comes late would get Adam's
+    bias correction of the other agents' step count, i.e. first steps several times larger than a fresh optimiser
+    gives. Here row r of a parameter belongs to agent r mod K (critics stack 2K rows: critic m of agent k is row
+    m K + k), each agent has its own step count, and agents with ``ready`` False are skipped entirely (moments and
+    parameters untouched, even if their gradient is not finite). The formulas are torch.optim.Adam's.
+
+    Args:
+        params: Parameters whose leading dimension is a multiple of K.
+        num_stacks: K.
+        lr: Learning rate.
+        betas: Moment decay rates.
+        eps: Denominator offset.
+    """
+
+    def __init__(
+        self,
+        params: Iterable[nn.Parameter],
+        num_stacks: int,
+        *,
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.params = list(params)
+        for param in self.params:
+            if param.dim() == 0 or param.shape[0] % num_stacks:
+                raise ValueError(f"StackedAdam: parameter {tuple(param.shape)} is not stacked on {num_stacks}.")
+        self.num_stacks = num_stacks
+        self.lr, self.betas, self.eps = lr, betas, eps
+        device = self.params[0].device
+        self.steps = torch.zeros(num_stacks, device=device)
+        self.exp_avg = [torch.zeros_like(param) for param in self.params]
+        self.exp_avg_sq = [torch.zeros_like(param) for param in self.params]
+
+    def zero_grad(self) -> None:
+        """Drop the gradients."""
+        for param in self.params:
+            param.grad = None
+
+    @torch.no_grad()
+    def step(self, ready: torch.Tensor) -> None:
+        """One Adam step of the agents with ``ready`` True (bool [K]); parameters without gradient are skipped.
+
+        The arithmetic runs on all parameters at once (``torch._foreach``); only the final masked writes are per
+        tensor.
+        """
+        indices = [i for i, param in enumerate(self.params) if param.grad is not None]
+        if not indices:
+            return
+        params = [self.params[i] for i in indices]
+        grads = [param.grad for param in params]
+        exp_avgs = [self.exp_avg[i] for i in indices]
+        exp_avg_sqs = [self.exp_avg_sq[i] for i in indices]
+        beta1, beta2 = self.betas
+        self.steps += ready
+        steps = self.steps.clamp(min=1.0)  # agents never stepped are masked out below
+        per_agent = (ready, self.lr / (1.0 - beta1**steps), (1.0 - beta2**steps).sqrt())
+        by_layout = {}  # per-agent values repeated over a parameter's rows, keyed by (stacking factor, rank)
+        for param in params:
+            layout = (param.shape[0] // self.num_stacks, param.dim())
+            if layout not in by_layout:
+                shape = (-1,) + (1,) * (param.dim() - 1)
+                by_layout[layout] = [value.repeat(layout[0]).view(shape) for value in per_agent]
+        mask, step_size, bias_correction2_sqrt = zip(
+            *[by_layout[(param.shape[0] // self.num_stacks, param.dim())] for param in params], strict=True
+        )
+        new_avgs = torch._foreach_lerp(exp_avgs, grads, 1.0 - beta1)
+        new_avg_sqs = torch._foreach_mul(exp_avg_sqs, beta2)
+        torch._foreach_addcmul_(new_avg_sqs, grads, grads, value=1.0 - beta2)
+        denoms = torch._foreach_sqrt(new_avg_sqs)
+        torch._foreach_div_(denoms, list(bias_correction2_sqrt))
+        torch._foreach_add_(denoms, self.eps)
+        updates = torch._foreach_div(new_avgs, denoms)
+        torch._foreach_mul_(updates, list(step_size))
+        for param, exp_avg, exp_avg_sq, new_avg, new_avg_sq, update, keep in zip(
+            params, exp_avgs, exp_avg_sqs, new_avgs, new_avg_sqs, updates, mask, strict=True
+        ):
+            exp_avg.copy_(torch.where(keep, new_avg, exp_avg))
+            exp_avg_sq.copy_(torch.where(keep, new_avg_sq, exp_avg_sq))
+            param.sub_(torch.where(keep, update, 0.0))
+
+    def state_dict(self) -> dict:
+        """Step counts and moments."""
+        return {"steps": self.steps.clone(), "exp_avg": [m.clone() for m in self.exp_avg],
+                "exp_avg_sq": [v.clone() for v in self.exp_avg_sq]}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` saved."""
+        self.steps.copy_(state["steps"])
+        for mine, saved in zip(self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"], strict=True):
+            mine.copy_(saved)
+
+
+class StackedSACUpdater:
+    """One SAC gradient step of all K agents of a StackedSACLoss, with the reference's order and optimisers.
+
+    Each :meth:`update`: (1) one Adam step of the critics on the critic loss; (2) one Adam step of the actors and of
+    the temperatures on the actor and temperature losses (with the freshly updated critics, as the reference does);
+    (3) Polyak update of the target critics. The optimisers are :class:`StackedAdam`: each agent has its own step
+    count, and agents with ``ready`` False are left bitwise unchanged (parameters, moments, target critics), exactly
+    as K separate agents of which only the ready ones are updated.
+
+    Args:
+        loss: The stacked loss (owns actor, critic, target critic and log alpha).
+        actor_lr: Adam learning rate of the actors.
+        critic_lr: Adam learning rate of the critics.
+        alpha_lr: Adam learning rate of log alpha (reference: 1e-4 internal and external agents, 3e-4 Evaluators).
+        tau: Polyak coefficient of the target critics.
+    """
+
+    def __init__(
+        self,
+        loss: StackedSACLoss,
+        *,
+        actor_lr: float = 1e-4,
+        critic_lr: float = 1e-4,
+        alpha_lr: float = 1e-4,
+        tau: float = 0.005,
+    ) -> None:
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must lie in (0, 1], got {tau}.")
+        self.loss = loss
+        self.tau = tau
+        k = loss.num_stacks
+        self.critic_optimizer = StackedAdam(loss.critic.parameters(), k, lr=critic_lr)
+        self.actor_optimizer = StackedAdam(loss.actor.policy_parameters(), k, lr=actor_lr)
+        self.alpha_optimizer = StackedAdam([loss.log_alpha], k, lr=alpha_lr)
+
+    def update(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> TensorDict:
+        """One gradient step of every agent; returns the per-agent metrics (TensorDict [K], detached).
+
+        Args:
+            batch: TensorDict [K, B], row k sampled from agent k's buffer.
+            ready: bool [K], agents to update (default all).
+        """
+        ready = self.loss.ready_mask(ready, self.loss.log_alpha)
+        loss_qvalue = self.loss.qvalue_loss(batch, ready)
+        self.critic_optimizer.zero_grad()
+        loss_qvalue.sum().backward()
+        self.critic_optimizer.step(ready)
+
+        loss_actor, loss_alpha, entropy = self.loss.actor_losses(batch, ready)
+        self.actor_optimizer.zero_grad()
+        self.alpha_optimizer.zero_grad()
+        (loss_actor.sum() + loss_alpha.sum()).backward()
+        self.actor_optimizer.step(ready)
+        self.alpha_optimizer.step(ready)
+
+        soft_update(self.loss.target_critic, self.loss.critic, self.tau, ready)
+        return TensorDict(
+            {
+                "loss_qvalue": loss_qvalue.detach(),
+                "loss_actor": loss_actor.detach(),
+                "loss_alpha": loss_alpha.detach(),
+                "alpha": self.loss.log_alpha.exp().detach(),
+                "entropy": entropy,
+            },
+            batch_size=[self.loss.num_stacks],
+        )
+
+    def state_dict(self) -> dict:
+        """Optimiser states (the networks and temperatures are in ``loss.state_dict()``)."""
+        return {
+            "critic": self.critic_optimizer.state_dict(),
+            "actor": self.actor_optimizer.state_dict(),
+            "alpha": self.alpha_optimizer.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore the optimiser states saved by :meth:`state_dict`."""
+        self.critic_optimizer.load_state_dict(state["critic"])
+        self.actor_optimizer.load_state_dict(state["actor"])
+        self.alpha_optimizer.load_state_dict(state["alpha"])

@@ -1,0 +1,161 @@
+"""Benchmark: SAC agent-updates per second of the stacked learning core, against torchrl's eager SACLoss.
+
+One update round of the CartStemContact graph updates every agent once: 3 internal agents (neighbour bootstrapping),
+3 external agents (input [s | h_g], no bootstrapping) and 3 Evaluators (bootstrapping, masked slots), each a 3x512
+network, batch 128. One "agent-update" is one gradient step of one agent. The anchor, measured in the same run, is
+torchrl's ``SACLoss`` with the same 3x512 networks and batch, one Adam step and one Polyak update per agent-update.
+
+Run:
+    python recipes/bench_agent_updates.py --device cpu --iterations 20
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import tyro
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.modules.evaluator import StackedEvaluatorActor, StackedEvaluatorCritic
+from cgraph_trl.modules.sac import StackedTanhGaussianActor, StackedTwinQ
+from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
+
+CART_STEM_CONTACT = [[0, 1], [0, 1, 2], [1, 2]]
+OBS_DIM, ACTION_DIM = 8, 1
+
+
+@dataclass
+class Config:
+    """Agent-update benchmark settings."""
+
+    device: str = "cpu"
+    """Torch device ("cpu", "cuda:0")."""
+    iterations: int = 50
+    """Timed update rounds (and timed torchrl steps, times 9)."""
+    warmup: int = 5
+    """Untimed rounds before timing."""
+    batch_size: int = 128
+    """Transitions per agent per gradient step."""
+    num_cells: int = 512
+    """Hidden width of every network (three hidden layers)."""
+    identifier_dim: int = 64
+    """Identifier dimension d (external agents' goal code width)."""
+    seed: int = 0
+    """Torch seed."""
+
+
+def random_batch(num_stacks: int, batch: int, obs_dim: int, action: torch.Tensor, device: str) -> TensorDict:
+    """A stacked batch [K, B] of random transitions with random next nodes."""
+    return TensorDict(
+        {
+            "observation": torch.randn(num_stacks, batch, obs_dim),
+            "action": action,
+            "reward": torch.randn(num_stacks, batch, 1),
+            ("next", "observation"): torch.randn(num_stacks, batch, obs_dim),
+            ("next", "done"): torch.rand(num_stacks, batch, 1) < 0.05,
+            ("next", "node"): torch.randint(num_stacks, (num_stacks, batch)),
+        },
+        [num_stacks, batch],
+    ).to(device)
+
+
+def stacked_round(cfg: Config) -> Callable[[], None]:
+    """One update of the 9 agents of the CartStemContact graph (3 stacked updaters)."""
+    graph = ConfigurationGraph(CART_STEM_CONTACT, identifier_dim=cfg.identifier_dim).to(cfg.device)
+    k, b, cells = graph.num_nodes, cfg.batch_size, cfg.num_cells
+    ext_dim = OBS_DIM + graph.goal_code_dim
+    evaluator = StackedEvaluatorActor(graph, OBS_DIM, num_cells=cells)
+    probs = evaluator(torch.randn(k, b, OBS_DIM, device=cfg.device))[0].detach().cpu()
+    agents = [
+        (StackedTanhGaussianActor(k, OBS_DIM, ACTION_DIM, num_cells=cells),
+         StackedTwinQ(k, OBS_DIM, ACTION_DIM, num_cells=cells), True, 1e-4, OBS_DIM, torch.rand(k, b, 1) * 2 - 1),
+        (StackedTanhGaussianActor(k, ext_dim, ACTION_DIM, num_cells=cells),
+         StackedTwinQ(k, ext_dim, ACTION_DIM, num_cells=cells), False, 1e-4, ext_dim, torch.rand(k, b, 1) * 2 - 1),
+        (evaluator, StackedEvaluatorCritic(graph, OBS_DIM, num_cells=cells), True, 3e-4, OBS_DIM, probs),
+    ]
+    updaters, batches = [], []
+    for actor, critic, bootstrap, alpha_lr, obs_dim, action in agents:
+        loss = StackedSACLoss(actor, critic, neighbour_bootstrap=bootstrap).to(cfg.device)
+        updaters.append(StackedSACUpdater(loss, alpha_lr=alpha_lr))
+        batches.append(random_batch(k, b, obs_dim, action, cfg.device))
+
+    def run() -> None:
+        for updater, batch in zip(updaters, batches, strict=True):
+            updater.update(batch)
+
+    return run
+
+
+def torchrl_step(cfg: Config) -> Callable[[], None]:
+    """One eager torchrl SACLoss gradient step of one agent with the same network sizes."""
+    cells = [cfg.num_cells] * 3
+    actor_net = nn.Sequential(MLP(in_features=OBS_DIM, out_features=2 * ACTION_DIM, num_cells=cells),
+                              NormalParamExtractor())
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
+        distribution_class=TanhNormal, return_log_prob=True, spec=Bounded(-1.0, 1.0, (ACTION_DIM,)),
+    )
+    qvalue = ValueOperator(MLP(in_features=OBS_DIM + ACTION_DIM, out_features=1, num_cells=cells),
+                           in_keys=["observation", "action"])
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", target_entropy=-float(ACTION_DIM))
+    loss = loss.to(cfg.device)
+    target_updater = SoftUpdate(loss, tau=0.005)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    n = cfg.batch_size
+    batch = TensorDict(
+        {
+            "observation": torch.randn(n, OBS_DIM), "action": torch.rand(n, ACTION_DIM) * 2 - 1,
+            ("next", "observation"): torch.randn(n, OBS_DIM), ("next", "reward"): torch.randn(n, 1),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    ).to(cfg.device)
+
+    def run() -> None:
+        losses = loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        (losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]).backward()
+        optimizer.step()
+        target_updater.step()
+
+    return run
+
+
+def seconds_per_call(fn: Callable[[], None], iterations: int, warmup: int, device: str) -> float:
+    """Mean wall-clock seconds of fn (device synchronised around the timed loop)."""
+    synchronize = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    for _ in range(warmup):
+        fn()
+    synchronize()
+    start = time.perf_counter()
+    for _ in range(iterations):
+        fn()
+    synchronize()
+    return (time.perf_counter() - start) / iterations
+
+
+def main(cfg: Config) -> None:
+    """Measure both and print agent-updates/s and the ratio."""
+    torch.manual_seed(cfg.seed)
+    agents_per_round = 9
+    stacked = seconds_per_call(stacked_round(cfg), cfg.iterations, cfg.warmup, cfg.device)
+    anchor = seconds_per_call(torchrl_step(cfg), cfg.iterations * agents_per_round, cfg.warmup, cfg.device)
+    stacked_rate, anchor_rate = agents_per_round / stacked, 1.0 / anchor
+    print(f"device {cfg.device}, batch {cfg.batch_size}, networks 3x{cfg.num_cells}, threads {torch.get_num_threads()}")
+    print(f"cgraph_trl stacked round (9 agents): {stacked * 1e3:.2f} ms/round, {stacked_rate:.1f} agent-updates/s")
+    print(f"torchrl SACLoss (anchor):            {anchor * 1e3:.2f} ms/update, {anchor_rate:.1f} agent-updates/s")
+    print(f"speed-up: {stacked_rate / anchor_rate:.2f}x")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

@@ -1,0 +1,69 @@
+"""StackedMLP: equivalence with K separate MLPs, initialisation, and per-sample stack gathering."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from cgraph_trl.modules.stacked import StackedMLP, gather_stacks
+
+
+def _mlp(in_features: int, out_features: int, hidden: int, depth: int) -> nn.Sequential:
+    widths = [in_features] + [hidden] * depth
+    layers: list[nn.Module] = []
+    for a, b in zip(widths[:-1], widths[1:], strict=True):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(widths[-1], out_features))
+
+
+def test_stacked_equals_separate_mlps():
+    """Stack k of from_modules computes mlps[k] (1e-6), on per-stack and on shared batches."""
+    torch.manual_seed(0)
+    mlps = [_mlp(7, 3, 32, 3) for _ in range(4)]
+    stacked = StackedMLP.from_modules(mlps)
+    x = torch.randn(4, 10, 7)
+    expected = torch.stack([mlp(x[k]) for k, mlp in enumerate(mlps)])
+    torch.testing.assert_close(stacked(x), expected, atol=1e-6, rtol=0)
+    shared = torch.randn(10, 7)
+    expected = torch.stack([mlp(shared) for mlp in mlps])
+    torch.testing.assert_close(stacked(shared), expected, atol=1e-6, rtol=0)
+
+
+def test_init_matches_nn_linear_distribution():
+    """Each layer's weights and biases are uniform in +-1/sqrt(fan_in) (nn.Linear's default), independent per stack."""
+    torch.manual_seed(0)
+    stacked = StackedMLP(3, 64, 10, num_cells=256, depth=2)
+    assert [tuple(w.shape) for w in stacked.weights] == [(3, 64, 256), (3, 256, 256), (3, 256, 10)]
+    assert [tuple(b.shape) for b in stacked.biases] == [(3, 1, 256), (3, 1, 256), (3, 1, 10)]
+    for weight, bias in zip(stacked.weights, stacked.biases, strict=True):
+        bound = 1.0 / math.sqrt(weight.shape[1])
+        assert weight.abs().max() <= bound and bias.abs().max() <= bound
+        # uniform(-b, b) has std b / sqrt(3) and fills the whole interval
+        assert abs(weight.std().item() / (bound / math.sqrt(3)) - 1.0) < 0.03
+        assert weight.abs().max() > 0.99 * bound
+    assert not torch.equal(stacked.weights[1][0], stacked.weights[1][1])
+
+
+def test_gather_stacks_picks_each_samples_stack():
+    """gather_stacks(values, index)[s] = values[index[s], s], for flat and 2-D sample shapes."""
+    values = torch.randn(3, 5, 2)
+    index = torch.tensor([2, 0, 1, 1, 0])
+    expected = torch.stack([values[index[s], s] for s in range(5)])
+    assert torch.equal(gather_stacks(values, index), expected)
+    values = torch.randn(3, 2, 4)
+    index = torch.tensor([[0, 2, 1, 2], [1, 1, 0, 0]])
+    assert torch.equal(gather_stacks(values, index), values.gather(0, index[None])[0])
+
+
+def test_bad_input_shapes_raise():
+    """A batch whose stack count or width does not match raises ValueError."""
+    stacked = StackedMLP(2, 4, 1, num_cells=8)
+    with pytest.raises(ValueError, match="expects input"):
+        stacked(torch.randn(3, 5, 4))
+    with pytest.raises(ValueError, match="input features"):
+        stacked(torch.randn(5, 3))
+    with pytest.raises(ValueError, match="does not match"):
+        gather_stacks(torch.randn(2, 5, 1), torch.zeros(4, dtype=torch.int64))
