@@ -7,6 +7,7 @@ torchrl's ``SACLoss`` with the same 3x512 networks and batch, one Adam step and 
 
 Run:
     python recipes/bench_agent_updates.py --device cpu --iterations 20
+    python recipes/bench_agent_updates.py --device cuda:0 --iterations 200  # adds the CUDA-graph replay
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.evaluator import StackedEvaluatorActor, StackedEvaluatorCritic
 from cgraph_trl.modules.sac import StackedTanhGaussianActor, StackedTwinQ
+from cgraph_trl.objectives.capture import CudaGraphUpdater
 from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
 
 CART_STEM_CONTACT = [[0, 1], [0, 1, 2], [1, 2]]
@@ -68,8 +70,8 @@ def random_batch(num_stacks: int, batch: int, obs_dim: int, action: torch.Tensor
     ).to(device)
 
 
-def stacked_round(cfg: Config) -> Callable[[], None]:
-    """One update of the 9 agents of the CartStemContact graph (3 stacked updaters)."""
+def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> Callable[[], None]:
+    """One update of the 9 agents of the CartStemContact graph (3 stacked updaters), eager or CUDA-graph replayed."""
     graph = ConfigurationGraph(CART_STEM_CONTACT, identifier_dim=cfg.identifier_dim).to(cfg.device)
     k, b, cells = graph.num_nodes, cfg.batch_size, cfg.num_cells
     ext_dim = OBS_DIM + graph.goal_code_dim
@@ -87,6 +89,8 @@ def stacked_round(cfg: Config) -> Callable[[], None]:
         loss = StackedSACLoss(actor, critic, neighbour_bootstrap=bootstrap).to(cfg.device)
         updaters.append(StackedSACUpdater(loss, alpha_lr=alpha_lr))
         batches.append(random_batch(k, b, obs_dim, action, cfg.device))
+    if cuda_graph:
+        updaters = [CudaGraphUpdater(updater, batch) for updater, batch in zip(updaters, batches, strict=True)]
 
     def run() -> None:
         for updater, batch in zip(updaters, batches, strict=True):
@@ -151,8 +155,15 @@ def main(cfg: Config) -> None:
     stacked = seconds_per_call(stacked_round(cfg), cfg.iterations, cfg.warmup, cfg.device)
     anchor = seconds_per_call(torchrl_step(cfg), cfg.iterations * agents_per_round, cfg.warmup, cfg.device)
     stacked_rate, anchor_rate = agents_per_round / stacked, 1.0 / anchor
-    print(f"device {cfg.device}, batch {cfg.batch_size}, networks 3x{cfg.num_cells}, threads {torch.get_num_threads()}")
+    name = torch.cuda.get_device_name(cfg.device) if cfg.device.startswith("cuda") else "cpu"
+    print(f"device {cfg.device} ({name}), batch {cfg.batch_size}, networks 3x{cfg.num_cells}, "
+          f"threads {torch.get_num_threads()}")
     print(f"cgraph_trl stacked round (9 agents): {stacked * 1e3:.2f} ms/round, {stacked_rate:.1f} agent-updates/s")
+    if cfg.device.startswith("cuda"):
+        captured = seconds_per_call(stacked_round(cfg, cuda_graph=True), cfg.iterations, cfg.warmup, cfg.device)
+        captured_rate = agents_per_round / captured
+        print(f"cgraph_trl stacked round, CUDA graph: {captured * 1e3:.2f} ms/round, "
+              f"{captured_rate:.1f} agent-updates/s ({captured_rate / anchor_rate:.2f}x the anchor)")
     print(f"torchrl SACLoss (anchor):            {anchor * 1e3:.2f} ms/update, {anchor_rate:.1f} agent-updates/s")
     print(f"speed-up: {stacked_rate / anchor_rate:.2f}x")
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from cgraph_trl.objectives.capture import CudaGraphUpdater
 from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater, soft_update
 from cgraph_trl.objectives.selector import SelectorLoss, SelectorReport, train_selector
 
 __all__ = [
+    "CudaGraphUpdater",
     "SelectorLoss",
     "SelectorReport",
     "StackedSACLoss",
