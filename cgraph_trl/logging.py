@@ -1,0 +1,405 @@
+"""TensorBoard logging and the interpretability views of a configuration-graph run.
+
+:class:`TrainingLogger` wraps ``torch.utils.tensorboard.SummaryWriter`` and keeps every scalar it writes in memory
+(``history``), so that the learning-curve PNG, the summary JSON and the checkpoint/resume tests read the same numbers
+TensorBoard shows. The x-axis of every scalar is the number of training env steps (design.md, "Measuring").
+
+The views turn the controller's counters and an evaluation episode into pictures and tags: which node the state is
+in along an episode, and which moves the Evaluator chooses (``evaluator/choice_<i>_to_<j>``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "TrainingLogger",
+    "config_markdown",
+    "controller_scalars",
+    "episode_nodes_figure",
+    "evaluator_moves_figure",
+    "flatten_config",
+    "load_config",
+    "save_config",
+    "new_run_dir",
+    "open_run",
+    "write_run_outputs",
+    "rolling_mean",
+    "write_learning_curve",
+    "write_summary",
+]
+
+
+def rolling_mean(values: Sequence[float], window: int) -> list[float]:
+    """Mean of each full window of ``window`` consecutive values, NaN before the first full window.
+
+    This is pandas' ``rolling(window).mean()`` (default ``min_periods = window``), as the reference plots use
+    (algorithm.md §10): a curve point needs ``window`` evaluations.
+    """
+    if window < 1:
+        raise ValueError(f"window must be a positive integer, got {window!r}")
+    array = np.asarray(values, dtype=np.float64)
+    out = np.full(array.shape, np.nan)
+    if array.size >= window:
+        sums = np.convolve(array, np.ones(window), mode="valid")
+        out[window - 1:] = sums / window
+    return out.tolist()
+
+
+class TrainingLogger:
+    """A SummaryWriter that also remembers what it wrote.
+
+    Args:
+        log_dir: Folder of the TensorBoard events (created if needed).
+
+    Keyword Args:
+        purge_step: On resume, one past the checkpoint's training step: TensorBoard drops the events the interrupted
+            run wrote at or after it, so the resumed curve has no duplicates.
+
+    Attributes:
+        history: ``tag -> [(step, value), ...]`` of every scalar written (and restored by :meth:`load_state_dict`).
+    """
+
+    def __init__(self, log_dir: str | Path, *, purge_step: int | None = None) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.writer = SummaryWriter(str(self.log_dir), purge_step=purge_step)
+        self.history: dict[str, list[tuple[int, float]]] = {}
+
+    def scalar(self, tag: str, value: float | torch.Tensor, step: int) -> None:
+        """Writes one scalar at training step ``step`` [env steps]; a non-finite value raises ValueError."""
+        value = float(value.detach().cpu()) if isinstance(value, torch.Tensor) else float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"non-finite value {value} logged for {tag!r} at step {step}")
+        self.writer.add_scalar(tag, value, global_step=int(step))
+        self.history.setdefault(tag, []).append((int(step), value))
+
+    def scalars(self, values: Mapping[str, float | torch.Tensor], step: int) -> None:
+        """Writes several scalars at the same step."""
+        for tag, value in values.items():
+            self.scalar(tag, value, step)
+
+    def text(self, tag: str, text: str, step: int = 0) -> None:
+        """Writes a markdown text (e.g. the resolved config as a table)."""
+        self.writer.add_text(tag, text, global_step=step)
+
+    def figure(self, tag: str, figure, step: int) -> None:
+        """Writes a matplotlib figure as an image and closes it."""
+        self.writer.add_figure(tag, figure, global_step=step, close=True)
+
+    def last(self, tag: str) -> float | None:
+        """The last value written for ``tag`` (None if never written)."""
+        points = self.history.get(tag)
+        return points[-1][1] if points else None
+
+    def flush(self) -> None:
+        """Flushes the events file."""
+        self.writer.flush()
+
+    def close(self) -> None:
+        """Flushes and closes the events file."""
+        self.writer.close()
+
+    def state_dict(self) -> dict[str, Any]:
+        """The scalar history (for checkpoints)."""
+        return {"history": {tag: list(points) for tag, points in self.history.items()}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restores the scalar history of :meth:`state_dict`."""
+        self.history = {tag: [(int(s), float(v)) for s, v in points] for tag, points in state["history"].items()}
+
+
+def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested config groups as one level of dotted names (``optim.lr``)."""
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, Mapping):
+            flat.update(flatten_config(value, prefix=f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def config_markdown(config: Mapping[str, Any]) -> str:
+    """The flattened config as a two-column markdown table (CleanRL's ``hyperparameters`` text)."""
+    rows = [f"|{key}|{value}|" for key, value in flatten_config(config).items()]
+    return "|param|value|\n|-|-|\n" + "\n".join(rows)
+
+
+def controller_scalars(counters: Mapping[str, torch.Tensor], *, names: Sequence[str] | None = None) -> dict[str, float]:
+    """TensorBoard scalars of the controller's counters (:meth:`HierarchicalController.counters`).
+
+    Returns ``node/<k>/occupancy`` (fraction of steps the Selector put in node k), ``evaluator/choice_<i>_to_<j>``
+    (fraction of node i's Evaluator queries choosing node j; j = i is "stay"), ``option/started``,
+    ``option/length`` (mean actions per ended option) and ``option/success_rate`` (ended in the goal node, among
+    options that ended by a node change, a fixed length or an episode end). Rates without data are left out.
+    """
+    node_steps = counters["node_steps"].double()
+    num_nodes = node_steps.numel()
+    names = [str(k) for k in range(num_nodes)] if names is None else list(names)
+    out: dict[str, float] = {}
+    total = node_steps.sum()
+    if total > 0:
+        for k in range(num_nodes):
+            out[f"node/{names[k]}/occupancy"] = float(node_steps[k] / total)
+    choices = counters["evaluator_choices"].double()
+    for i in range(num_nodes):
+        queries = choices[i].sum()
+        if queries == 0:
+            continue
+        for j in range(num_nodes):
+            if choices[i, j] > 0 or i == j:
+                out[f"evaluator/choice_{names[i]}_to_{names[j]}"] = float(choices[i, j] / queries)
+    out["option/started"] = float(counters["options_started"].sum())
+    ended = sum(float(counters[name]) for name in ("options_reached_goal", "options_left_elsewhere",
+                                                  "options_timed_out", "options_interrupted"))
+    if ended > 0:
+        out["option/length"] = float(counters["option_length_total"]) / ended
+        out["option/success_rate"] = float(counters["options_reached_goal"]) / ended
+    return out
+
+
+def episode_nodes_figure(nodes: torch.Tensor, *, in_option: torch.Tensor | None = None,
+                         positions: Mapping[str, torch.Tensor] | None = None, names: Sequence[str] | None = None):
+    """The node along one episode (top) and, optionally, positions such as x_cart, x_tip, x_goal (bottom).
+
+    Args:
+        nodes: Selector node per step, int [T].
+
+    Keyword Args:
+        in_option: Whether an option ran at each step, bool [T] (shaded).
+        positions: ``label -> values [T]`` in cm, plotted against the step.
+        names: Node names for the y-axis.
+
+    Returns:
+        A matplotlib figure (Agg backend), to pass to :meth:`TrainingLogger.figure` or save.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.arange(nodes.shape[0])
+    rows = 2 if positions else 1
+    figure, axes = plt.subplots(rows, 1, figsize=(6, 2.2 * rows), sharex=True, squeeze=False)
+    axis = axes[0, 0]
+    axis.step(steps, nodes.cpu().numpy(), where="post", color="tab:blue")
+    if in_option is not None:
+        for step in steps[in_option.cpu().numpy().astype(bool)]:
+            axis.axvspan(step, step + 1, color="tab:orange", alpha=0.2, linewidth=0)
+    num_nodes = len(names) if names is not None else int(nodes.max()) + 1
+    axis.set_yticks(range(num_nodes), labels=list(names) if names is not None else None)
+    axis.set_ylabel("node")
+    axis.set_title("Selector node (shaded: option running)")
+    if positions:
+        axis = axes[1, 0]
+        for label, values in positions.items():
+            axis.plot(steps, values.cpu().numpy(), label=label)
+        axis.set_ylabel("x [cm]")
+        axis.legend(loc="best", fontsize="small")
+    axes[-1, 0].set_xlabel("step [actions]")
+    figure.tight_layout()
+    return figure
+
+
+def evaluator_moves_figure(choices: torch.Tensor, *, names: Sequence[str] | None = None):
+    """Heat map of the Evaluator's choices: row i = current node, column j = chosen node, normalised per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = choices.double().cpu().numpy()
+    rates = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1.0)
+    figure, axis = plt.subplots(figsize=(3.5, 3))
+    image = axis.imshow(rates, vmin=0.0, vmax=1.0, cmap="viridis")
+    labels = list(names) if names is not None else [str(k) for k in range(counts.shape[0])]
+    axis.set_xticks(range(len(labels)), labels=labels)
+    axis.set_yticks(range(len(labels)), labels=labels)
+    axis.set_xlabel("chosen node")
+    axis.set_ylabel("current node")
+    for i in range(counts.shape[0]):
+        for j in range(counts.shape[1]):
+            axis.text(j, i, f"{rates[i, j]:.2f}", ha="center", va="center", color="w", fontsize="small")
+    figure.colorbar(image, ax=axis)
+    figure.tight_layout()
+    return figure
+
+
+def write_learning_curve(path: str | Path, curves: Mapping[str, tuple[Sequence[int], Sequence[float]]], *,
+                         window: int = 8, ylabel: str = "value", threshold: float | None = None) -> Path:
+    """Saves a learning-curve PNG: raw evaluation points and their rolling mean over ``window`` evaluations.
+
+    Args:
+        path: PNG file to write.
+        curves: ``label -> (training steps, values)``.
+
+    Keyword Args:
+        window: Rolling window [evaluations] (design decision 6: 8).
+        ylabel: The y-axis label.
+        threshold: A horizontal line (e.g. the 0.9 success rate that defines "solved").
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 3.5))
+    for label, (steps, values) in curves.items():
+        line = axis.plot(steps, values, alpha=0.3, linewidth=1)[0]
+        axis.plot(steps, rolling_mean(values, window), color=line.get_color(), label=f"{label} (rolling {window})")
+    if threshold is not None:
+        axis.axhline(threshold, color="grey", linestyle="--", linewidth=1)
+    axis.set_xlabel("training env steps")
+    axis.set_ylabel(ylabel)
+    axis.legend(loc="best", fontsize="small")
+    axis.grid(alpha=0.3)
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def write_summary(path: str | Path, summary: Mapping[str, Any]) -> Path:
+    """Writes the run summary as indented JSON (tensors become numbers or lists; NaN becomes null)."""
+
+    def plain(value):
+        if isinstance(value, torch.Tensor):
+            value = value.tolist()
+        if isinstance(value, Mapping):
+            return {str(k): plain(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [plain(v) for v in value]
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, np.generic):
+            return value.item()
+        return value
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(plain(summary), indent=2) + "\n")
+    return path
+
+
+def save_config(path: str | Path, config: Any) -> Path:
+    """Writes a (nested) dataclass config as JSON, the run's resolved ``config.json``."""
+    import dataclasses
+
+    path = Path(path)
+    path.write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    return path
+
+
+def load_config(cls: type, path: str | Path) -> Any:
+    """Rebuilds a nested dataclass config of type ``cls`` from :func:`save_config` output (lists become tuples
+    where the field's default is a tuple)."""
+    import dataclasses
+    import typing
+
+    def build(kind, data):
+        hints = typing.get_type_hints(kind)
+        values = {}
+        for field in dataclasses.fields(kind):
+            if field.name not in data:
+                continue
+            value = data[field.name]
+            hint = hints[field.name]
+            if dataclasses.is_dataclass(hint):
+                value = build(hint, value)
+            elif isinstance(value, list):
+                value = tuple(value)
+            values[field.name] = value
+        return kind(**values)
+
+    return build(cls, json.loads(Path(path).read_text()))
+
+
+def new_run_dir(root: str | Path, recipe: str) -> Path:
+    """Creates ``<root>/<recipe>/<timestamp>/`` (a suffix ``-1``, ``-2``... if two runs start in the same second)."""
+    import time
+
+    base = Path(root) / recipe / time.strftime("%Y%m%d-%H%M%S")
+    path, suffix = base, 0
+    while path.exists():
+        suffix += 1
+        path = base.with_name(f"{base.name}-{suffix}")
+    path.mkdir(parents=True)
+    return path
+
+
+def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path | None = None,
+             ) -> tuple[Path, Any, dict[str, Any] | None]:
+    """Starts a run folder, or reopens one to resume.
+
+    A new run gets ``<root>/<recipe>/<timestamp>/`` and its ``config.json``. With ``resume`` (a run folder or its
+    ``checkpoint.pt``), the run's own ``config.json`` replaces ``config`` (so the resumed run is the same
+    experiment; its ``resume`` field is set to the checkpoint) and the checkpoint is loaded (a trusted file: it is
+    unpickled).
+
+    Returns:
+        The run folder, the config to use, and the checkpoint state (None for a new run).
+    """
+    import dataclasses
+
+    if resume is None:
+        run_dir = new_run_dir(root, recipe)
+        save_config(run_dir / "config.json", config)
+        return run_dir, config, None
+    path = Path(resume)
+    run_dir, checkpoint = (path.parent, path) if path.is_file() else (path, path / "checkpoint.pt")
+    if not checkpoint.is_file():
+        raise ValueError(f"cannot resume: no checkpoint at {checkpoint}")
+    config = dataclasses.replace(load_config(type(config), run_dir / "config.json"), resume=str(checkpoint))
+    return run_dir, config, torch.load(checkpoint, weights_only=False)
+
+
+def write_run_outputs(run_dir: str | Path, summary: Mapping[str, Any], *, window: int = 8,
+                      threshold: float = 0.9) -> dict[str, Path]:
+    """Writes a run's learning curves (``learning_curve.png``: success rate and return) and ``summary.json``.
+
+    Args:
+        run_dir: The run folder.
+        summary: :meth:`GraphTrainer.summary` output, plus anything else worth keeping (e.g. the Selector's test
+            accuracy); needs ``eval_steps``, ``eval_success_rate`` and ``eval_mean_return``.
+
+    Keyword Args:
+        window: Rolling window [evaluations].
+        threshold: The success rate that counts as solved (drawn as a line).
+
+    Returns:
+        The paths written, by name.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    steps = summary["eval_steps"]
+    figure, axes = plt.subplots(2, 1, figsize=(6, 6), sharex=True)
+    for axis, key, label in ((axes[0], "eval_success_rate", "success rate"), (axes[1], "eval_mean_return", "return")):
+        values = summary[key]
+        line = axis.plot(steps, values, alpha=0.3, linewidth=1)[0]
+        axis.plot(steps, rolling_mean(values, window), color=line.get_color(), label=f"rolling mean ({window})")
+        axis.set_ylabel(f"eval {label}")
+        axis.grid(alpha=0.3)
+    axes[0].axhline(threshold, color="grey", linestyle="--", linewidth=1)
+    axes[0].legend(loc="best", fontsize="small")
+    axes[1].set_xlabel("training env steps")
+    figure.tight_layout()
+    curve = run_dir / "learning_curve.png"
+    figure.savefig(curve, dpi=120)
+    plt.close(figure)
+    return {"learning_curve": curve, "summary": write_summary(run_dir / "summary.json", summary)}

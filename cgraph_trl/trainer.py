@@ -1,0 +1,687 @@
+"""GraphTrainer: collection, warm-up, update schedule, evaluation, checkpoints and logging of a graph controller.
+
+One training iteration (algorithm.md §3, §5.5, §10 and the project decisions 4 and 6):
+
+1. a torchrl ``Collector`` runs the :class:`~cgraph_trl.modules.controller.HierarchicalController` on N training
+   environments for T steps (a batch [N, T]); during the warm-up the controller acts uniformly with a random
+   Evaluator and no Evaluator transition is stored;
+2. the Selector labels every s_{t+1} (``("next", "node")``), and the :class:`~cgraph_trl.data.router.TransitionRouter`
+   turns each step, in time order, into internal, Evaluator and external transitions, which extend each agent kind's
+   per-node replay buffers;
+3. update rounds, at an update-to-data ratio (default 1/6 gradient step per env step per agent, the reference's 5 per
+   agent per 30-step episode): each round is one stacked SAC step of every learned agent kind, in the order given
+   (external, internal, Evaluator), with the buffers' ready masks;
+4. every ``eval_interval`` training env steps, one batch of fixed evaluation episodes (same seed every time) with
+   deterministic policies; "steps to solve" is the first training step at which the rolling mean (window 8
+   evaluations) of the success rate reaches 0.9;
+5. periodic checkpoints that hold everything a resumed run needs to continue the same curve: networks, optimisers,
+   buffers, router and controller state, RNG states, the environments' simulator state and the collector's carrier.
+
+The SAC baseline is this trainer with a one-node graph ``[[0]]`` and only an internal agent kind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from cgraph_trl.logging import (
+    TrainingLogger,
+    controller_scalars,
+    episode_nodes_figure,
+    evaluator_moves_figure,
+    rolling_mean,
+)
+from cgraph_trl.modules.controller import HierarchicalController
+
+with warnings.catch_warnings():
+    # torchrl 0.15 deprecates its own VanillaWeightUpdater when torchrl.collectors is first imported; the warning is
+    # attributed to <frozen abc>, so a filter by module cannot catch it.
+    warnings.filterwarnings("ignore", message="Creating .* which inherits from WeightUpdaterBase is deprecated",
+                            category=DeprecationWarning)
+    from torchrl.collectors import Collector
+
+__all__ = [
+    "AgentKind",
+    "GraphTrainer",
+    "SACSettings",
+    "TrainerConfig",
+    "collect_labelled_states",
+    "make_sac_agent_kind",
+    "seed_everything",
+    "steps_to_solve",
+]
+
+
+@dataclasses.dataclass
+class TrainerConfig:
+    """Schedule of a graph-controller run (every count in training env steps unless noted).
+
+    Attributes:
+        total_frames: Training env steps of the whole run (the reference's N_EPOCH: 250k).
+        steps_per_batch: Collector steps per environment per batch (T); a batch holds num_envs * T env steps.
+        warmup_frames: Env steps of uniform actions and random Evaluator at the start (reference: 500); Evaluator
+            transitions are stored only after it. Rounded up to whole batches.
+        learning_starts: No gradient step before this many env steps (0: only the buffers' ready masks gate updates,
+            as the reference; the SB3 baseline uses 500).
+        updates_per_frame: Gradient steps per env step per agent (reference: 5 per 30-step episode = 1/6; SB3: 5).
+        eval_interval: Env steps between evaluations (reference: 600).
+        eval_seed: Seed of the evaluation env before every evaluation (the same episodes each time).
+        solve_threshold: Rolling success rate that counts as solved (design decision 6: 0.9).
+        solve_window: Rolling window [evaluations] (design decision 6: 8).
+        stop_after_solved: Stop once solved and this many more evaluations have run (None: run to total_frames).
+        checkpoint_interval: Env steps between checkpoints (0: only at the end).
+    """
+
+    total_frames: int = 250_000
+    steps_per_batch: int = 30
+    warmup_frames: int = 500
+    learning_starts: int = 0
+    updates_per_frame: float = 1.0 / 6.0
+    eval_interval: int = 600
+    eval_seed: int = 1_000_003
+    solve_threshold: float = 0.9
+    solve_window: int = 8
+    stop_after_solved: int | None = None
+    checkpoint_interval: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("total_frames", "steps_per_batch", "eval_interval", "solve_window"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"TrainerConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("warmup_frames", "learning_starts", "checkpoint_interval"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"TrainerConfig.{name} must be a non-negative integer, got {value!r}")
+        if not (math.isfinite(self.updates_per_frame) and self.updates_per_frame >= 0):
+            raise ValueError(f"TrainerConfig.updates_per_frame must be finite and >= 0, got {self.updates_per_frame}")
+        if self.stop_after_solved is not None and self.stop_after_solved < 0:
+            raise ValueError(f"TrainerConfig.stop_after_solved must be None or >= 0, got {self.stop_after_solved}")
+
+
+@dataclasses.dataclass
+class AgentKind:
+    """One learned agent kind: its per-node replay buffers and the stacked SAC updater of its K agents.
+
+    Attributes:
+        name: "internal", "evaluator" or "external": the router output that fills the buffers, and the TensorBoard
+            group ``loss/<name>/node_<k>/...``.
+        buffers: ``NodeReplayBuffers`` (extend(td) routed by ``"node"``; sample() -> (batch [K, B], ready [K])).
+        updater: ``StackedSACUpdater`` (update(batch, ready) -> per-agent metrics [K]; ``loss`` owns the networks).
+    """
+
+    name: str
+    buffers: Any
+    updater: Any
+
+    def __post_init__(self) -> None:
+        if self.name not in ("internal", "evaluator", "external"):
+            raise ValueError(f"AgentKind.name must be 'internal', 'evaluator' or 'external', got {self.name!r}")
+
+
+@dataclasses.dataclass
+class SACSettings:
+    """Networks, optimisers and buffers of one stacked SAC agent kind (project decision 4 defaults).
+
+    Attributes:
+        num_cells: Hidden width of actors and critics.
+        depth: Hidden layers.
+        actor_lr: Adam learning rate of the actors.
+        critic_lr: Adam learning rate of the critics.
+        alpha_lr: Adam learning rate of the temperatures (reference: 3e-4 for the Evaluators, 1e-4 otherwise).
+        gamma: Discount.
+        tau: Polyak coefficient of the target critics.
+        capacity: Replay capacity per node [transitions].
+        batch_size: Transitions per node per gradient step.
+    """
+
+    num_cells: int = 512
+    depth: int = 3
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    alpha_lr: float = 1e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    capacity: int = 1_000_000
+    batch_size: int = 128
+
+
+def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int,
+                        settings: SACSettings | None = None) -> tuple[AgentKind, torch.nn.Module]:
+    """Builds one learned agent kind of ``graph`` and its collection policy.
+
+    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2);
+    ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (§5.4);
+    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes.
+
+    Returns:
+        The :class:`AgentKind` (buffers and updater) and the policy module to give the controller.
+    """
+    from cgraph_trl.data.buffers import NodeReplayBuffers
+    from cgraph_trl.modules.evaluator import EvaluatorPolicy, StackedEvaluatorActor, StackedEvaluatorCritic
+    from cgraph_trl.modules.sac import GoalConditionedSACPolicy, NodeSACPolicy, StackedTanhGaussianActor, StackedTwinQ
+    from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
+
+    settings = SACSettings() if settings is None else settings
+    k, net = graph.num_nodes, {"num_cells": settings.num_cells, "depth": settings.depth}
+    if name == "internal":
+        actor = StackedTanhGaussianActor(k, obs_dim, action_dim, **net)
+        critic = StackedTwinQ(k, obs_dim, action_dim, **net)
+        policy = NodeSACPolicy(actor)
+    elif name == "external":
+        width = obs_dim + graph.goal_code_dim
+        actor = StackedTanhGaussianActor(k, width, action_dim, **net)
+        critic = StackedTwinQ(k, width, action_dim, **net)
+        policy = GoalConditionedSACPolicy(actor, graph)
+    elif name == "evaluator":
+        actor = StackedEvaluatorActor(graph, obs_dim, **net)
+        critic = StackedEvaluatorCritic(graph, obs_dim, **net)
+        policy = EvaluatorPolicy(actor)
+    else:
+        raise ValueError(f"unknown agent kind {name!r}: expected 'internal', 'external' or 'evaluator'")
+    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=name != "external")
+    updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
+                                alpha_lr=settings.alpha_lr, tau=settings.tau)
+    buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size)
+    return AgentKind(name, buffers, updater), policy
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds python's, numpy's global and torch's global generators (the envs and buffers have their own)."""
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (the global stream, for any library that draws from it)
+    torch.manual_seed(seed)
+
+
+def steps_to_solve(steps: Sequence[int], success_rates: Sequence[float], *, window: int = 8,
+                   threshold: float = 0.9) -> int | None:
+    """The first training step whose rolling mean success rate (full windows of ``window`` evaluations) reaches
+    ``threshold``; None if it never does (design decision 6)."""
+    for step, value in zip(steps, rolling_mean(success_rates, window), strict=True):
+        if not math.isnan(value) and value >= threshold - 1e-12:
+            return int(step)
+    return None
+
+
+@torch.no_grad()
+def collect_labelled_states(env: EnvBase, num_states: int, *, label_key: str = "config_rule", hold_steps: int = 9,
+                            generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """States and node labels for the Selector's supervised training, with the reference exploration policy.
+
+    Per episode (algorithm.md §6): the first ``hold_steps`` actions (reference: steps 0-8) hold one random +-1
+    action, then actions are uniform in [-1, 1]. Every pre-action observation is kept with its label (the paper's
+    geometric rule ``config_rule`` by default, or the simulated ``contact``). Batched over the env's N environments,
+    with partial resets where an episode ends.
+
+    Args:
+        env: A batched env, batch size [N], whose outputs hold ``observation`` and ``label_key`` (CartStemContactEnv).
+        num_states: States to collect (rounded up to whole env steps of all N environments).
+
+    Keyword Args:
+        label_key: The env entry used as label, int64 [N].
+        hold_steps: Actions of the held +-1 phase at each episode start.
+        generator: Source of the exploration randomness (default: torch's global generator).
+
+    Returns:
+        observations float [M, obs_dim] and labels int64 [M], M >= num_states.
+    """
+    if num_states < 1:
+        raise ValueError(f"num_states must be positive, got {num_states}")
+    td = env.reset()
+    n = env.batch_size[0]
+    action_dim = env.action_spec.shape[-1]
+    step_in_episode = torch.zeros(n, dtype=torch.long, device=env.device)
+    held = torch.zeros(n, action_dim, device=env.device)
+    observations, labels = [], []
+    for _ in range(math.ceil(num_states / n)):
+        sign = torch.randint(0, 2, (n, 1), generator=generator).to(env.device) * 2.0 - 1.0
+        held = torch.where((step_in_episode == 0).unsqueeze(-1), sign.expand(n, action_dim), held)
+        uniform = torch.rand(n, action_dim, generator=generator).to(env.device) * 2.0 - 1.0
+        td.set("action", torch.where((step_in_episode < hold_steps).unsqueeze(-1), held, uniform))
+        observations.append(td.get("observation").clone())
+        labels.append(td.get(label_key).reshape(n).long().clone())
+        td, td_next = env.step_and_maybe_reset(td)
+        done = td.get(("next", "done")).reshape(n)
+        step_in_episode = torch.where(done, 0, step_in_episode + 1)
+        td = td_next
+    return torch.cat(observations), torch.cat(labels)
+
+
+def _host_copy(value: Any) -> Any:
+    """Copies a (nested) env state to host memory: Warp arrays and tensors become numpy/CPU tensors."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {field.name: _host_copy(getattr(value, field.name)) for field in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {key: _host_copy(item) for key, item in value.items()}
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().clone()
+    if hasattr(value, "numpy") and hasattr(value, "dtype") and hasattr(value, "device"):  # a Warp array
+        return np.array(value.numpy(), copy=True)
+    return value
+
+
+def _like(template: Any, saved: Any) -> Any:
+    """Rebuilds a state saved by :func:`_host_copy` with the types, dtypes and devices of a live ``template``."""
+    if dataclasses.is_dataclass(template) and not isinstance(template, type):
+        return type(template)(**{f.name: _like(getattr(template, f.name), saved[f.name])
+                                 for f in dataclasses.fields(template)})
+    if isinstance(template, Mapping):
+        return {key: _like(item, saved[key]) for key, item in template.items()}
+    if isinstance(template, torch.Tensor):
+        return saved.to(device=template.device, dtype=template.dtype)
+    if hasattr(template, "numpy") and hasattr(template, "dtype") and hasattr(template, "device"):
+        import warp as wp
+
+        return wp.array(saved, dtype=template.dtype, device=template.device)
+    return saved
+
+
+class GraphTrainer:
+    """Trains a :class:`HierarchicalController` on a batched env (see the module docstring for the loop).
+
+    Args:
+        env: The training env, batch size [N] (a ``CartStemContactEnv``); wrapped here with ``InitTracker`` and the
+            controller's option primer.
+        eval_env: The evaluation env, batch size [E] (E fixed episodes, default 100, run as one batch).
+        controller: The hierarchical controller (Selector, Evaluator, agents).
+        router: The ``TransitionRouter`` of N environments.
+        agents: The learned agent kinds, in update order (external, internal, Evaluator); a kind the router fills
+            but that is not listed (e.g. internal with QP agents) is not stored.
+
+    Keyword Args:
+        config: The schedule.
+        logger: Where scalars go (None: nothing is logged to disk, only :attr:`history`-less runs).
+        checkpoint_path: File of the periodic and final checkpoints (None: no checkpoint).
+        eval_positions: Optional ``observation [T, obs] -> {label: values [T]}`` for the episode view (cm).
+
+    Example:
+        >>> trainer = GraphTrainer(env, eval_env, controller, router, agents, config=TrainerConfig(total_frames=600),
+        ...                        logger=TrainingLogger("runs/x"))  # doctest: +SKIP
+        >>> summary = trainer.train()  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        eval_env: EnvBase,
+        controller: HierarchicalController,
+        router,
+        agents: Sequence[AgentKind],
+        *,
+        config: TrainerConfig,
+        logger: TrainingLogger | None = None,
+        checkpoint_path: str | Path | None = None,
+        eval_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
+    ) -> None:
+        names = [kind.name for kind in agents]
+        if len(set(names)) != len(names):
+            raise ValueError(f"each agent kind may appear once, got {names}")
+        if env.batch_size.numel() != router.num_envs or len(env.batch_size) != 1:
+            raise ValueError(f"env batch size {list(env.batch_size)} does not match the router's {router.num_envs}")
+        self.base_env, self.base_eval_env = env, eval_env
+        self.env = TransformedEnv(env, Compose(InitTracker(), controller.make_primer()))
+        self.eval_env = TransformedEnv(eval_env, Compose(InitTracker(), controller.make_primer()))
+        self.controller = controller
+        self.router = router
+        self.agents = list(agents)
+        self.config = config
+        self.logger = logger
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
+        self.eval_positions = eval_positions
+        self.num_envs = int(env.batch_size[0])
+        self.eval_steps = int(getattr(eval_env, "max_episode_steps", config.steps_per_batch))
+        self.collector = Collector(self.env, controller, frames_per_batch=self.num_envs * config.steps_per_batch,
+                                   total_frames=-1, exploration_type=ExplorationType.RANDOM)
+        if not hasattr(self.collector, "_carrier"):
+            raise TypeError("this torchrl Collector has no '_carrier': checkpoint/resume needs torchrl 0.15")
+        controller.reset_counters()
+        self._iterator = None
+        self.frames = 0
+        self.update_credit = 0.0
+        self.next_eval = config.eval_interval
+        self.next_checkpoint = config.checkpoint_interval or None
+        self.eval_steps_log: list[int] = []
+        self.eval_returns: list[float] = []
+        self.eval_success: list[float] = []
+        self.solved_at: int | None = None
+        self.episode_return = torch.zeros(self.num_envs, device=env.device)
+        self.last_eval: dict[str, torch.Tensor] = {}
+        self.evaluator_choices = torch.zeros(controller.num_nodes, controller.num_nodes, dtype=torch.long)
+        self._stop = False
+
+    # ------------------------------------------------------------------ logging
+    def _log(self, values: Mapping[str, float | torch.Tensor], step: int | None = None) -> None:
+        if self.logger is not None:
+            self.logger.scalars(values, self.frames if step is None else step)
+
+    # ------------------------------------------------------------------ one batch
+    def _label_next(self, batch: TensorDictBase) -> TensorDictBase:
+        """The steps the router reads, with the Selector's node of every s_{t+1} as ``("next", "node")``."""
+        steps = batch.select("observation", "action", "node", "evaluator", "option", "contact", "config_rule",
+                             ("next", "observation"), ("next", "reward"), ("next", "terminated"), ("next", "done"),
+                             strict=False)
+        selector = self.controller.selector
+        flat = batch.get("next").reshape(-1).select(*selector.in_keys).copy()
+        with torch.no_grad():
+            selector(flat)
+        steps.set(("next", "node"), flat.get("node").reshape(batch.shape))
+        return steps
+
+    def _route(self, steps: TensorDictBase, *, store_evaluator: bool) -> dict[str, int]:
+        """Feeds the router step by step in time order and extends every kind's buffers once."""
+        n, horizon = steps.shape
+        steps.set("store_evaluator", torch.full((n, horizon), store_evaluator, dtype=torch.bool))
+        routed: dict[str, list[TensorDictBase]] = {kind.name: [] for kind in self.agents}
+        # Episode statistics stay on the env's device: sums, no per-step host copy.
+        finished = torch.zeros((), device=self.episode_return.device)
+        finished_return, finished_success = finished.clone(), finished.clone()
+        for t in range(horizon):
+            step = steps[:, t]
+            out = self.router(step)
+            for name in routed:
+                routed[name].append(getattr(out, name))
+            self.episode_return += step.get(("next", "reward")).reshape(n).to(self.episode_return)
+            done = step.get(("next", "done")).reshape(n).to(self.episode_return.device)
+            success = step.get(("next", "terminated")).reshape(n).to(self.episode_return.device)
+            finished += done.sum()
+            finished_return += torch.where(done, self.episode_return, 0.0).sum()
+            finished_success += (done & success).sum()
+            self.episode_return = torch.where(done, 0.0, self.episode_return)
+        counts = {}
+        for kind in self.agents:
+            transitions = torch.cat(routed[kind.name], dim=0)
+            kind.buffers.extend(transitions)
+            counts[kind.name] = transitions.shape[0]
+        if finished > 0:
+            self._log({"train/episode_return": finished_return / finished,
+                       "train/success_rate": finished_success / finished, "train/episodes": finished})
+        return counts
+
+    def _selector_scalars(self, steps: TensorDictBase) -> dict[str, torch.Tensor]:
+        node, out = steps.get("node"), {}
+        for key, tag in (("contact", "selector/accuracy"), ("config_rule", "selector/accuracy_rule")):
+            if key in steps.keys():
+                out[tag] = (node == steps.get(key)).float().mean()
+        return out
+
+    def _update(self, rounds: int) -> None:
+        """``rounds`` update rounds: one stacked SAC step of each agent kind per round, in the configured order."""
+        sums: dict[str, TensorDictBase] = {}
+        ready_masks: dict[str, torch.Tensor] = {}
+        for _ in range(rounds):
+            for kind in self.agents:
+                if len(kind.buffers) == 0:
+                    continue
+                batch, ready = kind.buffers.sample()
+                if not bool(ready.any()):
+                    continue
+                metrics = kind.updater.update(batch, ready)
+                sums[kind.name] = metrics if kind.name not in sums else sums[kind.name] + metrics
+                ready_masks[kind.name] = ready
+        scalars = {}
+        for name, total in sums.items():
+            mean = total / rounds
+            for node in ready_masks[name].nonzero().flatten().tolist():
+                for metric, value in mean.items():
+                    scalars[f"loss/{name}/node_{node}/{metric}"] = value[node]
+        self._log(scalars)
+
+    def _train_batch(self, batch: TensorDictBase) -> None:
+        start = time.perf_counter()
+        frames = batch.numel()
+        steps = self._label_next(batch)
+        store_evaluator = not self.controller.random_phase
+        self.frames += frames
+        counts = self._route(steps, store_evaluator=store_evaluator)
+        routed_time = time.perf_counter()
+        rounds = 0
+        if self.frames >= self.config.learning_starts:
+            self.update_credit += frames * self.config.updates_per_frame
+            rounds = int(self.update_credit + 1e-9)
+            self.update_credit -= rounds
+            if rounds:
+                self._update(rounds)
+        update_time = time.perf_counter()
+        scalars = {**self._selector_scalars(steps), **controller_scalars(self.controller.counters()),
+                   "train/update_rounds": rounds}
+        for name, count in counts.items():
+            scalars[f"train/{name}_transitions"] = count
+            for node, size in enumerate(next(k for k in self.agents if k.name == name).buffers.lengths().tolist()):
+                scalars[f"buffer/{name}/node_{node}/size"] = size
+        fallbacks = [buffer for name, buffer in self.controller.named_buffers() if name.endswith("fallbacks")]
+        if fallbacks:
+            scalars["qp/fallbacks"] = sum(int(b) for b in fallbacks)
+        self.evaluator_choices += self.controller.evaluator_choices.cpu()
+        self.controller.reset_counters()
+        self._log(scalars)
+        self._log({"time/route": routed_time - start, "time/update": update_time - routed_time})
+
+    # ------------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float]:
+        """Runs the fixed evaluation episodes (one batch, reseeded each time, deterministic policies).
+
+        Returns ``mean_return`` (undiscounted, until each episode's end), ``success_rate`` (episodes that reached
+        the goal) and ``mean_length`` [actions]. The training RNG streams are left untouched.
+        """
+        controller, env = self.controller, self.eval_env
+        random_phase, track = controller.random_phase, controller.track_counters
+        controller.random_phase, controller.track_counters = False, False
+        try:
+            with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
+                env.set_seed(self.config.eval_seed)
+                td = env.reset()
+                n = td.batch_size[0]
+                alive = torch.ones(n, dtype=torch.bool)
+                returns, success, length = torch.zeros(n), torch.zeros(n, dtype=torch.bool), torch.zeros(n)
+                trace = {"node": [], "in_option": [], "observation": []}
+                for _ in range(self.eval_steps):
+                    td = controller(td)
+                    trace["node"].append(td.get("node").cpu())
+                    trace["in_option"].append(td.get(("option", "active")).cpu())
+                    trace["observation"].append(td.get("observation").cpu())
+                    td = env.step(td)
+                    reward = td.get(("next", "reward")).reshape(n).cpu()
+                    returns += torch.where(alive, reward, 0.0)
+                    length += alive.float()
+                    success |= alive & td.get(("next", "terminated")).reshape(n).cpu()
+                    alive &= ~td.get(("next", "done")).reshape(n).cpu()
+                    if not bool(alive.any()):
+                        break
+                    td = step_mdp(td)
+        finally:
+            controller.random_phase, controller.track_counters = random_phase, track
+        self.last_eval = {name: torch.stack(values, dim=1) for name, values in trace.items()}
+        self.last_eval["length"] = length
+        return {"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
+                "mean_length": float(length.mean())}
+
+    def _maybe_evaluate(self) -> None:
+        if self.frames < self.next_eval:
+            return
+        start = time.perf_counter()
+        result = self.evaluate()
+        self.next_eval = (self.frames // self.config.eval_interval + 1) * self.config.eval_interval
+        self.eval_steps_log.append(self.frames)
+        self.eval_returns.append(result["mean_return"])
+        self.eval_success.append(result["success_rate"])
+        window = self.config.solve_window
+        scalars = {f"eval/{name}": value for name, value in result.items()}
+        rolling_success = rolling_mean(self.eval_success[-window:], window)[-1]
+        if not math.isnan(rolling_success):
+            scalars["eval/rolling_success_rate"] = rolling_success
+            scalars["eval/rolling_mean_return"] = rolling_mean(self.eval_returns[-window:], window)[-1]
+        if self.solved_at is None:
+            self.solved_at = steps_to_solve(self.eval_steps_log, self.eval_success, window=window,
+                                            threshold=self.config.solve_threshold)
+        if self.solved_at is not None:
+            scalars["eval/steps_to_solve"] = self.solved_at
+            margin = self.config.stop_after_solved
+            solved_index = self.eval_steps_log.index(self.solved_at)
+            if margin is not None and len(self.eval_steps_log) - 1 - solved_index >= margin:
+                self._stop = True
+        self._log(scalars)
+        self._log({"time/eval": time.perf_counter() - start})
+
+    # ------------------------------------------------------------------ main loop
+    def train(self, *, progress=None) -> dict[str, Any]:
+        """Runs until ``total_frames`` training env steps (or early stop once solved); returns :meth:`summary`.
+
+        Keyword Args:
+            progress: A tqdm-like bar (``update(n)``, ``set_postfix(dict)``), advanced by env steps.
+        """
+        if self._iterator is None:
+            self._iterator = iter(self.collector)
+        while self.frames < self.config.total_frames and not self._stop:
+            self.controller.random_phase = self.frames < self.config.warmup_frames
+            start = time.perf_counter()
+            batch = next(self._iterator)
+            collected = time.perf_counter()
+            before = self.frames
+            self._train_batch(batch)
+            self._log({"time/collect": collected - start,
+                       "time/env_steps_per_s": batch.numel() / max(time.perf_counter() - start, 1e-9)})
+            self._maybe_evaluate()
+            if progress is not None:
+                progress.update(self.frames - before)
+                if self.eval_success:
+                    progress.set_postfix({"success": f"{self.eval_success[-1]:.2f}",
+                                          "return": f"{self.eval_returns[-1]:.2f}"})
+            if self.next_checkpoint is not None and self.frames >= self.next_checkpoint:
+                interval = self.config.checkpoint_interval
+                self.next_checkpoint = (self.frames // interval + 1) * interval
+                self.save_checkpoint()
+        if self.checkpoint_path is not None:
+            self.save_checkpoint()
+        self._log_views()
+        if self.logger is not None:
+            self.logger.flush()
+        return self.summary()
+
+    def _log_views(self) -> None:
+        """The interpretability pictures: the Evaluator's moves (training, cumulative) and the node along the first
+        episode of the last evaluation."""
+        if self.logger is None or not self.last_eval:
+            return
+        names = self.controller.node_names
+        self.logger.figure("views/evaluator_moves", evaluator_moves_figure(self.evaluator_choices, names=names),
+                           self.frames)
+        length = int(self.last_eval["length"][0])
+        positions = self.eval_positions(self.last_eval["observation"][0, :length]) if self.eval_positions else None
+        self.logger.figure("views/episode_nodes", episode_nodes_figure(
+            self.last_eval["node"][0, :length], in_option=self.last_eval["in_option"][0, :length],
+            positions=positions, names=names), self.frames)
+
+    def summary(self) -> dict[str, Any]:
+        """Run summary: steps, evaluations, final and best scores, steps to solve (None if unsolved)."""
+        return {
+            "frames": self.frames,
+            "evaluations": len(self.eval_steps_log),
+            "final_mean_return": self.eval_returns[-1] if self.eval_returns else None,
+            "final_success_rate": self.eval_success[-1] if self.eval_success else None,
+            "best_success_rate": max(self.eval_success) if self.eval_success else None,
+            "steps_to_solve": self.solved_at,
+            "eval_steps": list(self.eval_steps_log),
+            "eval_mean_return": list(self.eval_returns),
+            "eval_success_rate": list(self.eval_success),
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+    def _env_state(self, env: EnvBase) -> dict[str, Any]:
+        if not hasattr(env, "save_state"):
+            raise TypeError(f"{type(env).__name__} has no save_state(): a checkpoint cannot restore the episodes "
+                            "in progress")
+        state = {"state": _host_copy(env.save_state())}
+        generator = getattr(env, "_generator", None)  # the env's own reset generator (not in save_state)
+        if isinstance(generator, torch.Generator):
+            state["generator"] = generator.get_state()
+        return state
+
+    def _load_env_state(self, env: EnvBase, state: Mapping[str, Any]) -> None:
+        env.restore_state(_like(env.save_state(), state["state"]))
+        if "generator" in state:
+            env._generator.set_state(state["generator"])
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs to continue the same curve (see the module docstring)."""
+        return {
+            "frames": self.frames,
+            "update_credit": self.update_credit,
+            "next_eval": self.next_eval,
+            "next_checkpoint": self.next_checkpoint,
+            "evaluations": {"steps": self.eval_steps_log, "returns": self.eval_returns,
+                            "success": self.eval_success, "solved_at": self.solved_at},
+            "episode_return": self.episode_return.cpu().clone(),
+            "evaluator_choices": self.evaluator_choices.clone(),
+            "controller": self.controller.state_dict(),
+            "random_phase": self.controller.random_phase,
+            "agents": {kind.name: {"loss": kind.updater.loss.state_dict(), "optimisers": kind.updater.state_dict(),
+                                   "buffers": kind.buffers.state_dict()} for kind in self.agents},
+            "router": self.router.state_dict(),
+            "env": self._env_state(self.base_env),
+            "carrier": self.collector._carrier.clone(),
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002 (global stream)
+                    "python": random.getstate()},
+            "logger": self.logger.state_dict() if self.logger is not None else None,
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restores :meth:`state_dict` into a trainer built with the same components and sizes."""
+        self.frames = state["frames"]
+        self.update_credit = state["update_credit"]
+        self.next_eval = state["next_eval"]
+        self.next_checkpoint = state["next_checkpoint"]
+        evaluations = state["evaluations"]
+        self.eval_steps_log = list(evaluations["steps"])
+        self.eval_returns = list(evaluations["returns"])
+        self.eval_success = list(evaluations["success"])
+        self.solved_at = evaluations["solved_at"]
+        self.episode_return = state["episode_return"].to(self.episode_return.device).clone()
+        self.evaluator_choices = state["evaluator_choices"].clone()
+        self.controller.load_state_dict(state["controller"])
+        self.controller.random_phase = state["random_phase"]
+        missing = {kind.name for kind in self.agents} - set(state["agents"])
+        if missing:
+            raise ValueError(f"the checkpoint has no state for agent kinds {sorted(missing)}")
+        for kind in self.agents:
+            saved = state["agents"][kind.name]
+            kind.updater.loss.load_state_dict(saved["loss"])
+            kind.updater.load_state_dict(saved["optimisers"])
+            kind.buffers.load_state_dict(saved["buffers"])
+        self.router.load_state_dict(state["router"])
+        self._load_env_state(self.base_env, state["env"])
+        self.collector._carrier.update(state["carrier"])
+        torch.set_rng_state(state["rng"]["torch"])
+        np.random.set_state(state["rng"]["numpy"])  # noqa: NPY002 (the global stream a recipe seeds)
+        random.setstate(state["rng"]["python"])
+        if self.logger is not None and state["logger"] is not None:
+            self.logger.load_state_dict(state["logger"])
+
+    def save_checkpoint(self, path: str | Path | None = None) -> Path:
+        """Writes :meth:`state_dict` atomically (temporary file, then rename) to ``path`` or ``checkpoint_path``."""
+        path = Path(path) if path is not None else self.checkpoint_path
+        if path is None:
+            raise ValueError("no checkpoint path: pass one or build the trainer with checkpoint_path")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.state_dict(), temporary)
+        temporary.replace(path)
+        return path
+
+    def load_checkpoint(self, path: str | Path) -> None:
+        """Restores a checkpoint written by :meth:`save_checkpoint` (a trusted file: it is unpickled)."""
+        self.load_state_dict(torch.load(Path(path), weights_only=False))
+

@@ -1,0 +1,235 @@
+"""Train the configuration-graph agent on CartStemContact (Ménager & Duriez, RoboSoft 2024), on CPU by default.
+
+Three nodes (left contact, no contact, right contact; neighbourhoods [[0, 1], [0, 1, 2], [1, 2]]), a Selector (the
+paper's geometric rule by default, the simulated contact label, or the learned attention Selector trained first on
+labelled states), per-node Evaluators, internal agents (SAC, or the ProxSuite QP with ``--internal qp``) and
+goal-conditioned external SAC agents with the HER-like relabelling.
+
+Run:
+    python recipes/train_graph_cart_stem_contact.py                      # rule Selector, SAC internal agents
+    python recipes/train_graph_cart_stem_contact.py --internal qp        # QP internal agents
+    python recipes/train_graph_cart_stem_contact.py --selector learned   # learned Selector (data collection first)
+    python recipes/train_graph_cart_stem_contact.py --resume runs/train_graph_cart_stem_contact/<timestamp>
+Outputs in runs/train_graph_cart_stem_contact/<timestamp>/: config.json, TensorBoard events, checkpoint.pt,
+learning_curve.png, summary.json (also printed). Watch with ``tensorboard --logdir runs``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Literal
+
+import torch
+import tqdm
+import tyro
+from cgraph_envs import CartStemContactEnv
+
+from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
+from cgraph_trl.modules.controller import HierarchicalController
+from cgraph_trl.modules.qp import CartStemContactQPAgent
+from cgraph_trl.modules.selector import AttentionSelector, ContactLabelSelector, RuleSelector, cart_stem_contact_rule
+from cgraph_trl.objectives.selector import train_selector
+from cgraph_trl.trainer import (
+    GraphTrainer,
+    SACSettings,
+    TrainerConfig,
+    collect_labelled_states,
+    make_sac_agent_kind,
+    seed_everything,
+)
+
+RECIPE = Path(__file__).stem
+NEIGHBOURS = [[0, 1], [0, 1, 2], [1, 2]]
+
+
+@dataclasses.dataclass
+class EnvConfig:
+    num_envs: int = 8
+    """training environments simulated together (N)"""
+    eval_episodes: int = 100
+    """fixed evaluation episodes, run as one batch"""
+    reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
+    """reset distribution (envs.md 1.8): the fixed clamp, or the reference's sign-flip clamp with goal lag"""
+    device: str = "cpu"
+    """torch/Warp device of the simulators and networks"""
+
+
+@dataclasses.dataclass
+class CollectorConfig:
+    total_frames: int = 150_000
+    """training env steps of the whole run (paper: solved at ~80k, ~40k with QP)"""
+    steps_per_batch: int = 30
+    """collector steps per environment per batch [actions]"""
+    warmup_frames: int = 500
+    """env steps of uniform actions and random Evaluator at the start"""
+    eval_interval: int = 600
+    """env steps between evaluations"""
+    stop_after_solved: int | None = 8
+    """stop this many evaluations after solving (rolling success >= 0.9); None runs to total_frames"""
+
+
+@dataclasses.dataclass
+class BufferConfig:
+    capacity: int = 1_000_000
+    """transitions kept per node and agent kind"""
+    batch_size: int = 128
+    """transitions per node per gradient step"""
+
+
+@dataclasses.dataclass
+class OptimConfig:
+    lr: float = 1e-4
+    """Adam learning rate of actors, critics and temperatures"""
+    evaluator_alpha_lr: float = 3e-4
+    """Adam learning rate of the Evaluators' temperatures (reference: 3e-4)"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak coefficient of the target critics"""
+    updates_per_frame: float = 1.0 / 6.0
+    """gradient steps per env step per agent (reference: 5 per 30-step episode)"""
+    selector_lr: float = 1e-4
+    """Adam learning rate of the learned Selector"""
+    selector_epochs: int = 30
+    """epochs of the learned Selector's supervised training (at most)"""
+
+
+@dataclasses.dataclass
+class NetworkConfig:
+    num_cells: int = 512
+    """hidden width of the SAC actors, critics and Evaluators"""
+    depth: int = 3
+    """hidden layers of the SAC actors, critics and Evaluators"""
+    identifier_dim: int = 64
+    """dimension of the node identifiers h_i"""
+    selector_num_cells: int = 256
+    """hidden width of the learned Selector's encoder"""
+
+
+@dataclasses.dataclass
+class LoggerConfig:
+    root: str | None = None
+    """folder that holds runs/<recipe>/<timestamp>/ (None: the repository's runs/)"""
+    checkpoint_interval: int = 6000
+    """env steps between checkpoints (one is always written at the end)"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+@dataclasses.dataclass
+class Config:
+    """Configuration-graph agent on CartStemContact."""
+
+    seed: int = 0
+    """run seed (torch, numpy, python; the training env uses 10 * seed as the reference)"""
+    selector: Literal["rule", "contact", "learned"] = "rule"
+    """Selector: the paper's geometric rule, the simulated contact label, or the learned attention Selector"""
+    selector_states: int = 50_000
+    """labelled states collected for the learned Selector [states]"""
+    internal: Literal["sac", "qp"] = "sac"
+    """internal agents: per-node SAC, or the ProxSuite QP agent"""
+    penalty: float = -1.0
+    """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
+    her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
+    """external relabelling rewards (step, success, failure)"""
+    resume: str | None = None
+    """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
+
+
+def make_selector(config: Config, graph: ConfigurationGraph, report: dict) -> torch.nn.Module:
+    """The Selector; the learned one is trained here on states of the reference exploration policy (§6)."""
+    if config.selector == "rule":
+        return RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=graph.num_nodes)
+    if config.selector == "contact":
+        return ContactLabelSelector(num_nodes=graph.num_nodes)
+    selector = AttentionSelector(graph, 8, num_cells=config.network.selector_num_cells).to(config.env.device)
+    if config.resume is None:  # a resumed run restores the trained Selector from its checkpoint
+        data_env = CartStemContactEnv(config.env.num_envs, device=config.env.device, seed=10 * config.seed + 7,
+                                      reset_mode=config.env.reset_mode)
+        observations, labels = collect_labelled_states(data_env, config.selector_states)
+        result = train_selector(selector, observations, labels, lr=config.optim.selector_lr,
+                                max_epochs=config.optim.selector_epochs, seed=config.seed)
+        report.update(selector_test_accuracy=result.test_accuracy, selector_sizes=result.sizes)
+    return selector.requires_grad_(False)
+
+
+def main(config: Config) -> dict:
+    # ---------------------------------------------------------------- run folder, config, seeding
+    root = Path(config.logger.root) if config.logger.root else Path(__file__).resolve().parents[1] / "runs"
+    run_dir, config, state = open_run(RECIPE, config, root=root, resume=config.resume)
+    seed_everything(config.seed)
+    device, qp = config.env.device, config.internal == "qp"
+
+    # ---------------------------------------------------------------- environments
+    env = CartStemContactEnv(config.env.num_envs, device=device, reset_mode=config.env.reset_mode,
+                             linearisation=qp, seed=10 * config.seed)
+    eval_env = CartStemContactEnv(config.env.eval_episodes, device=device, reset_mode=config.env.reset_mode,
+                                  linearisation=qp, seed=0)
+
+    # ---------------------------------------------------------------- modules, losses, buffers
+    graph = ConfigurationGraph(NEIGHBOURS, identifier_dim=config.network.identifier_dim,
+                               names=("left", "free", "right"))
+    report: dict = {}
+    selector = make_selector(config, graph, report)
+    settings = SACSettings(num_cells=config.network.num_cells, depth=config.network.depth, actor_lr=config.optim.lr,
+                           critic_lr=config.optim.lr, alpha_lr=config.optim.lr, gamma=config.optim.gamma,
+                           tau=config.optim.tau, capacity=config.buffer.capacity, batch_size=config.buffer.batch_size)
+    kinds, policies = {}, {}
+    for name in ("external", "internal", "evaluator"):
+        if name == "internal" and qp:
+            continue
+        kind_settings = dataclasses.replace(settings, alpha_lr=config.optim.evaluator_alpha_lr) \
+            if name == "evaluator" else settings
+        kinds[name], policies[name] = make_sac_agent_kind(name, graph, obs_dim=8, action_dim=1,
+                                                          settings=kind_settings)
+    internal = CartStemContactQPAgent() if qp else policies["internal"]
+    controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,
+                                        [policies["external"]] * graph.num_nodes, action_spec=env.action_spec)
+    controller.to(device)
+    router = TransitionRouter(graph, config.env.num_envs, obs_dim=8, action_dim=1, penalty=config.penalty,
+                              her_rewards=config.her_rewards, gamma=config.optim.gamma, device=device)
+
+    # ---------------------------------------------------------------- trainer (collector, schedule, logging)
+    schedule = TrainerConfig(total_frames=config.collector.total_frames,
+                             steps_per_batch=config.collector.steps_per_batch,
+                             warmup_frames=config.collector.warmup_frames,
+                             updates_per_frame=config.optim.updates_per_frame,
+                             eval_interval=config.collector.eval_interval,
+                             stop_after_solved=config.collector.stop_after_solved,
+                             checkpoint_interval=config.logger.checkpoint_interval)
+    logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
+    if state is None:
+        logger.text("config", config_markdown(dataclasses.asdict(config)))
+        if "selector_test_accuracy" in report:
+            logger.scalar("selector/test_accuracy", report["selector_test_accuracy"], 0)
+    trainer = GraphTrainer(env, eval_env, controller, router, [kinds[k] for k in ("external", "internal", "evaluator")
+                                                               if k in kinds],
+                           config=schedule, logger=logger, checkpoint_path=run_dir / "checkpoint.pt",
+                           eval_positions=lambda obs: {"x_cart": obs[:, 0], "x_tip": obs[:, 1], "x_goal": obs[:, 7]})
+    if state is not None:
+        trainer.load_state_dict(state)
+
+    # ---------------------------------------------------------------- training loop
+    with tqdm.tqdm(total=schedule.total_frames, initial=trainer.frames, unit="step", disable=not config.logger.progress,
+                   desc=RECIPE) as bar:
+        summary = trainer.train(progress=bar)
+    logger.close()
+    summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "selector": config.selector,
+               "internal": config.internal, **report, **summary}
+    write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

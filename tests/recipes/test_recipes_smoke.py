@@ -1,0 +1,71 @@
+"""Smoke tests of the training recipes: each runs in a subprocess with a tiny budget (CleanRL style)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+TINY = [
+    "--collector.total-frames", "100", "--collector.steps-per-batch", "10", "--collector.warmup-frames", "20",
+    "--collector.eval-interval", "50", "--env.num-envs", "2", "--env.eval-episodes", "4",
+    "--network.num-cells", "16", "--network.depth", "1", "--logger.no-progress",
+]
+
+
+def _run(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(RECIPES / script), *args], capture_output=True, text=True,
+                          timeout=300, check=False)
+
+
+def _only_run_dir(root: Path, recipe: str) -> Path:
+    runs = list((root / recipe).iterdir())
+    assert len(runs) == 1, runs
+    return runs[0]
+
+
+@pytest.mark.parametrize("script", ["train_graph_cart_stem_contact.py", "train_sac_cart_stem_contact.py"])
+def test_help_lists_the_config_groups(script):
+    """--help works and documents the nested, kebab-case groups."""
+    result = _run(script, "--help")
+    assert result.returncode == 0, result.stderr
+    for flag in ("--collector.total-frames", "--buffer.batch-size", "--optim.lr", "--network.num-cells",
+                 "--logger.root", "--resume"):
+        assert flag in result.stdout, flag
+
+
+def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
+    """A 100-step QP graph run writes config, events, checkpoint, curve and summary; resuming it reproduces them."""
+    result = _run("train_graph_cart_stem_contact.py", *TINY, "--internal", "qp", "--buffer.batch-size", "8",
+                  "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = _only_run_dir(tmp_path, "train_graph_cart_stem_contact")
+    for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt"):
+        assert (run_dir / name).is_file(), name
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["internal"] == "qp" and config["collector"]["total_frames"] == 100
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
+    assert '"steps_to_solve"' in result.stdout  # the summary is printed
+
+    resumed = _run("train_graph_cart_stem_contact.py", "--resume", str(run_dir))
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert json.loads((run_dir / "summary.json").read_text()) == summary
+
+
+def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
+    """A 100-step SAC run with the sb3 preset records batch 200 and 5 updates per step in its resolved config."""
+    result = _run("train_sac_cart_stem_contact.py", *TINY, "--preset", "sb3", "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = _only_run_dir(tmp_path, "train_sac_cart_stem_contact")
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["buffer"]["batch_size"] == 200 and config["optim"]["updates_per_frame"] == 5.0
+    assert config["optim"]["learning_starts"] == 500
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 100 and summary["preset"] == "sb3"
+    assert list(run_dir.glob("events.out.tfevents.*")) and (run_dir / "learning_curve.png").is_file()

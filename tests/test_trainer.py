@@ -1,0 +1,157 @@
+"""Tests of the GraphTrainer: schedule, evaluation, steps to solve, checkpoint/resume equality, learning."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from cgraph_envs import CartStemContactEnv
+from torchrl.envs.utils import step_mdp
+
+from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.logging import TrainingLogger
+from cgraph_trl.modules.controller import HierarchicalController
+from cgraph_trl.modules.selector import RuleSelector, cart_stem_contact_rule
+from cgraph_trl.trainer import (
+    GraphTrainer,
+    SACSettings,
+    TrainerConfig,
+    collect_labelled_states,
+    make_sac_agent_kind,
+    steps_to_solve,
+)
+
+TINY = SACSettings(num_cells=16, depth=1, batch_size=8, capacity=10_000)
+
+
+def _graph_trainer(tmp_path, *, seed: int, config: TrainerConfig, num_envs: int = 2, eval_envs: int = 3,
+                   log: bool = True) -> GraphTrainer:
+    """The three-node graph agent (rule Selector, SAC internal/external agents, learned Evaluators), tiny sizes."""
+    torch.manual_seed(seed)
+    graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=4)
+    kinds, policies = zip(*(make_sac_agent_kind(name, graph, obs_dim=8, action_dim=1, settings=TINY)
+                            for name in ("external", "internal", "evaluator")), strict=True)
+    external, internal, evaluator = policies
+    env = CartStemContactEnv(num_envs, seed=seed + 1)
+    controller = HierarchicalController(graph, RuleSelector(cart_stem_contact_rule, in_keys=["observation"],
+                                                            num_nodes=3),
+                                        evaluator, [internal] * 3, [external] * 3, action_spec=env.action_spec)
+    router = TransitionRouter(graph, num_envs, obs_dim=8, action_dim=1)
+    logger = TrainingLogger(tmp_path / "events") if log else None
+    return GraphTrainer(env, CartStemContactEnv(eval_envs, seed=seed + 2), controller, router, kinds, config=config,
+                        logger=logger, checkpoint_path=tmp_path / "checkpoint.pt")
+
+
+def _numbers(trainer: GraphTrainer) -> dict[str, list[tuple[int, float]]]:
+    """Every logged scalar except wall-clock timings."""
+    return {tag: points for tag, points in trainer.logger.history.items() if not tag.startswith("time/")}
+
+
+def test_steps_to_solve_uses_full_rolling_windows():
+    """Steps to solve is the first step whose mean over the last `window` evaluations reaches the threshold."""
+    steps = [600 * (k + 1) for k in range(6)]
+    rates = [0.0, 1.0, 1.0, 0.9, 0.8, 1.0]
+    assert steps_to_solve(steps, rates, window=3, threshold=0.9) == 2400  # (1 + 1 + 0.9) / 3 >= 0.9
+    assert steps_to_solve(steps, rates, window=8, threshold=0.9) is None  # no full window yet
+    assert steps_to_solve(steps, [1.0] * 6, window=1, threshold=0.9) == 600
+
+
+def test_config_rejects_bad_values():
+    """A zero batch length or a negative update ratio raises a ValueError naming the field."""
+    with pytest.raises(ValueError, match="steps_per_batch"):
+        TrainerConfig(steps_per_batch=0)
+    with pytest.raises(ValueError, match="updates_per_frame"):
+        TrainerConfig(updates_per_frame=-1.0)
+
+
+def test_schedule_warmup_updates_and_evaluation(tmp_path):
+    """Warm-up stores no Evaluator transition, update rounds follow the 1/6 ratio, evaluations every interval."""
+    config = TrainerConfig(total_frames=80, steps_per_batch=10, warmup_frames=40, eval_interval=40)
+    trainer = _graph_trainer(tmp_path, seed=0, config=config)
+    summary = trainer.train()
+    history = trainer.logger.history
+    evaluator_counts = [value for _, value in history["train/evaluator_transitions"]]
+    assert evaluator_counts[:2] == [0.0, 0.0] and sum(evaluator_counts[2:]) > 0
+    rounds = [value for _, value in history["train/update_rounds"]]
+    assert sum(rounds) == 80 // 6  # 20 env steps per batch at 1/6: the fractional credit carries over
+    assert summary["eval_steps"] == [40, 80] and summary["frames"] == 80
+    assert all(-30.0 <= value <= 0.0 for value in summary["eval_mean_return"])
+    assert (tmp_path / "checkpoint.pt").exists()
+    assert any(tag.startswith("loss/internal/node_") for tag in history)
+
+
+def test_evaluation_is_reproducible_and_leaves_training_rng_untouched(tmp_path):
+    """Two evaluations of the same policy give identical numbers and do not move torch's global RNG."""
+    trainer = _graph_trainer(tmp_path, seed=0, config=TrainerConfig(total_frames=20, steps_per_batch=10),
+                             log=False)
+    state = torch.get_rng_state()
+    first, second = trainer.evaluate(), trainer.evaluate()
+    assert first == second
+    assert torch.equal(state, torch.get_rng_state())
+    assert math.isfinite(first["mean_return"]) and 0.0 <= first["success_rate"] <= 1.0
+
+
+def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):
+    """K steps in one go and K/2 + checkpoint + rebuild + resume + K/2 log identical numbers (same seed, CPU)."""
+    config = dict(steps_per_batch=10, warmup_frames=20, eval_interval=20)
+    straight = _graph_trainer(tmp_path / "straight", seed=3, config=TrainerConfig(total_frames=80, **config))
+    straight.train()
+
+    first = _graph_trainer(tmp_path / "resumed", seed=3, config=TrainerConfig(total_frames=40, **config))
+    first.train()
+    checkpoint = first.save_checkpoint(tmp_path / "half.pt")
+    # A different seed at rebuild: everything that matters must come from the checkpoint.
+    resumed = _graph_trainer(tmp_path / "resumed2", seed=99, config=TrainerConfig(total_frames=80, **config))
+    resumed.load_checkpoint(checkpoint)
+    resumed.train()
+
+    assert _numbers(resumed) == _numbers(straight)
+    for kind_a, kind_b in zip(straight.agents, resumed.agents, strict=True):
+        for (name, a), (_, b) in zip(kind_a.updater.loss.state_dict().items(),
+                                     kind_b.updater.loss.state_dict().items(), strict=True):
+            assert torch.equal(a, b), name
+
+
+def _random_policy_return(eval_env: CartStemContactEnv, seed: int) -> float:
+    """Mean return of uniform random actions on the evaluation episodes (the baseline to beat)."""
+    generator = torch.Generator().manual_seed(0)
+    eval_env.set_seed(seed)
+    td = eval_env.reset()
+    n = eval_env.num_envs
+    alive, returns = torch.ones(n, dtype=torch.bool), torch.zeros(n)
+    for _ in range(eval_env.max_episode_steps):
+        td["action"] = torch.rand(n, 1, generator=generator) * 2 - 1
+        td = eval_env.step(td)
+        returns += torch.where(alive, td["next", "reward"].squeeze(-1), 0.0)
+        alive &= ~td["next", "done"].squeeze(-1)
+        td = step_mdp(td)
+    return float(returns.mean())
+
+
+def test_one_node_sac_improves_over_the_random_policy():
+    """The one-node SAC baseline ([[0]], Evaluator always stays) beats random actions' eval return clearly."""
+    torch.manual_seed(0)
+    graph = ConfigurationGraph([[0]], identifier_dim=4)
+    settings = SACSettings(num_cells=64, depth=2, batch_size=64, actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3)
+    kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=settings)
+    env, eval_env = CartStemContactEnv(8, seed=1), CartStemContactEnv(20, seed=2)
+    selector = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long), in_keys=["observation"],
+                            num_nodes=1)
+    controller = HierarchicalController(graph, selector, None, [policy], [None], action_spec=env.action_spec)
+    config = TrainerConfig(total_frames=2400, updates_per_frame=0.5)
+    random_return = _random_policy_return(eval_env, config.eval_seed)
+    trainer = GraphTrainer(env, eval_env, controller, TransitionRouter(graph, 8, obs_dim=8, action_dim=1), [kind],
+                           config=config)
+    summary = trainer.train()
+    assert max(summary["eval_mean_return"][-2:]) > random_return + 3.0, (random_return, summary["eval_mean_return"])
+
+
+def test_collect_labelled_states_labels_every_state_with_the_geometric_rule():
+    """Collected states carry the paper's rule label and the held +-1 phase drives the cart to both sides."""
+    observations, labels = collect_labelled_states(CartStemContactEnv(4, seed=0), 240,
+                                                   generator=torch.Generator().manual_seed(0))
+    assert observations.shape == (240, 8) and labels.shape == (240,)
+    assert torch.equal(labels, cart_stem_contact_rule(observations))
+    assert set(labels.tolist()) == {0, 1, 2}
