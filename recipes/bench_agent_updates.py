@@ -75,7 +75,7 @@ def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> Callable[[], None
     graph = ConfigurationGraph(CART_STEM_CONTACT, identifier_dim=cfg.identifier_dim).to(cfg.device)
     k, b, cells = graph.num_nodes, cfg.batch_size, cfg.num_cells
     ext_dim = OBS_DIM + graph.goal_code_dim
-    evaluator = StackedEvaluatorActor(graph, OBS_DIM, num_cells=cells)
+    evaluator = StackedEvaluatorActor(graph, OBS_DIM, num_cells=cells).to(cfg.device)
     probs = evaluator(torch.randn(k, b, OBS_DIM, device=cfg.device))[0].detach().cpu()
     agents = [
         (StackedTanhGaussianActor(k, OBS_DIM, ACTION_DIM, num_cells=cells),

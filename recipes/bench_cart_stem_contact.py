@@ -148,7 +148,7 @@ def main(config: BenchConfig) -> dict:
     rows = [bench_size(config, size) for size in sizes]
     gym_rate = bench_gym(config)
     sim_single = CartStemContactEnv(1, seed=config.seed)
-    single_command = wp.zeros(1, dtype=float)
+    single_command = wp.zeros(1, dtype=float, device="cpu")
     sim_single_rate = 1.0 / timed("cpu", config.warmup, config.gym_steps, lambda i: sim_single.sim.step(single_command))
 
     print(f"\nCartStemContact env-steps/s on {config.device} ({machine().get('gpu', machine()['processor'])})\n")

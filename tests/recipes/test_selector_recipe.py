@@ -1,0 +1,79 @@
+"""Smoke test of the Selector recipe: --help, and a tiny run in a subprocess that writes every run output."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from cgraph_trl.data.selector_data import load_selector, load_selector_checkpoint
+
+SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "train_selector_cart_stem_contact.py"
+
+
+def _recipe_module():
+    spec = importlib.util.spec_from_file_location("train_selector_cart_stem_contact", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300,
+                          check=False)
+
+
+def test_help_documents_the_kebab_case_flags():
+    """--help works and lists the documented flags."""
+    result = _run("--help")
+    assert result.returncode == 0, result.stderr
+    for flag in ("--num-states", "--num-envs", "--label", "--test-size", "--val-size", "--batch-size", "--lr",
+                 "--epochs", "--seed", "--root"):
+        assert flag in result.stdout, flag
+
+
+def test_tiny_run_writes_config_events_checkpoint_and_summary(tmp_path):
+    """2,000 states and 2 epochs: config.json, events, selector.pt and summary.json with disjoint balanced splits."""
+    result = _run("--num-states", "2000", "--num-envs", "64", "--epochs", "2", "--test-size", "150", "--val-size",
+                  "150", "--torch-threads", "1", "--root", str(tmp_path), "--no-progress")
+    assert result.returncode == 0, result.stderr[-3000:]
+    (run_dir,) = (tmp_path / "train_selector_cart_stem_contact").iterdir()
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["num_states"] == 2000 and config["label"] == "rule"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert '"test_accuracy"' in result.stdout  # the summary is printed
+    assert summary["sizes"]["collected"] == 2000 and summary["sizes"]["distinct"] <= 2000
+    assert sum(summary["distinct_class_counts"]["rule"]) == summary["sizes"]["distinct"]
+    assert summary["sizes"]["test"] == 150 and summary["sizes"]["val"] == 150
+    assert sum(summary["test_class_counts"]) == 150 and min(summary["test_class_counts"]) >= 30  # roughly balanced
+    smallest = min(summary["distinct_class_counts"]["rule"])
+    assert sum(summary["sizes"][split] for split in ("train", "val", "test")) == 3 * smallest
+    assert sum(map(sum, summary["test_confusion_matrix"])) == 150
+    assert summary["exact_duplicate_states_train_test"] == 0
+    counts = torch.tensor(summary["rule_vs_contact_counts"])
+    assert int(counts.sum()) == summary["sizes"]["distinct"]
+    assert summary["rule_contact_agreement"] == float(counts.diag().sum()) / int(counts.sum())
+    assert summary["selector_label_agreement_on_test"]["rule"] == summary["test_accuracy"]
+
+    checkpoint = load_selector_checkpoint(run_dir / "selector.pt")
+    assert checkpoint["metadata"]["test_accuracy"] == summary["test_accuracy"]
+    selector = load_selector(run_dir / "selector.pt")
+    assert selector.graph.identifier_dim == 64 and selector.encoder.num_cells == [256, 256, 256]
+    assert selector.logits(torch.zeros(3, 8)).shape == (3, 3)
+
+
+def test_first_occurrences_and_balanced_rows():
+    """Exact duplicate states keep their first row; the balanced subset has the smallest class's count per class."""
+    recipe = _recipe_module()
+    observation = torch.tensor([[1.0, 2.0], [3.0, 4.0], [1.0, 2.0], [5.0, 6.0], [3.0, 4.0]])
+    assert recipe.first_occurrences(observation).tolist() == [0, 1, 3]
+    labels = torch.tensor([0] * 5 + [1] * 20 + [2] * 9)
+    rows = recipe.balanced_rows(labels, 3, torch.Generator().manual_seed(0))
+    assert len(set(rows.tolist())) == 15 and torch.bincount(labels[rows]).tolist() == [5, 5, 5]
+    assert not torch.equal(labels[rows], labels[rows].sort().values)  # classes mixed, not grouped
