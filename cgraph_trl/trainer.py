@@ -58,7 +58,6 @@ __all__ = [
     "GraphTrainer",
     "SACSettings",
     "TrainerConfig",
-    "collect_labelled_states",
     "make_sac_agent_kind",
     "seed_everything",
     "steps_to_solve",
@@ -214,50 +213,6 @@ def steps_to_solve(steps: Sequence[int], success_rates: Sequence[float], *, wind
         if not math.isnan(value) and value >= threshold - 1e-12:
             return int(step)
     return None
-
-
-@torch.no_grad()
-def collect_labelled_states(env: EnvBase, num_states: int, *, label_key: str = "config_rule", hold_steps: int = 9,
-                            generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """States and node labels for the Selector's supervised training, with the reference exploration policy.
-
-    Per episode (algorithm.md §6): the first ``hold_steps`` actions (reference: steps 0-8) hold one random +-1
-    action, then actions are uniform in [-1, 1]. Every pre-action observation is kept with its label (the paper's
-    geometric rule ``config_rule`` by default, or the simulated ``contact``). Batched over the env's N environments,
-    with partial resets where an episode ends.
-
-    Args:
-        env: A batched env, batch size [N], whose outputs hold ``observation`` and ``label_key`` (CartStemContactEnv).
-        num_states: States to collect (rounded up to whole env steps of all N environments).
-
-    Keyword Args:
-        label_key: The env entry used as label, int64 [N].
-        hold_steps: Actions of the held +-1 phase at each episode start.
-        generator: Source of the exploration randomness (default: torch's global generator).
-
-    Returns:
-        observations float [M, obs_dim] and labels int64 [M], M >= num_states.
-    """
-    if num_states < 1:
-        raise ValueError(f"num_states must be positive, got {num_states}")
-    td = env.reset()
-    n = env.batch_size[0]
-    action_dim = env.action_spec.shape[-1]
-    step_in_episode = torch.zeros(n, dtype=torch.long, device=env.device)
-    held = torch.zeros(n, action_dim, device=env.device)
-    observations, labels = [], []
-    for _ in range(math.ceil(num_states / n)):
-        sign = torch.randint(0, 2, (n, 1), generator=generator).to(env.device) * 2.0 - 1.0
-        held = torch.where((step_in_episode == 0).unsqueeze(-1), sign.expand(n, action_dim), held)
-        uniform = torch.rand(n, action_dim, generator=generator).to(env.device) * 2.0 - 1.0
-        td.set("action", torch.where((step_in_episode < hold_steps).unsqueeze(-1), held, uniform))
-        observations.append(td.get("observation").clone())
-        labels.append(td.get(label_key).reshape(n).long().clone())
-        td, td_next = env.step_and_maybe_reset(td)
-        done = td.get(("next", "done")).reshape(n)
-        step_in_episode = torch.where(done, 0, step_in_episode + 1)
-        td = td_next
-    return torch.cat(observations), torch.cat(labels)
 
 
 def _host_copy(value: Any) -> Any:
@@ -600,20 +555,16 @@ class GraphTrainer:
         }
 
     # ------------------------------------------------------------------ checkpoints
-    def _env_state(self, env: EnvBase) -> dict[str, Any]:
-        if not hasattr(env, "save_state"):
-            raise TypeError(f"{type(env).__name__} has no save_state(): a checkpoint cannot restore the episodes "
+    @staticmethod
+    def _env_state(env: EnvBase) -> dict[str, Any]:
+        if not hasattr(env, "state_dict"):
+            raise TypeError(f"{type(env).__name__} has no state_dict(): a checkpoint cannot restore the episodes "
                             "in progress")
-        state = {"state": _host_copy(env.save_state())}
-        generator = getattr(env, "_generator", None)  # the env's own reset generator (not in save_state)
-        if isinstance(generator, torch.Generator):
-            state["generator"] = generator.get_state()
-        return state
+        return _host_copy(env.state_dict())
 
-    def _load_env_state(self, env: EnvBase, state: Mapping[str, Any]) -> None:
-        env.restore_state(_like(env.save_state(), state["state"]))
-        if "generator" in state:
-            env._generator.set_state(state["generator"])
+    @staticmethod
+    def _load_env_state(env: EnvBase, state: Mapping[str, Any]) -> None:
+        env.load_state_dict(_like(env.state_dict(), state))
 
     def state_dict(self) -> dict[str, Any]:
         """Everything a resumed run needs to continue the same curve (see the module docstring)."""

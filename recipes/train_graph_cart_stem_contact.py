@@ -27,6 +27,7 @@ import tyro
 from cgraph_envs import CartStemContactEnv
 
 from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
 from cgraph_trl.modules.controller import HierarchicalController
@@ -37,7 +38,6 @@ from cgraph_trl.trainer import (
     GraphTrainer,
     SACSettings,
     TrainerConfig,
-    collect_labelled_states,
     make_sac_agent_kind,
     seed_everything,
 )
@@ -130,6 +130,8 @@ class Config:
     """Selector: the paper's geometric rule, the simulated contact label, or the learned attention Selector"""
     selector_states: int = 50_000
     """labelled states collected for the learned Selector [states]"""
+    selector_checkpoint: str | None = None
+    """with --selector learned: a selector.pt of recipes/train_selector_cart_stem_contact.py to load, not train"""
     internal: Literal["sac", "qp"] = "sac"
     """internal agents: per-node SAC, or the ProxSuite QP agent"""
     penalty: float = -1.0
@@ -152,12 +154,14 @@ def make_selector(config: Config, graph: ConfigurationGraph, report: dict) -> to
         return RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=graph.num_nodes)
     if config.selector == "contact":
         return ContactLabelSelector(num_nodes=graph.num_nodes)
+    if config.selector_checkpoint is not None:
+        return load_selector(config.selector_checkpoint, graph=graph).to(config.env.device).requires_grad_(False)
     selector = AttentionSelector(graph, 8, num_cells=config.network.selector_num_cells).to(config.env.device)
     if config.resume is None:  # a resumed run restores the trained Selector from its checkpoint
         data_env = CartStemContactEnv(config.env.num_envs, device=config.env.device, seed=10 * config.seed + 7,
                                       reset_mode=config.env.reset_mode)
-        observations, labels = collect_labelled_states(data_env, config.selector_states)
-        result = train_selector(selector, observations, labels, lr=config.optim.selector_lr,
+        data = collect_labelled_states(data_env, config.selector_states)
+        result = train_selector(selector, data["observation"], data["label"], lr=config.optim.selector_lr,
                                 max_epochs=config.optim.selector_epochs, seed=config.seed)
         report.update(selector_test_accuracy=result.test_accuracy, selector_sizes=result.sizes)
     return selector.requires_grad_(False)

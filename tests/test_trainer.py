@@ -18,7 +18,6 @@ from cgraph_trl.trainer import (
     GraphTrainer,
     SACSettings,
     TrainerConfig,
-    collect_labelled_states,
     make_sac_agent_kind,
     steps_to_solve,
 )
@@ -146,12 +145,3 @@ def test_one_node_sac_improves_over_the_random_policy():
                            config=config)
     summary = trainer.train()
     assert max(summary["eval_mean_return"][-2:]) > random_return + 3.0, (random_return, summary["eval_mean_return"])
-
-
-def test_collect_labelled_states_labels_every_state_with_the_geometric_rule():
-    """Collected states carry the paper's rule label and the held +-1 phase drives the cart to both sides."""
-    observations, labels = collect_labelled_states(CartStemContactEnv(4, seed=0), 240,
-                                                   generator=torch.Generator().manual_seed(0))
-    assert observations.shape == (240, 8) and labels.shape == (240,)
-    assert torch.equal(labels, cart_stem_contact_rule(observations))
-    assert set(labels.tolist()) == {0, 1, 2}

@@ -70,6 +70,8 @@ class StackedSACLoss(nn.Module):
             next_observation: s' [K, B, obs].
             done: Terminal flag [K, B, 1] (False on time-outs).
             next_node: j [K, B] int64, read only with neighbour bootstrapping.
+            discount_exponent: n [K, B, 1] of an option transition's bootstrap gamma^n (the router's "smdp" mode);
+                optional, gamma^1 where absent.
         """
 
         observation: NestedKey = "observation"
@@ -78,6 +80,7 @@ class StackedSACLoss(nn.Module):
         next_observation: NestedKey = ("next", "observation")
         done: NestedKey = ("next", "done")
         next_node: NestedKey = ("next", "node")
+        discount_exponent: NestedKey = "discount_exponent"
 
     def __init__(
         self,
@@ -154,7 +157,9 @@ class StackedSACLoss(nn.Module):
         """Critic target y = r + gamma (1 - done) V(s'), shape [K, B]."""
         reward = batch.get(self.tensor_keys.reward).squeeze(-1)
         not_done = (~batch.get(self.tensor_keys.done).squeeze(-1)).to(reward.dtype)
-        return reward + self.gamma * not_done * self.next_value(batch)
+        exponent = batch.get(self.tensor_keys.discount_exponent, None)
+        discount = self.gamma if exponent is None else self.gamma ** exponent.squeeze(-1).to(reward.dtype)
+        return reward + discount * not_done * self.next_value(batch)
 
     def qvalue_loss(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> torch.Tensor:
         """Per-agent critic loss MSE(Q_1, y) + MSE(Q_2, y), shape [K] (zero where not ready)."""

@@ -133,6 +133,9 @@ def train_selector(
     kept = torch.randperm(len(labels), generator=generator)
     if balance:
         kept = _balanced(kept, labels.cpu()[kept], num_nodes)
+        # Balancing keeps the large classes' first rows, which bunch at the front: shuffle again so that every split
+        # gets every class in the same proportion.
+        kept = kept[torch.randperm(len(kept), generator=generator)]
     num_test = int(round(test_fraction * len(kept)))
     num_val = int(round(val_fraction * len(kept)))
     test_index, val_index, train_index = kept.split([num_test, num_val, len(kept) - num_test - num_val])

@@ -341,6 +341,15 @@ class CartStemContactEnv(EnvBase):
         self._steps = torch.where(mask, state["steps"], self._steps)
         self._lagged_goal_x = torch.where(mask, state["lagged_goal_x"], self._lagged_goal_x)
 
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a checkpoint needs to continue bit for bit: :meth:`save_state` plus the reset generator."""
+        return {"episodes": self.save_state(), "generator": self._generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Bring back a :meth:`state_dict` (the episodes in progress and the reset generator)."""
+        self.restore_state(state["episodes"])
+        self._generator.set_state(state["generator"])
+
     def beam_nodes(self) -> torch.Tensor:
         """Beam centreline of every environment, (x, z) in cm from the base (row 0) to the tip: a copy, [N, K, 2]."""
         return self._view("nodes").reshape(self.num_envs, -1, 2).clone()

@@ -240,6 +240,24 @@ def test_neighbour_bootstrap_target_matches_per_sample_loop():
     assert bool((batch["next", "node"] != torch.arange(num_stacks)[:, None]).any())  # some boundary samples
 
 
+def test_discount_exponent_gives_smdp_bootstrap():
+    """With a discount_exponent n (router "smdp" mode) the bootstrap is gamma^n; without it, gamma^1."""
+    torch.manual_seed(0)
+    gamma = 0.9
+    loss = make_loss(2, gamma=gamma)
+    batch = make_batch(2, 5)
+    batch["next", "done"] = torch.zeros(2, 5, 1, dtype=torch.bool)
+    torch.manual_seed(1)
+    one_step = loss.target_value(batch)
+    exponent = torch.randint(1, 6, (2, 5, 1))
+    batch["discount_exponent"] = exponent
+    torch.manual_seed(1)
+    smdp = loss.target_value(batch)
+    reward = batch["reward"].squeeze(-1)
+    value = (one_step - reward) / gamma
+    torch.testing.assert_close(smdp, reward + gamma ** exponent.squeeze(-1).float() * value, atol=1e-5, rtol=1e-5)
+
+
 def test_ready_mask_leaves_stack_bitwise_unchanged():
     """A stack with ready False keeps its actor, critics, target critics and temperature bitwise after updates."""
     torch.manual_seed(0)
@@ -337,13 +355,6 @@ def test_soft_update_and_bad_inputs():
         StackedSACLoss(loss.actor, StackedTwinQ(3, OBS, ACT, num_cells=8))
 
 
-@pytest.fixture
-def single_thread():
-    """Small networks are latency-bound: run them on one intra-op thread (no barrier cost on a busy machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_stacks_learn_their_own_bandit_optimum(single_thread):

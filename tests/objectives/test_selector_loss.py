@@ -15,13 +15,6 @@ from cgraph_trl.objectives.selector import SelectorLoss, train_selector
 CART_STEM = [[0, 1], [0, 1, 2], [1, 2]]
 
 
-@pytest.fixture
-def single_thread():
-    """Small networks are latency-bound: run them on one intra-op thread (no barrier cost on a busy machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def sample_observations(num: int, generator: torch.Generator) -> torch.Tensor:
@@ -67,6 +60,9 @@ def test_train_selector_learns_geometric_rule(single_thread):
     kept = torch.cat([report.train_index, report.val_index, report.test_index])
     smallest = int(torch.bincount(labels).min())
     assert torch.bincount(labels[kept]).tolist() == [smallest] * 3
+    for split in (report.train_index, report.val_index, report.test_index):  # every split balanced, not just all
+        counts = torch.bincount(labels[split], minlength=3).double()
+        assert float((counts.max() - counts.min()) / counts.mean()) < 0.06, counts.tolist()
     assert report.sizes["test"] == round(0.2 * 3 * smallest)
     assert int(report.confusion_matrix.sum()) == report.sizes["test"]
     assert not torch.equal(graph.identifiers.detach(), identifiers_before)  # identifiers trained by the same loss
