@@ -461,6 +461,7 @@ class GraphTrainer:
             controller.random_phase, controller.track_counters = random_phase, track
         self.last_eval = {name: torch.stack(values, dim=1) for name, values in trace.items()}
         self.last_eval["length"] = length
+        self.last_eval["success"] = success
         return {"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
                 "mean_length": float(length.mean())}
 

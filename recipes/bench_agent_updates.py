@@ -4,9 +4,13 @@ One update round of the CartStemContact graph updates every agent once: 3 intern
 3 external agents (input [s | h_g], no bootstrapping) and 3 Evaluators (bootstrapping, masked slots), each a 3x512
 network, batch 128. One "agent-update" is one gradient step of one agent. The anchor, measured in the same run, is
 torchrl's ``SACLoss`` with the same 3x512 networks and batch, one Adam step and one Polyak update per agent-update.
+The random batches have a realistic ``--boundary-fraction`` of next nodes that differ from the own node (what the
+"sparse" neighbour bootstrap's cost depends on); ``--bootstrap`` picks the path (``StackedSACLoss``'s keyword).
+On a CPU shared with another job, ``--threads 1`` avoids the stalls of two threads waiting for a busy core.
 
 Run:
     python recipes/bench_agent_updates.py --device cpu --iterations 20
+    python recipes/bench_agent_updates.py --device cpu --iterations 20 --bootstrap dense  # the capturable path
     python recipes/bench_agent_updates.py --device cuda:0 --iterations 200  # adds the CUDA-graph replay
 """
 
@@ -29,7 +33,7 @@ from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.evaluator import StackedEvaluatorActor, StackedEvaluatorCritic
 from cgraph_trl.modules.sac import StackedTanhGaussianActor, StackedTwinQ
 from cgraph_trl.objectives.capture import CudaGraphUpdater
-from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
+from cgraph_trl.objectives.sac import BOOTSTRAP_PATHS, StackedSACLoss, StackedSACUpdater
 
 CART_STEM_CONTACT = [[0, 1], [0, 1, 2], [1, 2]]
 OBS_DIM, ACTION_DIM = 8, 1
@@ -51,12 +55,28 @@ class Config:
     """Hidden width of every network (three hidden layers)."""
     identifier_dim: int = 64
     """Identifier dimension d (external agents' goal code width)."""
+    boundary_fraction: float = 0.05
+    """Fraction of transitions whose next node differs from the own node (uniform over the other nodes)."""
+    bootstrap: str = "auto"
+    """Neighbour-bootstrap path of the losses, one of BOOTSTRAP_PATHS ("auto": sparse on CPU, dense on CUDA)."""
+    threads: int = 0
+    """torch intra-op threads (0 keeps torch's default)."""
     seed: int = 0
     """Torch seed."""
 
 
-def random_batch(num_stacks: int, batch: int, obs_dim: int, action: torch.Tensor, device: str) -> TensorDict:
-    """A stacked batch [K, B] of random transitions with random next nodes."""
+def random_next_node(num_stacks: int, batch: int, boundary_fraction: float) -> torch.Tensor:
+    """Next nodes [K, B]: the own node, except a boundary_fraction of samples moved to a uniform other node."""
+    own = torch.arange(num_stacks)[:, None].expand(num_stacks, batch)
+    moved = torch.rand(num_stacks, batch) < boundary_fraction
+    other = (own + torch.randint(1, max(num_stacks, 2), (num_stacks, batch))) % num_stacks
+    return torch.where(moved, other, own)
+
+
+def random_batch(
+    num_stacks: int, batch: int, obs_dim: int, action: torch.Tensor, device: str, boundary_fraction: float
+) -> TensorDict:
+    """A stacked batch [K, B] of random transitions, a boundary_fraction of them crossing to another node."""
     return TensorDict(
         {
             "observation": torch.randn(num_stacks, batch, obs_dim),
@@ -64,14 +84,17 @@ def random_batch(num_stacks: int, batch: int, obs_dim: int, action: torch.Tensor
             "reward": torch.randn(num_stacks, batch, 1),
             ("next", "observation"): torch.randn(num_stacks, batch, obs_dim),
             ("next", "done"): torch.rand(num_stacks, batch, 1) < 0.05,
-            ("next", "node"): torch.randint(num_stacks, (num_stacks, batch)),
+            ("next", "node"): random_next_node(num_stacks, batch, boundary_fraction),
         },
         [num_stacks, batch],
     ).to(device)
 
 
-def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> Callable[[], None]:
-    """One update of the 9 agents of the CartStemContact graph (3 stacked updaters), eager or CUDA-graph replayed."""
+def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> tuple[Callable[[], None], list[str]]:
+    """One update of the 9 agents of the CartStemContact graph (3 stacked updaters), eager or CUDA-graph replayed.
+
+    Returns the round and the bootstrap path of each kind of agent (internal, external, Evaluator).
+    """
     graph = ConfigurationGraph(CART_STEM_CONTACT, identifier_dim=cfg.identifier_dim).to(cfg.device)
     k, b, cells = graph.num_nodes, cfg.batch_size, cfg.num_cells
     ext_dim = OBS_DIM + graph.goal_code_dim
@@ -86,9 +109,10 @@ def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> Callable[[], None
     ]
     updaters, batches = [], []
     for actor, critic, bootstrap, alpha_lr, obs_dim, action in agents:
-        loss = StackedSACLoss(actor, critic, neighbour_bootstrap=bootstrap).to(cfg.device)
+        loss = StackedSACLoss(actor, critic, neighbour_bootstrap=bootstrap, bootstrap=cfg.bootstrap).to(cfg.device)
         updaters.append(StackedSACUpdater(loss, alpha_lr=alpha_lr))
-        batches.append(random_batch(k, b, obs_dim, action, cfg.device))
+        batches.append(random_batch(k, b, obs_dim, action, cfg.device, cfg.boundary_fraction))
+    paths = [updater.loss.bootstrap_path() for updater in updaters]
     if cuda_graph:
         updaters = [CudaGraphUpdater(updater, batch) for updater, batch in zip(updaters, batches, strict=True)]
 
@@ -96,7 +120,7 @@ def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> Callable[[], None
         for updater, batch in zip(updaters, batches, strict=True):
             updater.update(batch)
 
-    return run
+    return run, paths
 
 
 def torchrl_step(cfg: Config) -> Callable[[], None]:
@@ -150,17 +174,28 @@ def seconds_per_call(fn: Callable[[], None], iterations: int, warmup: int, devic
 
 def main(cfg: Config) -> None:
     """Measure both and print agent-updates/s and the ratio."""
+    if cfg.bootstrap not in BOOTSTRAP_PATHS:
+        raise ValueError(f"--bootstrap must be one of {BOOTSTRAP_PATHS}, got {cfg.bootstrap!r}.")
+    if not 0.0 <= cfg.boundary_fraction <= 1.0:
+        raise ValueError(f"--boundary-fraction must lie in [0, 1], got {cfg.boundary_fraction}.")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     agents_per_round = 9
-    stacked = seconds_per_call(stacked_round(cfg), cfg.iterations, cfg.warmup, cfg.device)
+    round_fn, paths = stacked_round(cfg)
+    stacked = seconds_per_call(round_fn, cfg.iterations, cfg.warmup, cfg.device)
     anchor = seconds_per_call(torchrl_step(cfg), cfg.iterations * agents_per_round, cfg.warmup, cfg.device)
     stacked_rate, anchor_rate = agents_per_round / stacked, 1.0 / anchor
     name = torch.cuda.get_device_name(cfg.device) if cfg.device.startswith("cuda") else "cpu"
     print(f"device {cfg.device} ({name}), batch {cfg.batch_size}, networks 3x{cfg.num_cells}, "
           f"threads {torch.get_num_threads()}")
+    kinds = ("internal", "external", "evaluator")
+    print(f"bootstrap {cfg.bootstrap!r}, boundary fraction {cfg.boundary_fraction:.2f}: paths "
+          + ", ".join(f"{kind} {path}" for kind, path in zip(kinds, paths, strict=True)))
     print(f"cgraph_trl stacked round (9 agents): {stacked * 1e3:.2f} ms/round, {stacked_rate:.1f} agent-updates/s")
     if cfg.device.startswith("cuda"):
-        captured = seconds_per_call(stacked_round(cfg, cuda_graph=True), cfg.iterations, cfg.warmup, cfg.device)
+        captured_fn, _ = stacked_round(cfg, cuda_graph=True)
+        captured = seconds_per_call(captured_fn, cfg.iterations, cfg.warmup, cfg.device)
         captured_rate = agents_per_round / captured
         print(f"cgraph_trl stacked round, CUDA graph: {captured * 1e3:.2f} ms/round, "
               f"{captured_rate:.1f} agent-updates/s ({captured_rate / anchor_rate:.2f}x the anchor)")

@@ -25,6 +25,7 @@ import torch
 import tqdm
 import tyro
 from cgraph_envs import CartStemContactEnv
+from cgraph_envs.cart_stem_contact.task import OBSTACLE_HALF_DIAGONAL
 
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
@@ -167,6 +168,19 @@ def make_selector(config: Config, graph: ConfigurationGraph, report: dict) -> to
     return selector.requires_grad_(False)
 
 
+def success_by_goal(last_eval: dict) -> dict[str, float]:
+    """Success of the last evaluation split by where the goal lies: behind the left obstacle (x_goal left of its inner
+    corner, reachable only by pushing on the right one), behind the right one, or in the free band between them."""
+    first = last_eval["observation"][:, 0]  # [episodes, 8] at reset
+    x_left, x_right, x_goal = first[:, 2], first[:, 3], first[:, 7]
+    classes = {"behind_left": x_goal < x_left + OBSTACLE_HALF_DIAGONAL,
+               "behind_right": x_goal > x_right - OBSTACLE_HALF_DIAGONAL}
+    classes["free"] = ~(classes["behind_left"] | classes["behind_right"])
+    success = last_eval["success"].float()
+    return {name: round(float(success[mask].mean()), 3) if bool(mask.any()) else float("nan")
+            for name, mask in classes.items()}
+
+
 def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding
     root = Path(config.logger.root) if config.logger.root else Path(__file__).resolve().parents[1] / "runs"
@@ -229,7 +243,8 @@ def main(config: Config) -> dict:
         summary = trainer.train(progress=bar)
     logger.close()
     summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "selector": config.selector,
-               "internal": config.internal, **report, **summary}
+               "internal": config.internal, **report, **summary,
+               "final_eval_success_by_goal": success_by_goal(trainer.last_eval)}
     write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
     print(json.dumps(summary, indent=2))
     return summary

@@ -20,7 +20,14 @@ from torch import nn
 from cgraph_trl.modules.sac import StackedTwinQ
 from cgraph_trl.modules.stacked import gather_stacks
 
-__all__ = ["StackedAdam", "StackedSACLoss", "StackedSACUpdater", "soft_update"]
+__all__ = ["BOOTSTRAP_PATHS", "StackedAdam", "StackedSACLoss", "StackedSACUpdater", "soft_update"]
+
+BOOTSTRAP_PATHS = ("auto", "dense", "sparse")
+"""How the neighbour-bootstrapped target is computed. "dense": every stack on all K B next states, then a gather
+(static shapes, K times a plain target's work; what CUDA-graph capture needs). "sparse": one own-stack pass, the
+other stacks only on the boundary samples (j != i), scattered in (data-dependent shapes and host syncs: eager only,
+about (1 + boundary fraction) times a plain target's work). "auto": sparse on the CPU, where the update is FLOP-bound,
+dense on CUDA, where it is launch-bound and may be captured."""
 
 
 class StackedSACLoss(nn.Module):
@@ -30,8 +37,10 @@ class StackedSACLoss(nn.Module):
     y = r + gamma (1 - done) (min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a' | s')), a' ~ pi_j(s'),
     where j = ("next", "node") with ``neighbour_bootstrap=True`` (reference §5.2: a boundary transition is bootstrapped
     from node j's actor and target critics, node i's temperature multiplies node j's log-prob) and j = i otherwise.
-    The bootstrapped version evaluates every agent's actor and target critics on all K B next states and gathers each
-    sample's j (no per-sample loop).
+    ``bootstrap`` picks how (:data:`BOOTSTRAP_PATHS`, no per-sample loop either way): "dense" evaluates every agent's
+    actor and target critics on all K B next states and gathers each sample's j; "sparse" evaluates each agent on
+    its own B next states plus the boundary samples (j != i, a few % of a buffer) that bootstrap from it. Both give
+    the same target up to the random draws of a'.
 
     Losses per agent k (each a mean over its batch; summing them over k keeps each agent's gradient its own):
     critic MSE(Q_1, y) + MSE(Q_2, y); actor mean(alpha_k log pi - min_m Q_m(s, a~)) with the critics frozen;
@@ -45,6 +54,8 @@ class StackedSACLoss(nn.Module):
             (-action_dim, or -|N_i| for Evaluators).
         gamma: Discount of the bootstrap.
         neighbour_bootstrap: Bootstrap from the next node's agent (internal agents, Evaluators).
+        bootstrap: One of :data:`BOOTSTRAP_PATHS` ("auto": sparse on the CPU, dense on CUDA); used only with
+            ``neighbour_bootstrap``. Never "sparse" under CUDA-graph capture.
         alpha_init: Initial temperature (log alpha starts at log alpha_init; reference 1).
 
     Example:
@@ -90,9 +101,12 @@ class StackedSACLoss(nn.Module):
         target_entropy: float | torch.Tensor | str = "auto",
         gamma: float = 0.99,
         neighbour_bootstrap: bool = False,
+        bootstrap: str = "auto",
         alpha_init: float = 1.0,
     ) -> None:
         super().__init__()
+        if bootstrap not in BOOTSTRAP_PATHS:
+            raise ValueError(f"bootstrap must be one of {BOOTSTRAP_PATHS}, got {bootstrap!r}.")
         if critic.num_stacks != actor.num_stacks or critic.action_dim != actor.action_dim:
             raise ValueError(
                 f"critic ({critic.num_stacks} stacks, action_dim {critic.action_dim}) does not match actor "
@@ -108,6 +122,7 @@ class StackedSACLoss(nn.Module):
         self.num_stacks = actor.num_stacks
         self.gamma = gamma
         self.neighbour_bootstrap = neighbour_bootstrap
+        self.bootstrap = bootstrap
         if isinstance(target_entropy, str):
             if target_entropy != "auto":
                 raise ValueError(f"target_entropy must be a number, a tensor or 'auto', got {target_entropy!r}.")
@@ -135,22 +150,70 @@ class StackedSACLoss(nn.Module):
             raise ValueError(f"ready must have shape [{self.num_stacks}], got {tuple(ready.shape)}.")
         return ready.to(device=like.device, dtype=torch.bool)
 
+    def bootstrap_path(self, device: torch.device | str | None = None) -> str:
+        """The target computation used for batches on ``device`` (default: the loss's): "none", "dense" or "sparse"."""
+        if not self.neighbour_bootstrap:
+            return "none"
+        if self.bootstrap != "auto":
+            return self.bootstrap
+        device = self.log_alpha.device if device is None else torch.device(device)
+        return "dense" if device.type == "cuda" else "sparse"
+
     @torch.no_grad()
     def next_value(self, batch: TensorDictBase) -> torch.Tensor:
         """Soft value min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a'|s') of every sample, shape [K, B]."""
         next_observation = batch.get(self.tensor_keys.next_observation)
-        num_stacks, batch_size = batch.batch_size
-        if self.neighbour_bootstrap:
-            flat = next_observation.reshape(num_stacks * batch_size, -1)
-            action, log_prob = self.actor(flat)
-            q_value = self.target_critic(flat, action).amin(dim=0)
-            next_node = batch.get(self.tensor_keys.next_node).reshape(num_stacks * batch_size)
-            q_value = gather_stacks(q_value, next_node).view(num_stacks, batch_size)
-            log_prob = gather_stacks(log_prob, next_node).view(num_stacks, batch_size)
+        path = self.bootstrap_path(next_observation.device)
+        if path == "dense":
+            q_value, log_prob = self._dense_neighbour_value(next_observation, batch.get(self.tensor_keys.next_node))
+        elif path == "sparse":
+            q_value, log_prob = self._sparse_neighbour_value(next_observation, batch.get(self.tensor_keys.next_node))
         else:
             action, log_prob = self.actor(next_observation)
             q_value = self.target_critic(next_observation, action).amin(dim=0)
         return q_value - self.log_alpha.exp()[:, None] * log_prob
+
+    def _dense_neighbour_value(
+        self, next_observation: torch.Tensor, next_node: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(min_m Qbar_{m,j}(s', a'), log pi_j(a'|s')), each [K, B]: every stack on all K B samples, then a gather."""
+        num_stacks, batch_size = next_node.shape
+        flat = next_observation.reshape(num_stacks * batch_size, -1)
+        action, log_prob = self.actor(flat)
+        q_value = self.target_critic(flat, action).amin(dim=0)
+        next_node = next_node.reshape(num_stacks * batch_size)
+        q_value = gather_stacks(q_value, next_node).view(num_stacks, batch_size)
+        return q_value, gather_stacks(log_prob, next_node).view(num_stacks, batch_size)
+
+    def _sparse_neighbour_value(
+        self, next_observation: torch.Tensor, next_node: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`_dense_neighbour_value`, evaluating stack j only on its own samples and those bootstrapping on it.
+
+        Stack j's input is its B own next states followed by the boundary samples (i, b) with next node j != i, in
+        row-major (i, b) order, zero-padded to the largest such count; one stacked pass of the actor and the target
+        critics on [K, B + width] gives every value, and the boundary ones replace the own-stack values of their
+        samples. Boolean indexing makes the shapes data-dependent, so this path cannot be CUDA-graph captured.
+        """
+        if next_observation.is_cuda and torch.cuda.is_current_stream_capturing():
+            raise RuntimeError('bootstrap="sparse" has data-dependent shapes and cannot be captured; use "dense".')
+        num_stacks, batch_size = next_node.shape
+        own = torch.arange(num_stacks, device=next_node.device)[:, None]
+        rows, cols = (next_node != own).nonzero(as_tuple=True)  # boundary samples, row-major
+        stack = next_node[rows, cols]
+        order = torch.argsort(stack, stable=True)  # grouped by the stack they bootstrap from, row-major within
+        rows, cols, stack = rows[order], cols[order], stack[order]
+        counts = torch.bincount(stack, minlength=num_stacks)
+        slot = torch.arange(stack.numel(), device=stack.device) - (counts.cumsum(0) - counts)[stack]
+        width = int(counts.max()) if stack.numel() else 0
+        boundary = next_observation.new_zeros(num_stacks, width, next_observation.shape[-1])
+        boundary[stack, slot] = next_observation[rows, cols]
+        inputs = torch.cat([next_observation, boundary], dim=1)
+        action, log_prob = self.actor(inputs)
+        q_value = self.target_critic(inputs, action).amin(dim=0)
+        index, boundary_index = (rows, cols), (stack, batch_size + slot)
+        q_value = q_value[:, :batch_size].index_put(index, q_value[boundary_index])
+        return q_value, log_prob[:, :batch_size].index_put(index, log_prob[boundary_index])
 
     @torch.no_grad()
     def target_value(self, batch: TensorDictBase) -> torch.Tensor:

@@ -204,20 +204,53 @@ def test_matches_torchrl_sac_loss():
         torch.testing.assert_close(ours[key][0], theirs[key], atol=1e-4, rtol=1e-4)
 
 
-def test_neighbour_bootstrap_target_matches_per_sample_loop():
+def bootstrap_noise(path: str, next_node: torch.Tensor, action_dim: int) -> torch.Tensor:
+    """The N(0, 1) draw behind each sample's a', [K, B, action_dim], drawn as the loss's path draws it.
+
+    "dense" draws [K, K B] (stack j on every flat sample i B + b); "sparse" draws [K, B + width] (stack j on its B own
+    rows, then on the boundary samples bootstrapping from it in row-major order). The caller sets the seed.
+    """
+    num_stacks, batch_size = next_node.shape
+    position = torch.empty(num_stacks, batch_size, dtype=torch.long)
+    filled = [batch_size] * num_stacks
+    for i in range(num_stacks):
+        for b in range(batch_size):
+            j = int(next_node[i, b])
+            if path == "dense":
+                position[i, b] = i * batch_size + b
+            elif j == i:
+                position[i, b] = b
+            else:
+                position[i, b] = filled[j]
+                filled[j] += 1
+    width = num_stacks * batch_size if path == "dense" else max(filled)
+    return torch.randn(num_stacks, width, action_dim)[next_node, position]
+
+
+def boundary_batch(num_stacks: int, batch_size: int) -> TensorDict:
+    """make_batch whose next nodes are the own node except on some boundary samples (all stacks receive some)."""
+    batch = make_batch(num_stacks, batch_size)
+    assert bool((batch["next", "node"] != torch.arange(num_stacks)[:, None]).any())
+    assert set(batch["next", "node"][batch["next", "node"] != torch.arange(num_stacks)[:, None]].tolist()) == {0, 1, 2}
+    return batch
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse"])
+def test_neighbour_bootstrap_target_matches_per_sample_loop(path):
     """y = r + gamma (1-d)(min Qbar_j(s', a') - alpha_i log pi_j(a'|s')), a' ~ pi_j, j = next node: per-sample loop."""
     torch.manual_seed(0)
     num_stacks, batch_size, gamma = 3, 6, 0.97
-    loss = make_loss(num_stacks, gamma=gamma, neighbour_bootstrap=True)
+    loss = make_loss(num_stacks, gamma=gamma, neighbour_bootstrap=True, bootstrap=path)
+    assert loss.bootstrap_path() == path
     with torch.no_grad():
         loss.log_alpha.copy_(torch.tensor([0.1, -0.3, 0.5]))
         for weight in loss.target_critic.net.weights:
             weight.add_(0.05 * torch.randn_like(weight))  # targets differ from the online critics
-    batch = make_batch(num_stacks, batch_size)
+    batch = boundary_batch(num_stacks, batch_size)
     torch.manual_seed(5)
     target = loss.target_value(batch)
     torch.manual_seed(5)
-    noise = torch.randn(num_stacks, num_stacks * batch_size, ACT)  # the draws of the all-stacks evaluation
+    noise = bootstrap_noise(path, batch["next", "node"], ACT)
     actors = [unstack(loss.actor.net, j) for j in range(num_stacks)]
     critics = [[unstack(loss.target_critic.net, m * num_stacks + j) for m in range(2)] for j in range(num_stacks)]
     expected = torch.empty(num_stacks, batch_size)
@@ -228,7 +261,7 @@ def test_neighbour_bootstrap_target_matches_per_sample_loop():
                 s2 = batch["next", "observation"][i, b]
                 mu, log_std = actors[j](s2).chunk(2, -1)
                 std = log_std.clamp(-20, 2).exp()
-                z = mu + std * noise[j, i * batch_size + b]
+                z = mu + std * noise[i, b]
                 a2 = torch.tanh(z)
                 log_prob = (torch.distributions.Normal(mu, std).log_prob(z) - torch.log1p(-a2.pow(2))).sum()
                 x = torch.cat([s2, a2])
@@ -237,7 +270,80 @@ def test_neighbour_bootstrap_target_matches_per_sample_loop():
                 not_done = 1.0 - float(batch["next", "done"][i, b, 0])
                 expected[i, b] = batch["reward"][i, b, 0] + gamma * not_done * (q2 - alpha_i * log_prob)
     torch.testing.assert_close(target, expected, atol=1e-4, rtol=1e-4)
-    assert bool((batch["next", "node"] != torch.arange(num_stacks)[:, None]).any())  # some boundary samples
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse"])
+def test_evaluator_neighbour_bootstrap_matches_per_sample_loop(path):
+    """Evaluators: V(s') = min Qbar_j(s', p') - alpha_i log pi_j(p'|s'), p' = softmax(tanh z) on N_j, per sample."""
+    torch.manual_seed(0)
+    graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
+    actor = StackedEvaluatorActor(graph, OBS, num_cells=CELLS, depth=2)
+    loss = StackedSACLoss(actor, StackedEvaluatorCritic(graph, OBS, num_cells=CELLS, depth=2),
+                          neighbour_bootstrap=True, bootstrap=path)
+    with torch.no_grad():
+        loss.log_alpha.copy_(torch.tensor([0.2, -0.4, 0.3]))
+    batch = boundary_batch(3, 6)
+    torch.manual_seed(3)
+    value = loss.next_value(batch)
+    torch.manual_seed(3)
+    noise = bootstrap_noise(path, batch["next", "node"], graph.max_degree)
+    expected = torch.empty(3, 6)
+    with torch.no_grad():
+        for i in range(3):
+            for b in range(6):
+                j = int(batch["next", "node"][i, b])
+                s2 = batch["next", "observation"][i, b]
+                mu, log_std = (param[j, 0] for param in actor.distribution_params(s2[None]))
+                mask = graph.neighbour_mask[j]
+                z = mu + log_std.exp() * noise[i, b]
+                density = torch.distributions.Normal(mu, log_std.exp()).log_prob(z) - torch.log1p(-torch.tanh(z) ** 2)
+                probs = torch.softmax(torch.tanh(z).masked_fill(~mask, -torch.inf), dim=-1)
+                q2 = loss.target_critic(s2[None], probs[None]).amin(dim=0)[j, 0]
+                expected[i, b] = q2 - loss.log_alpha[i].exp() * density[mask].sum()
+    torch.testing.assert_close(value, expected, atol=1e-4, rtol=1e-4)
+
+
+def test_sparse_and_dense_bootstrap_agree_without_noise():
+    """With sigma ~ 0 and alpha ~ 0 (no randomness left) the sparse and dense targets agree (1e-6), boundary or not."""
+    torch.manual_seed(0)
+    loss = make_loss(3, neighbour_bootstrap=True, bootstrap="dense")
+    with torch.no_grad():
+        loss.actor.net.weights[-1][:, :, ACT:] = 0.0
+        loss.actor.net.biases[-1][:, :, ACT:] = -30.0  # log_std clamped to -20
+        loss.log_alpha.fill_(-40.0)
+    sparse = copy.deepcopy(loss)
+    sparse.bootstrap = "sparse"
+    batch = boundary_batch(3, 40)
+    dense_value = loss.next_value(batch)
+    torch.testing.assert_close(sparse.next_value(batch), dense_value, atol=1e-6, rtol=0)
+    own = make_loss(3)  # the same networks without bootstrapping, for the samples that stay
+    own.load_state_dict(loss.state_dict())
+    stays = batch["next", "node"] == torch.arange(3)[:, None]
+    torch.testing.assert_close(dense_value[stays], own.next_value(batch)[stays], atol=1e-6, rtol=0)
+    assert not torch.allclose(dense_value[~stays], own.next_value(batch)[~stays], atol=1e-3)
+
+
+def test_sparse_bootstrap_without_boundary_samples_is_the_own_target():
+    """No boundary sample: the sparse target equals the non-bootstrapped one bitwise (same draws, same pass)."""
+    torch.manual_seed(0)
+    loss = make_loss(3, neighbour_bootstrap=True, bootstrap="sparse")
+    own = make_loss(3)
+    own.load_state_dict(loss.state_dict())
+    batch = make_batch(3, 8)
+    batch["next", "node"] = torch.arange(3)[:, None].expand(3, 8).clone()
+    torch.manual_seed(2)
+    sparse_target = loss.target_value(batch)
+    torch.manual_seed(2)
+    assert torch.equal(sparse_target, own.target_value(batch))
+
+
+def test_bootstrap_path_choice():
+    """"auto" is sparse on the CPU and dense on CUDA; without bootstrapping it is "none"; unknown paths raise."""
+    loss = make_loss(2, neighbour_bootstrap=True)
+    assert (loss.bootstrap, loss.bootstrap_path(), loss.bootstrap_path("cuda")) == ("auto", "sparse", "dense")
+    assert make_loss(2, bootstrap="dense").bootstrap_path() == "none"
+    with pytest.raises(ValueError, match="bootstrap must be one of"):
+        make_loss(2, neighbour_bootstrap=True, bootstrap="boundary")
 
 
 def test_discount_exponent_gives_smdp_bootstrap():
