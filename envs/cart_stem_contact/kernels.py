@@ -21,11 +21,10 @@ from __future__ import annotations
 import warp as wp
 
 __all__ = [
-    "clone_env_slots",
     "compute_tip_sensitivity",
+    "copy_env_slots",
     "integrate_actions",
     "reset_envs",
-    "restore_env_slots",
 ]
 
 INV_SQRT2 = wp.constant(0.70710678118654752)
@@ -676,48 +675,20 @@ def copy_env_slot(
 
 
 @wp.kernel
-def restore_env_slots(
-    mask: wp.array(dtype=int),
-    use_mask: int,
-    num_segments: int,
-    state_base_x: wp.array(dtype=float),
-    state_theta: wp.array2d(dtype=float),
-    state_target_x: wp.array(dtype=float),
-    state_obstacle_x: wp.array2d(dtype=float),
-    state_tip_force: wp.array(dtype=wp.vec2),
-    state_nodes: wp.array2d(dtype=wp.vec2),
-    state_contact: wp.array(dtype=int),
-    state_max_penetration: wp.array(dtype=float),
-    state_nonfinite: wp.array(dtype=int),
-    state_tip_sensitivity: wp.array(dtype=float),
-    base_x: wp.array(dtype=float),
-    theta: wp.array2d(dtype=float),
-    target_x: wp.array(dtype=float),
-    obstacle_x: wp.array2d(dtype=float),
-    tip_force: wp.array(dtype=wp.vec2),
-    nodes: wp.array2d(dtype=wp.vec2),
-    contact: wp.array(dtype=int),
-    max_penetration: wp.array(dtype=float),
-    nonfinite: wp.array(dtype=int),
-    tip_sensitivity: wp.array(dtype=float),
-):
-    """Copies the saved state of each masked env back into the live arrays (same slot)."""
-    env = wp.tid()
-    if use_mask != 0:
-        if mask[env] == 0:
-            return
-    copy_env_slot(
-        env, env, num_segments, state_base_x, state_theta, state_target_x, state_obstacle_x, state_tip_force,
-        state_nodes, state_contact, state_max_penetration, state_nonfinite, state_tip_sensitivity, base_x, theta,
-        target_x, obstacle_x, tip_force, nodes, contact, max_penetration, nonfinite, tip_sensitivity,
-    )  # fmt: skip
-
-
-@wp.kernel
-def clone_env_slots(
+def copy_env_slots(
     src: wp.array(dtype=int),
     dst: wp.array(dtype=int),
     num_segments: int,
+    from_base_x: wp.array(dtype=float),
+    from_theta: wp.array2d(dtype=float),
+    from_target_x: wp.array(dtype=float),
+    from_obstacle_x: wp.array2d(dtype=float),
+    from_tip_force: wp.array(dtype=wp.vec2),
+    from_nodes: wp.array2d(dtype=wp.vec2),
+    from_contact: wp.array(dtype=int),
+    from_max_penetration: wp.array(dtype=float),
+    from_nonfinite: wp.array(dtype=int),
+    from_tip_sensitivity: wp.array(dtype=float),
     base_x: wp.array(dtype=float),
     theta: wp.array2d(dtype=float),
     target_x: wp.array(dtype=float),
@@ -729,10 +700,11 @@ def clone_env_slots(
     nonfinite: wp.array(dtype=int),
     tip_sensitivity: wp.array(dtype=float),
 ):
-    """Copies env slot src[i] into slot dst[i] (the caller guarantees no dst is also a src)."""
+    """Copies env slot src[i] of the first array set into slot dst[i] of the second (restore: a saved state into
+    the live arrays, same slots; clone: live into live, the caller guaranteeing no dst is also a src)."""
     i = wp.tid()
     copy_env_slot(
-        src[i], dst[i], num_segments, base_x, theta, target_x, obstacle_x, tip_force, nodes, contact, max_penetration,
-        nonfinite, tip_sensitivity, base_x, theta, target_x, obstacle_x, tip_force, nodes, contact, max_penetration,
-        nonfinite, tip_sensitivity,
+        src[i], dst[i], num_segments, from_base_x, from_theta, from_target_x, from_obstacle_x, from_tip_force,
+        from_nodes, from_contact, from_max_penetration, from_nonfinite, from_tip_sensitivity, base_x, theta,
+        target_x, obstacle_x, tip_force, nodes, contact, max_penetration, nonfinite, tip_sensitivity,
     )  # fmt: skip

@@ -325,15 +325,12 @@ class CartStemContactSim:
         for name in _STATE_ARRAYS:
             live = getattr(self, name)
             self._check_array(f"state.{name}", getattr(state, name), live.dtype, live.shape)
-        use_mask, mask = self._mask_or_dummy(mask)
-        wp.launch(
-            kernels.restore_env_slots,
-            dim=self.num_envs,
-            inputs=[mask, use_mask, self.params.num_segments]
-            + [getattr(state, name) for name in _STATE_ARRAYS]
-            + [getattr(self, name) for name in _STATE_ARRAYS],
-            device=self.device,
-        )
+        if mask is None:
+            slots = np.arange(self.num_envs, dtype=np.int32)
+        else:
+            self._check_array("mask", mask, wp.int32, (self.num_envs,))
+            slots = np.flatnonzero(mask.numpy()).astype(np.int32)
+        self._copy_slots(state, slots, slots)
 
     def clone(self, src: wp.array, dst: wp.array) -> None:
         """Copies env slot src[i] into slot dst[i] (state, scene and derived arrays), bit for bit.
@@ -344,12 +341,21 @@ class CartStemContactSim:
         """
         self._check_array("src", src, wp.int32, None)
         self._check_array("dst", dst, wp.int32, src.shape)
-        if src.shape[0] == 0:
+        self._copy_slots(self, src, dst)
+
+    def _copy_slots(self, source: SimState | CartStemContactSim, src: wp.array | np.ndarray,
+                    dst: wp.array | np.ndarray) -> None:
+        """One launch copying slot src[i] of ``source``'s arrays into slot dst[i] of the live arrays."""
+        if len(src) == 0:
             return
+        src, dst = (wp.array(x, dtype=wp.int32, device=self.device) if isinstance(x, np.ndarray) else x
+                    for x in (src, dst))
         wp.launch(
-            kernels.clone_env_slots,
+            kernels.copy_env_slots,
             dim=src.shape[0],
-            inputs=[src, dst, self.params.num_segments] + [getattr(self, name) for name in _STATE_ARRAYS],
+            inputs=[src, dst, self.params.num_segments]
+            + [getattr(source, name) for name in _STATE_ARRAYS]
+            + [getattr(self, name) for name in _STATE_ARRAYS],
             device=self.device,
         )
 
