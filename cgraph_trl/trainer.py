@@ -576,6 +576,7 @@ class GraphTrainer:
             "next_checkpoint": self.next_checkpoint,
             "evaluations": {"steps": self.eval_steps_log, "returns": self.eval_returns,
                             "success": self.eval_success, "solved_at": self.solved_at},
+            "last_eval": self.last_eval,
             "episode_return": self.episode_return.cpu().clone(),
             "evaluator_choices": self.evaluator_choices.clone(),
             "controller": self.controller.state_dict(),
@@ -601,6 +602,7 @@ class GraphTrainer:
         self.eval_returns = list(evaluations["returns"])
         self.eval_success = list(evaluations["success"])
         self.solved_at = evaluations["solved_at"]
+        self.last_eval = dict(state["last_eval"])
         self.episode_return = state["episode_return"].to(self.episode_return.device).clone()
         self.evaluator_choices = state["evaluator_choices"].clone()
         self.controller.load_state_dict(state["controller"])

@@ -6,8 +6,8 @@ labelled states), per-node Evaluators, internal agents (SAC, or the ProxSuite QP
 goal-conditioned external SAC agents with the HER-like relabelling.
 
 Run:
-    python recipes/train_graph_cart_stem_contact.py                      # rule Selector, SAC internal agents
-    python recipes/train_graph_cart_stem_contact.py --internal qp        # QP internal agents
+    python recipes/train_graph_cart_stem_contact.py                      # rule Selector, QP internal agents
+    python recipes/train_graph_cart_stem_contact.py --internal sac       # SAC internal agents
     python recipes/train_graph_cart_stem_contact.py --selector learned   # learned Selector (data collection first)
     python recipes/train_graph_cart_stem_contact.py --resume runs/train_graph_cart_stem_contact/<timestamp>
 Outputs in runs/train_graph_cart_stem_contact/<timestamp>/: config.json, TensorBoard events, checkpoint.pt,
@@ -27,6 +27,7 @@ import tyro
 from cgraph_envs import CartStemContactEnv
 from cgraph_envs.cart_stem_contact.task import OBSTACLE_HALF_DIAGONAL
 
+from cgraph_trl.config import CollectorConfig, EnvConfig, LoggerConfig, make_schedule
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
 from cgraph_trl.graph import ConfigurationGraph
@@ -38,39 +39,12 @@ from cgraph_trl.objectives.selector import train_selector
 from cgraph_trl.trainer import (
     GraphTrainer,
     SACSettings,
-    TrainerConfig,
     make_sac_agent_kind,
     seed_everything,
 )
 
 RECIPE = Path(__file__).stem
 NEIGHBOURS = [[0, 1], [0, 1, 2], [1, 2]]
-
-
-@dataclasses.dataclass
-class EnvConfig:
-    num_envs: int = 8
-    """training environments simulated together (N)"""
-    eval_episodes: int = 100
-    """fixed evaluation episodes, run as one batch"""
-    reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
-    """reset distribution (envs.md 1.8): the fixed clamp, or the reference's sign-flip clamp with goal lag"""
-    device: str = "cpu"
-    """torch/Warp device of the simulators and networks"""
-
-
-@dataclasses.dataclass
-class CollectorConfig:
-    total_frames: int = 150_000
-    """training env steps of the whole run (paper: solved at ~80k, ~40k with QP)"""
-    steps_per_batch: int = 30
-    """collector steps per environment per batch [actions]"""
-    warmup_frames: int = 500
-    """env steps of uniform actions and random Evaluator at the start"""
-    eval_interval: int = 600
-    """env steps between evaluations"""
-    stop_after_solved: int | None = 8
-    """stop this many evaluations after solving (rolling success >= 0.9); None runs to total_frames"""
 
 
 @dataclasses.dataclass
@@ -101,24 +75,14 @@ class OptimConfig:
 
 @dataclasses.dataclass
 class NetworkConfig:
-    num_cells: int = 512
-    """hidden width of the SAC actors, critics and Evaluators"""
-    depth: int = 3
-    """hidden layers of the SAC actors, critics and Evaluators"""
+    num_cells: int = 128
+    """hidden width of the SAC actors, critics and Evaluators (paper: 512; 128 keeps a CPU run to minutes)"""
+    depth: int = 2
+    """hidden layers of the SAC actors, critics and Evaluators (paper: 3)"""
     identifier_dim: int = 64
     """dimension of the node identifiers h_i"""
     selector_num_cells: int = 256
     """hidden width of the learned Selector's encoder"""
-
-
-@dataclasses.dataclass
-class LoggerConfig:
-    root: str | None = None
-    """folder that holds runs/<recipe>/<timestamp>/ (None: the repository's runs/)"""
-    checkpoint_interval: int = 6000
-    """env steps between checkpoints (one is always written at the end)"""
-    progress: bool = True
-    """show a progress bar"""
 
 
 @dataclasses.dataclass
@@ -133,8 +97,8 @@ class Config:
     """labelled states collected for the learned Selector [states]"""
     selector_checkpoint: str | None = None
     """with --selector learned: a selector.pt of recipes/train_selector_cart_stem_contact.py to load, not train"""
-    internal: Literal["sac", "qp"] = "sac"
-    """internal agents: per-node SAC, or the ProxSuite QP agent"""
+    internal: Literal["sac", "qp"] = "qp"
+    """internal agents: the ProxSuite QP agent, or per-node SAC"""
     penalty: float = -1.0
     """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
@@ -142,7 +106,7 @@ class Config:
     resume: str | None = None
     """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
-    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=lambda: CollectorConfig(total_frames=60_000))
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
@@ -171,6 +135,8 @@ def make_selector(config: Config, graph: ConfigurationGraph, report: dict) -> to
 def success_by_goal(last_eval: dict) -> dict[str, float]:
     """Success of the last evaluation split by where the goal lies: behind the left obstacle (x_goal left of its inner
     corner, reachable only by pushing on the right one), behind the right one, or in the free band between them."""
+    if not last_eval:  # no evaluation yet
+        return {}
     first = last_eval["observation"][:, 0]  # [episodes, 8] at reset
     x_left, x_right, x_goal = first[:, 2], first[:, 3], first[:, 7]
     classes = {"behind_left": x_goal < x_left + OBSTACLE_HALF_DIAGONAL,
@@ -218,13 +184,7 @@ def main(config: Config) -> dict:
                               her_rewards=config.her_rewards, gamma=config.optim.gamma, device=device)
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
-    schedule = TrainerConfig(total_frames=config.collector.total_frames,
-                             steps_per_batch=config.collector.steps_per_batch,
-                             warmup_frames=config.collector.warmup_frames,
-                             updates_per_frame=config.optim.updates_per_frame,
-                             eval_interval=config.collector.eval_interval,
-                             stop_after_solved=config.collector.stop_after_solved,
-                             checkpoint_interval=config.logger.checkpoint_interval)
+    schedule = make_schedule(config.collector, config.logger, updates_per_frame=config.optim.updates_per_frame)
     logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
     if state is None:
         logger.text("config", config_markdown(dataclasses.asdict(config)))

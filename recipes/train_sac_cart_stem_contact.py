@@ -26,44 +26,19 @@ import tqdm
 import tyro
 from cgraph_envs import CartStemContactEnv
 
+from cgraph_trl.config import CollectorConfig, EnvConfig, LoggerConfig, make_schedule
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.selector import RuleSelector
-from cgraph_trl.trainer import GraphTrainer, SACSettings, TrainerConfig, make_sac_agent_kind, seed_everything
+from cgraph_trl.trainer import GraphTrainer, SACSettings, make_sac_agent_kind, seed_everything
 
 RECIPE = Path(__file__).stem
 PRESETS = {
     "same-settings": {"batch_size": 128, "updates_per_frame": 1.0 / 6.0, "learning_starts": 0},
     "sb3": {"batch_size": 200, "updates_per_frame": 5.0, "learning_starts": 500},
 }
-
-
-@dataclasses.dataclass
-class EnvConfig:
-    num_envs: int = 8
-    """training environments simulated together (N)"""
-    eval_episodes: int = 100
-    """fixed evaluation episodes, run as one batch"""
-    reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
-    """reset distribution (envs.md 1.8)"""
-    device: str = "cpu"
-    """torch/Warp device of the simulators and networks"""
-
-
-@dataclasses.dataclass
-class CollectorConfig:
-    total_frames: int = 250_000
-    """training env steps of the whole run (paper: SAC solved at ~140k)"""
-    steps_per_batch: int = 30
-    """collector steps per environment per batch [actions]"""
-    warmup_frames: int = 500
-    """env steps of uniform actions at the start"""
-    eval_interval: int = 600
-    """env steps between evaluations"""
-    stop_after_solved: int | None = 8
-    """stop this many evaluations after solving (rolling success >= 0.9); None runs to total_frames"""
 
 
 @dataclasses.dataclass
@@ -90,20 +65,10 @@ class OptimConfig:
 
 @dataclasses.dataclass
 class NetworkConfig:
-    num_cells: int = 512
-    """hidden width of actor and critics"""
-    depth: int = 3
-    """hidden layers of actor and critics"""
-
-
-@dataclasses.dataclass
-class LoggerConfig:
-    root: str | None = None
-    """folder that holds runs/<recipe>/<timestamp>/ (None: the repository's runs/)"""
-    checkpoint_interval: int = 6000
-    """env steps between checkpoints (one is always written at the end)"""
-    progress: bool = True
-    """show a progress bar"""
+    num_cells: int = 128
+    """hidden width of actor and critics (paper: 512; the graph recipe's default, for a fair comparison)"""
+    depth: int = 2
+    """hidden layers of actor and critics (paper: 3)"""
 
 
 @dataclasses.dataclass
@@ -117,7 +82,7 @@ class Config:
     resume: str | None = None
     """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
-    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=lambda: CollectorConfig(total_frames=250_000))
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
@@ -168,14 +133,8 @@ def main(config: Config) -> dict:
                               device=device)
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
-    schedule = TrainerConfig(total_frames=config.collector.total_frames,
-                             steps_per_batch=config.collector.steps_per_batch,
-                             warmup_frames=config.collector.warmup_frames,
-                             learning_starts=config.optim.learning_starts,
-                             updates_per_frame=config.optim.updates_per_frame,
-                             eval_interval=config.collector.eval_interval,
-                             stop_after_solved=config.collector.stop_after_solved,
-                             checkpoint_interval=config.logger.checkpoint_interval)
+    schedule = make_schedule(config.collector, config.logger, updates_per_frame=config.optim.updates_per_frame,
+                             learning_starts=config.optim.learning_starts)
     logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
     if state is None:
         logger.text("config", config_markdown(dataclasses.asdict(config)))
