@@ -465,6 +465,28 @@ class GraphTrainer:
         return {"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
                 "mean_length": float(length.mean())}
 
+    def episode_frames(self, index: int) -> list[Any]:
+        """Replays evaluation episode ``index`` (the same fixed episodes and deterministic policies as
+        :meth:`evaluate`) and returns its pictures, one per action plus the start, from the env's ``render``."""
+        controller, env = self.controller, self.eval_env
+        base = env.base_env
+        random_phase, track = controller.random_phase, controller.track_counters
+        controller.random_phase, controller.track_counters = False, False
+        try:
+            with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
+                env.set_seed(self.config.eval_seed)
+                td = env.reset()
+                frames = [base.render(index)]
+                for _ in range(self.eval_steps):
+                    td = env.step(controller(td))
+                    frames.append(base.render(index))
+                    if bool(td.get(("next", "done"))[index].any()):
+                        break
+                    td = step_mdp(td)
+        finally:
+            controller.random_phase, controller.track_counters = random_phase, track
+        return frames
+
     def _maybe_evaluate(self) -> None:
         if self.frames < self.next_eval:
             return

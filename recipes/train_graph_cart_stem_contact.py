@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -25,6 +26,7 @@ import torch
 import tqdm
 import tyro
 from cgraph_envs import CartStemContactEnv
+from cgraph_envs.cart_stem_contact.render import write_episode
 from cgraph_envs.cart_stem_contact.task import OBSTACLE_HALF_DIAGONAL
 
 from cgraph_trl.config import CollectorConfig, EnvConfig, LoggerConfig, make_schedule
@@ -147,6 +149,19 @@ def success_by_goal(last_eval: dict) -> dict[str, float]:
             for name, mask in classes.items()}
 
 
+def record_solved_episode(trainer: GraphTrainer, path: Path) -> Path | None:
+    """Writes one evaluation episode as a GIF: the first whose goal lies behind an obstacle and that succeeded (the
+    tip reaching behind one obstacle by pushing on the other), else the first episode."""
+    if not trainer.last_eval:
+        return None
+    first = trainer.last_eval["observation"][:, 0]
+    x_left, x_right, x_goal = first[:, 2], first[:, 3], first[:, 7]
+    behind = (x_goal < x_left + OBSTACLE_HALF_DIAGONAL) | (x_goal > x_right - OBSTACLE_HALF_DIAGONAL)
+    candidates = torch.nonzero(behind & trainer.last_eval["success"]).flatten()
+    index = int(candidates[0]) if len(candidates) else 0
+    return write_episode(trainer.episode_frames(index), path, fps=4)
+
+
 def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding
     root = Path(config.logger.root) if config.logger.root else Path(__file__).resolve().parents[1] / "runs"
@@ -200,13 +215,20 @@ def main(config: Config) -> dict:
     # ---------------------------------------------------------------- training loop
     with tqdm.tqdm(total=schedule.total_frames, initial=trainer.frames, unit="step", disable=not config.logger.progress,
                    desc=RECIPE) as bar:
+        started = time.perf_counter()
         summary = trainer.train(progress=bar)
+        wall_clock = time.perf_counter() - started
     logger.close()
     summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "selector": config.selector,
                "internal": config.internal, **report, **summary,
                "final_eval_success_by_goal": success_by_goal(trainer.last_eval)}
     write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
+    record_solved_episode(trainer, run_dir / "episode.gif")
     print(json.dumps(summary, indent=2))
+    solved = summary["steps_to_solve"]
+    print(f"{'solved' if solved else 'not solved'} (rolling success >= {schedule.solve_threshold} over "
+          f"{schedule.solve_window} evaluations){f' at {solved:,} env steps' if solved else ''}; trained "
+          f"{summary['frames']:,} env steps in {wall_clock / 60:.1f} min (this process)")
     return summary
 
 

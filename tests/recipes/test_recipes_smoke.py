@@ -44,7 +44,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
                   "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph_cart_stem_contact")
-    for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt"):
+    for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt", "episode.gif"):
         assert (run_dir / name).is_file(), name
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
