@@ -22,6 +22,7 @@ import platform
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Literal
 
@@ -40,6 +41,7 @@ METHODS = {
 }
 LABELS = {"sac": "SAC", "sac-sb3": "SAC (SB3 settings)", "graph": "graph (SAC internal)", "graph-qp": "graph + QP"}
 WINDOW, THRESHOLD = 8, 0.9
+MARKERS = ("<!-- comparison:start -->", "<!-- comparison:end -->")
 
 
 @dataclasses.dataclass
@@ -72,8 +74,9 @@ class Report:
 
     runs: str = "runs/compare_cart_stem_contact"
     """folder written by the run command"""
-    output: str = "docs/results_comparison.md"
-    """markdown file to write (the PNG goes beside it, under docs/figures/)"""
+    output: str = "docs/results.md"
+    """markdown page to write: the part between the comparison markers is replaced, the rest kept (the PNG goes
+    under docs/figures/)"""
     machine: str = ""
     """where the runs ran (written into the page)"""
 
@@ -154,11 +157,16 @@ def write_report(config: Report) -> None:
     rows = []
     sac_median = None
     for method, runs in results.items():
-        length = min(len(run["steps"]) for run in runs)
-        steps = np.array(runs[0]["steps"][:length])
+        # Runs share the evaluation grid; one that stopped early (solved, then 8 more evaluations) keeps its last
+        # evaluation to the end of the longest run of its method.
+        longest = max(runs, key=lambda run: len(run["steps"]))
+        steps, length = np.array(longest["steps"]), len(longest["steps"])
         for axis, key in ((axes[0], "success"), (axes[1], "returns")):
-            curves = np.array([rolling_mean(run[key][:length], WINDOW) for run in runs], dtype=float)
-            mean, spread = np.nanmean(curves, 0), np.nanstd(curves, 0)
+            padded = [run[key] + [run[key][-1]] * (length - len(run[key])) for run in runs]
+            curves = np.array([rolling_mean(values, WINDOW) for values in padded], dtype=float)
+            with warnings.catch_warnings():  # windows before the first full one are all NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, spread = np.nanmean(curves, 0), np.nanstd(curves, 0)
             axis.plot(steps, mean, label=f"{LABELS[method]} ({len(runs)} seeds)")
             axis.fill_between(steps, mean - spread, mean + spread, alpha=0.2)
         solved = [steps_to_solve(run["steps"], run["success"], window=WINDOW, threshold=THRESHOLD) for run in runs]
@@ -177,7 +185,8 @@ def write_report(config: Report) -> None:
     plt.close(figure)
 
     lines = [
-        "# CartStemContact: method comparison",
+        MARKERS[0],
+        "## CartStemContact: method comparison",
         "",
         f"Machine: {config.machine or platform.platform()}. Written by `python recipes/compare_cart_stem_contact.py "
         f"report --runs {config.runs}` on {time.strftime('%Y-%m-%d')}.",
@@ -192,12 +201,19 @@ def write_report(config: Report) -> None:
         per_seed = ", ".join("–" if s is None else f"{s:,}" for s in solved)
         ratio = f"{median / sac_median:.2f}" if median is not None and sac_median else "–"
         final = np.mean([run["success"][-1] for run in runs])
-        last = min(run["steps"][-1] for run in runs)
+        last = max(run["steps"][-1] for run in runs)
         wall = np.mean([run["wall"] for run in runs])
         lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {'–' if median is None else f'{median:,.0f}'} "
                      f"| {ratio} | {final:.2f} | {last:,} | {wall / 60:.1f} min |")
-    lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated.", ""]
-    output.write_text("\n".join(lines))
+    lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated.", MARKERS[1]]
+    section = "\n".join(lines)
+    page = output.read_text() if output.exists() else ""
+    if MARKERS[0] in page and MARKERS[1] in page:
+        head, rest = page.split(MARKERS[0], 1)
+        page = head + section + rest.split(MARKERS[1], 1)[1]
+    else:
+        page = (page.rstrip() + "\n\n" if page else "# Results\n\n") + section + "\n"
+    output.write_text(page)
     (figures / "cart_stem_contact_comparison.json").write_text(json.dumps(
         {method: [{k: run[k] for k in ("seed", "steps", "success", "returns", "wall", "complete")} for run in runs]
          for method, runs in results.items()}))
