@@ -58,6 +58,7 @@ __all__ = [
     "GraphTrainer",
     "SACSettings",
     "TrainerConfig",
+    "evaluate_controller",
     "make_sac_agent_kind",
     "seed_everything",
     "steps_to_solve",
@@ -242,6 +243,56 @@ def _like(template: Any, saved: Any) -> Any:
 
         return wp.array(saved, dtype=template.dtype, device=template.device)
     return saved
+
+
+@torch.no_grad()
+def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, seed: int,
+                        max_steps: int) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
+    """One batch of evaluation episodes: ``env`` reseeded with ``seed`` (the same episodes every time), deterministic
+    policies, no random phase, no logging counters, the caller's RNG streams untouched.
+
+    Args:
+        controller: The controller to evaluate.
+        env: A batched env wrapped with ``InitTracker`` and the controller's primer; one episode per environment.
+
+    Keyword Args:
+        seed: Seed of ``env`` before its reset.
+        max_steps: Actions at most per episode.
+
+    Returns:
+        ``mean_return``, ``success_rate`` and ``mean_length`` [actions]; and the trace of every episode: ``node``,
+        ``in_option``, ``observation`` [episodes, steps, ...], ``length`` and ``success`` [episodes].
+    """
+    random_phase, track = controller.random_phase, controller.track_counters
+    controller.random_phase, controller.track_counters = False, False
+    try:
+        with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
+            env.set_seed(seed)
+            td = env.reset()
+            n = td.batch_size[0]
+            alive = torch.ones(n, dtype=torch.bool)
+            returns, success, length = torch.zeros(n), torch.zeros(n, dtype=torch.bool), torch.zeros(n)
+            trace = {"node": [], "in_option": [], "observation": []}
+            for _ in range(max_steps):
+                td = controller(td)
+                trace["node"].append(td.get("node").cpu())
+                trace["in_option"].append(td.get(("option", "active")).cpu())
+                trace["observation"].append(td.get("observation").cpu())
+                td = env.step(td)
+                reward = td.get(("next", "reward")).reshape(n).cpu()
+                returns += torch.where(alive, reward, 0.0)
+                length += alive.float()
+                success |= alive & td.get(("next", "terminated")).reshape(n).cpu()
+                alive &= ~td.get(("next", "done")).reshape(n).cpu()
+                if not bool(alive.any()):
+                    break
+                td = step_mdp(td)
+    finally:
+        controller.random_phase, controller.track_counters = random_phase, track
+    episodes = {name: torch.stack(values, dim=1) for name, values in trace.items()}
+    episodes.update(length=length, success=success)
+    return ({"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
+             "mean_length": float(length.mean())}, episodes)
 
 
 class GraphTrainer:
@@ -432,38 +483,9 @@ class GraphTrainer:
         Returns ``mean_return`` (undiscounted, until each episode's end), ``success_rate`` (episodes that reached
         the goal) and ``mean_length`` [actions]. The training RNG streams are left untouched.
         """
-        controller, env = self.controller, self.eval_env
-        random_phase, track = controller.random_phase, controller.track_counters
-        controller.random_phase, controller.track_counters = False, False
-        try:
-            with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
-                env.set_seed(self.config.eval_seed)
-                td = env.reset()
-                n = td.batch_size[0]
-                alive = torch.ones(n, dtype=torch.bool)
-                returns, success, length = torch.zeros(n), torch.zeros(n, dtype=torch.bool), torch.zeros(n)
-                trace = {"node": [], "in_option": [], "observation": []}
-                for _ in range(self.eval_steps):
-                    td = controller(td)
-                    trace["node"].append(td.get("node").cpu())
-                    trace["in_option"].append(td.get(("option", "active")).cpu())
-                    trace["observation"].append(td.get("observation").cpu())
-                    td = env.step(td)
-                    reward = td.get(("next", "reward")).reshape(n).cpu()
-                    returns += torch.where(alive, reward, 0.0)
-                    length += alive.float()
-                    success |= alive & td.get(("next", "terminated")).reshape(n).cpu()
-                    alive &= ~td.get(("next", "done")).reshape(n).cpu()
-                    if not bool(alive.any()):
-                        break
-                    td = step_mdp(td)
-        finally:
-            controller.random_phase, controller.track_counters = random_phase, track
-        self.last_eval = {name: torch.stack(values, dim=1) for name, values in trace.items()}
-        self.last_eval["length"] = length
-        self.last_eval["success"] = success
-        return {"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
-                "mean_length": float(length.mean())}
+        result, self.last_eval = evaluate_controller(self.controller, self.eval_env, seed=self.config.eval_seed,
+                                                     max_steps=self.eval_steps)
+        return result
 
     def episode_frames(self, index: int) -> list[Any]:
         """Replays evaluation episode ``index`` (the same fixed episodes and deterministic policies as

@@ -28,6 +28,7 @@ import tyro
 from cgraph_envs import CartStemContactEnv
 from cgraph_envs.cart_stem_contact.render import write_episode
 from cgraph_envs.cart_stem_contact.task import OBSTACLE_HALF_DIAGONAL
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from cgraph_trl.config import CollectorConfig, EnvConfig, LoggerConfig, make_schedule
 from cgraph_trl.data.router import TransitionRouter
@@ -41,11 +42,13 @@ from cgraph_trl.objectives.selector import train_selector
 from cgraph_trl.trainer import (
     GraphTrainer,
     SACSettings,
+    evaluate_controller,
     make_sac_agent_kind,
     seed_everything,
 )
 
 RECIPE = Path(__file__).stem
+TRANSFER_SEED = 2_000_003  # fixed episodes of the transfer experiment, apart from the training and evaluation ones
 NEIGHBOURS = [[0, 1], [0, 1, 2], [1, 2]]
 
 
@@ -101,6 +104,9 @@ class Config:
     """with --selector learned: a selector.pt of recipes/train_selector_cart_stem_contact.py to load, not train"""
     internal: Literal["sac", "qp"] = "qp"
     """internal agents: the ProxSuite QP agent, or per-node SAC"""
+    transfer_episodes: int = 1000
+    """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents and
+    with QP agents swapped into node 1, nodes 0 and 2, and every node (the paper's transfer experiment; 0 skips)"""
     penalty: float = -1.0
     """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
@@ -160,6 +166,27 @@ def record_solved_episode(trainer: GraphTrainer, path: Path) -> Path | None:
     candidates = torch.nonzero(behind & trainer.last_eval["success"]).flatten()
     index = int(candidates[0]) if len(candidates) else 0
     return write_episode(trainer.episode_frames(index), path, fps=4)
+
+
+def transfer_experiment(config: Config, graph: ConfigurationGraph, selector, policies: dict, action_spec) -> dict:
+    """The trained agent with its internal agents swapped for QP agents in one or several nodes (Selector, Evaluators
+    and external agents unchanged), on the same fixed episodes; the change of mean return against all-learned."""
+    qp = CartStemContactQPAgent().to(config.env.device)
+    swaps = {"learned": (), "qp_node_1": (1,), "qp_nodes_0_2": (0, 2), "qp_all_nodes": (0, 1, 2)}
+    controllers = {name: HierarchicalController(
+        graph, selector, policies["evaluator"],
+        [qp if node in nodes else policies["internal"] for node in range(graph.num_nodes)],
+        [policies["external"]] * graph.num_nodes, action_spec=action_spec).to(config.env.device)
+        for name, nodes in swaps.items()}
+    base = CartStemContactEnv(config.transfer_episodes, device=config.env.device, reset_mode=config.env.reset_mode,
+                              linearisation=True, seed=0)
+    env = TransformedEnv(base, Compose(InitTracker(), controllers["learned"].make_primer()))
+    results = {name: evaluate_controller(controller, env, seed=TRANSFER_SEED, max_steps=base.max_episode_steps)[0]
+               for name, controller in controllers.items()}
+    learned = results["learned"]["mean_return"]
+    for result in results.values():
+        result["return_change_percent"] = 100.0 * (result["mean_return"] - learned) / abs(learned)
+    return results
 
 
 def main(config: Config) -> dict:
@@ -224,6 +251,9 @@ def main(config: Config) -> dict:
                "final_eval_success_by_goal": success_by_goal(trainer.last_eval)}
     write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
     record_solved_episode(trainer, run_dir / "episode.gif")
+    if not qp and config.transfer_episodes > 0:
+        summary["transfer"] = transfer_experiment(config, graph, selector, policies, env.action_spec)
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     solved = summary["steps_to_solve"]
     print(f"{'solved' if solved else 'not solved'} (rolling success >= {schedule.solve_threshold} over "

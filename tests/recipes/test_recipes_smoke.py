@@ -69,3 +69,16 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 100 and summary["preset"] == "sb3"
     assert list(run_dir.glob("events.out.tfevents.*")) and (run_dir / "learning_curve.png").is_file()
+
+
+def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
+    """With SAC internal agents the run ends with the QP swap evaluation: four configurations, the learned one at 0 %."""
+    result = _run("train_graph_cart_stem_contact.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8",
+                  "--transfer-episodes", "12", "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((_only_run_dir(tmp_path, "train_graph_cart_stem_contact") / "summary.json").read_text())
+    transfer = summary["transfer"]
+    assert set(transfer) == {"learned", "qp_node_1", "qp_nodes_0_2", "qp_all_nodes"}
+    assert transfer["learned"]["return_change_percent"] == 0.0
+    for entry in transfer.values():
+        assert -30.0 <= entry["mean_return"] <= 0.0 and 0.0 <= entry["success_rate"] <= 1.0
