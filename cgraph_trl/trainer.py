@@ -646,7 +646,7 @@ class GraphTrainer:
         self.eval_returns = list(evaluations["returns"])
         self.eval_success = list(evaluations["success"])
         self.solved_at = evaluations["solved_at"]
-        self.last_eval = dict(state["last_eval"])
+        self.last_eval = dict(state.get("last_eval", {}))  # older checkpoints lack it
         self.episode_return = state["episode_return"].to(self.episode_return.device).clone()
         self.evaluator_choices = state["evaluator_choices"].clone()
         self.controller.load_state_dict(state["controller"])
