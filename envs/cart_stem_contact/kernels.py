@@ -632,48 +632,6 @@ def compute_tip_sensitivity(
     tip_sensitivity[env] = sensitivity
 
 
-@wp.func
-def copy_env_slot(
-    src: int,
-    dst: int,
-    num_segments: int,
-    state_base_x: wp.array(dtype=float),
-    state_theta: wp.array2d(dtype=float),
-    state_target_x: wp.array(dtype=float),
-    state_obstacle_x: wp.array2d(dtype=float),
-    state_tip_force: wp.array(dtype=wp.vec2),
-    state_nodes: wp.array2d(dtype=wp.vec2),
-    state_contact: wp.array(dtype=int),
-    state_max_penetration: wp.array(dtype=float),
-    state_nonfinite: wp.array(dtype=int),
-    state_tip_sensitivity: wp.array(dtype=float),
-    base_x: wp.array(dtype=float),
-    theta: wp.array2d(dtype=float),
-    target_x: wp.array(dtype=float),
-    obstacle_x: wp.array2d(dtype=float),
-    tip_force: wp.array(dtype=wp.vec2),
-    nodes: wp.array2d(dtype=wp.vec2),
-    contact: wp.array(dtype=int),
-    max_penetration: wp.array(dtype=float),
-    nonfinite: wp.array(dtype=int),
-    tip_sensitivity: wp.array(dtype=float),
-):
-    """Copies every per-env array of slot ``src`` of the first set into slot ``dst`` of the second set."""
-    base_x[dst] = state_base_x[src]
-    target_x[dst] = state_target_x[src]
-    obstacle_x[dst, 0] = state_obstacle_x[src, 0]
-    obstacle_x[dst, 1] = state_obstacle_x[src, 1]
-    tip_force[dst] = state_tip_force[src]
-    contact[dst] = state_contact[src]
-    max_penetration[dst] = state_max_penetration[src]
-    nonfinite[dst] = state_nonfinite[src]
-    tip_sensitivity[dst] = state_tip_sensitivity[src]
-    for l in range(num_segments):
-        theta[dst, l] = state_theta[src, l]
-        nodes[dst, l] = state_nodes[src, l]
-    nodes[dst, num_segments] = state_nodes[src, num_segments]
-
-
 @wp.kernel
 def copy_env_slots(
     src: wp.array(dtype=int),
@@ -703,8 +661,18 @@ def copy_env_slots(
     """Copies env slot src[i] of the first array set into slot dst[i] of the second (restore: a saved state into
     the live arrays, same slots; clone: live into live, the caller guaranteeing no dst is also a src)."""
     i = wp.tid()
-    copy_env_slot(
-        src[i], dst[i], num_segments, from_base_x, from_theta, from_target_x, from_obstacle_x, from_tip_force,
-        from_nodes, from_contact, from_max_penetration, from_nonfinite, from_tip_sensitivity, base_x, theta,
-        target_x, obstacle_x, tip_force, nodes, contact, max_penetration, nonfinite, tip_sensitivity,
-    )  # fmt: skip
+    src_env = src[i]
+    dst_env = dst[i]
+    base_x[dst_env] = from_base_x[src_env]
+    target_x[dst_env] = from_target_x[src_env]
+    obstacle_x[dst_env, 0] = from_obstacle_x[src_env, 0]
+    obstacle_x[dst_env, 1] = from_obstacle_x[src_env, 1]
+    tip_force[dst_env] = from_tip_force[src_env]
+    contact[dst_env] = from_contact[src_env]
+    max_penetration[dst_env] = from_max_penetration[src_env]
+    nonfinite[dst_env] = from_nonfinite[src_env]
+    tip_sensitivity[dst_env] = from_tip_sensitivity[src_env]
+    for l in range(num_segments):
+        theta[dst_env, l] = from_theta[src_env, l]
+        nodes[dst_env, l] = from_nodes[src_env, l]
+    nodes[dst_env, num_segments] = from_nodes[src_env, num_segments]
