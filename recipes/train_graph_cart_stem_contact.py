@@ -11,7 +11,8 @@ Run:
     python recipes/train_graph_cart_stem_contact.py --selector learned   # learned Selector (data collection first)
     python recipes/train_graph_cart_stem_contact.py --resume runs/train_graph_cart_stem_contact/<timestamp>
 Outputs in runs/train_graph_cart_stem_contact/<timestamp>/: config.json, TensorBoard events, checkpoint.pt,
-learning_curve.png, summary.json (also printed). Watch with ``tensorboard --logdir runs``.
+learning_curve.png, summary.json (also printed), episode.gif and episode_nodes.png (a solved evaluation episode).
+Watch with ``tensorboard --logdir runs``.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from cgraph_trl.config import CollectorConfig, EnvConfig, LoggerConfig, make_sch
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
+from cgraph_trl.logging import TrainingLogger, config_markdown, episode_nodes_figure, open_run, write_run_outputs
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.qp import CartStemContactQPAgent
 from cgraph_trl.modules.selector import AttentionSelector, ContactLabelSelector, RuleSelector, cart_stem_contact_rule
@@ -155,17 +156,26 @@ def success_by_goal(last_eval: dict) -> dict[str, float]:
             for name, mask in classes.items()}
 
 
-def record_solved_episode(trainer: GraphTrainer, path: Path) -> Path | None:
-    """Writes one evaluation episode as a GIF: the first whose goal lies behind an obstacle and that succeeded (the
-    tip reaching behind one obstacle by pushing on the other), else the first episode."""
+def record_solved_episode(trainer: GraphTrainer, run_dir: Path) -> int | None:
+    """Writes one evaluation episode as ``episode.gif`` and its node timeline as ``episode_nodes.png``: the first
+    episode whose goal lies behind an obstacle and that succeeded (the tip reaching behind one obstacle by pushing on
+    the other), else the first episode. Returns its index."""
     if not trainer.last_eval:
         return None
-    first = trainer.last_eval["observation"][:, 0]
+    episodes = trainer.last_eval
+    first = episodes["observation"][:, 0]
     x_left, x_right, x_goal = first[:, 2], first[:, 3], first[:, 7]
     behind = (x_goal < x_left + OBSTACLE_HALF_DIAGONAL) | (x_goal > x_right - OBSTACLE_HALF_DIAGONAL)
-    candidates = torch.nonzero(behind & trainer.last_eval["success"]).flatten()
+    candidates = torch.nonzero(behind & episodes["success"]).flatten()
     index = int(candidates[0]) if len(candidates) else 0
-    return write_episode(trainer.episode_frames(index), path, fps=4)
+    write_episode(trainer.episode_frames(index), run_dir / "episode.gif", fps=4)
+    length = int(episodes["length"][index])
+    observation = episodes["observation"][index, :length]
+    figure = episode_nodes_figure(episodes["node"][index, :length], in_option=episodes["in_option"][index, :length],
+                                  positions={"x_cart": observation[:, 0], "x_tip": observation[:, 1],
+                                             "x_goal": observation[:, 7]}, names=("left", "free", "right"))
+    figure.savefig(run_dir / "episode_nodes.png", dpi=110)
+    return index
 
 
 def transfer_experiment(config: Config, graph: ConfigurationGraph, selector, policies: dict, action_spec) -> dict:
@@ -249,11 +259,10 @@ def main(config: Config) -> dict:
     summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "selector": config.selector,
                "internal": config.internal, **report, **summary,
                "final_eval_success_by_goal": success_by_goal(trainer.last_eval)}
-    write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
-    record_solved_episode(trainer, run_dir / "episode.gif")
+    summary["recorded_episode"] = record_solved_episode(trainer, run_dir)
     if not qp and config.transfer_episodes > 0:
         summary["transfer"] = transfer_experiment(config, graph, selector, policies, env.action_spec)
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
     print(json.dumps(summary, indent=2))
     solved = summary["steps_to_solve"]
     print(f"{'solved' if solved else 'not solved'} (rolling success >= {schedule.solve_threshold} over "

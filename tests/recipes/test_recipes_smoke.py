@@ -44,7 +44,8 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
                   "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph_cart_stem_contact")
-    for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt", "episode.gif"):
+    outputs = ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt", "episode.gif", "episode_nodes.png")
+    for name in outputs:
         assert (run_dir / name).is_file(), name
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
@@ -72,7 +73,7 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
 
 
 def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
-    """With SAC internal agents the run ends with the QP swap evaluation: four configurations, the learned one at 0 %."""
+    """With SAC internal agents the run ends with the QP swap evaluation: four configurations, learned at 0 %."""
     result = _run("train_graph_cart_stem_contact.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8",
                   "--transfer-episodes", "12", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
