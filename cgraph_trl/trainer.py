@@ -366,7 +366,6 @@ class GraphTrainer:
         self.episode_return = torch.zeros(self.num_envs, device=env.device)
         self.last_eval: dict[str, torch.Tensor] = {}
         self.evaluator_choices = torch.zeros(controller.num_nodes, controller.num_nodes, dtype=torch.long)
-        self._stop = False
 
     # ------------------------------------------------------------------ logging
     def _log(self, values: Mapping[str, float | torch.Tensor], step: int | None = None) -> None:
@@ -529,12 +528,16 @@ class GraphTrainer:
                                             threshold=self.config.solve_threshold)
         if self.solved_at is not None:
             scalars["eval/steps_to_solve"] = self.solved_at
-            margin = self.config.stop_after_solved
-            solved_index = self.eval_steps_log.index(self.solved_at)
-            if margin is not None and len(self.eval_steps_log) - 1 - solved_index >= margin:
-                self._stop = True
         self._log(scalars)
         self._log({"time/eval": time.perf_counter() - start})
+
+    @property
+    def stopped(self) -> bool:
+        """Solved, and ``stop_after_solved`` evaluations have run since (derived, so a resumed run knows it too)."""
+        margin = self.config.stop_after_solved
+        if margin is None or self.solved_at is None:
+            return False
+        return len(self.eval_steps_log) - 1 - self.eval_steps_log.index(self.solved_at) >= margin
 
     # ------------------------------------------------------------------ main loop
     def train(self, *, progress=None) -> dict[str, Any]:
@@ -545,7 +548,7 @@ class GraphTrainer:
         """
         if self._iterator is None:
             self._iterator = iter(self.collector)
-        while self.frames < self.config.total_frames and not self._stop:
+        while self.frames < self.config.total_frames and not self.stopped:
             self.controller.random_phase = self.frames < self.config.warmup_frames
             start = time.perf_counter()
             batch = next(self._iterator)

@@ -129,6 +129,19 @@ def _random_policy_return(eval_env: CartStemContactEnv, seed: int) -> float:
     return float(returns.mean())
 
 
+def test_stop_after_solved_is_derived_so_a_resumed_run_stays_stopped(tmp_path):
+    """Solved, then `stop_after_solved` evaluations later the run stops; a trainer restored from it trains nothing."""
+    config = TrainerConfig(total_frames=400, steps_per_batch=10, warmup_frames=20, eval_interval=20,
+                           solve_threshold=0.0, solve_window=1, stop_after_solved=2)
+    trainer = _graph_trainer(tmp_path, seed=0, config=config, log=False)
+    summary = trainer.train()
+    assert trainer.stopped and summary["frames"] < 400
+    assert len(summary["eval_steps"]) - 1 - summary["eval_steps"].index(summary["steps_to_solve"]) == 2
+    resumed = _graph_trainer(tmp_path, seed=5, config=config, log=False)
+    resumed.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert resumed.stopped and resumed.train()["frames"] == summary["frames"]
+
+
 def test_one_node_sac_improves_over_the_random_policy():
     """The one-node SAC baseline ([[0]], Evaluator always stays) beats random actions' eval return clearly."""
     torch.manual_seed(0)
