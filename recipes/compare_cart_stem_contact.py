@@ -155,7 +155,7 @@ def write_report(config: Report) -> None:
     figures.mkdir(parents=True, exist_ok=True)
     figure, axes = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
     rows = []
-    sac_median = None
+    sac_median, sac_cap = None, None
     for method, runs in results.items():
         # Runs share the evaluation grid; one that stopped early (solved, then 8 more evaluations) keeps its last
         # evaluation to the end of the longest run of its method.
@@ -170,10 +170,11 @@ def write_report(config: Report) -> None:
             axis.plot(steps, mean, label=f"{LABELS[method]} ({len(runs)} seeds)")
             axis.fill_between(steps, mean - spread, mean + spread, alpha=0.2)
         solved = [steps_to_solve(run["steps"], run["success"], window=WINDOW, threshold=THRESHOLD) for run in runs]
-        reached = [s for s in solved if s is not None]
-        median = float(np.median(reached)) if len(reached) == len(runs) else None
+        # an unsolved seed counts as "later than every solved one": the median is finite while most seeds solved
+        median = float(np.median([np.inf if step is None else step for step in solved]))
+        cap = max(run["steps"][-1] for run in runs)
         if method == "sac":
-            sac_median = median
+            sac_median, sac_cap = median, cap
         rows.append((method, runs, solved, median))
     axes[0].axhline(THRESHOLD, color="grey", lw=0.8, ls="--")
     axes[0].set_ylabel(f"success rate (rolling {WINDOW})")
@@ -199,13 +200,21 @@ def write_report(config: Report) -> None:
     ]
     for method, runs, solved, median in rows:
         per_seed = ", ".join("–" if s is None else f"{s:,}" for s in solved)
-        ratio = f"{median / sac_median:.2f}" if median is not None and sac_median else "–"
+        if sac_median is None or not np.isfinite(median):
+            ratio = "–"
+        elif np.isfinite(sac_median):
+            ratio = f"{median / sac_median:.2f}"
+        else:  # SAC's median seed never solved: its steps to solve exceed the steps it was evaluated for
+            ratio = f"< {median / sac_cap:.2f}"
         final = np.mean([run["success"][-1] for run in runs])
         last = max(run["steps"][-1] for run in runs)
         wall = np.mean([run["wall"] for run in runs])
-        lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {'–' if median is None else f'{median:,.0f}'} "
-                     f"| {ratio} | {final:.2f} | {last:,} | {wall / 60:.1f} min |")
-    lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated.", MARKERS[1]]
+        shown = f"{median:,.0f}" if np.isfinite(median) else "–"
+        lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {shown} | {ratio} | {final:.2f} | {last:,} "
+                     f"| {wall / 60:.1f} min |")
+    lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated; the median counts an unsolved "
+              "seed as later than every solved one. '< r': SAC's median seed did not solve within the steps it was "
+              "evaluated for, so the ratio is below r.", MARKERS[1]]
     section = "\n".join(lines)
     page = output.read_text() if output.exists() else ""
     if MARKERS[0] in page and MARKERS[1] in page:
