@@ -387,6 +387,7 @@ def write_run_outputs(run_dir: str | Path, summary: Mapping[str, Any], *, window
     import matplotlib.pyplot as plt
 
     run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     steps = summary["eval_steps"]
     figure, axes = plt.subplots(2, 1, figsize=(6, 6), sharex=True)
     for axis, key, label in ((axes[0], "eval_success_rate", "success rate"), (axes[1], "eval_mean_return", "return")):

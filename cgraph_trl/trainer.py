@@ -159,9 +159,11 @@ class SACSettings:
     batch_size: int = 128
 
 
-def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int,
-                        settings: SACSettings | None = None) -> tuple[AgentKind, torch.nn.Module]:
-    """Builds one learned agent kind of ``graph`` and its collection policy.
+def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int, settings: SACSettings | None = None,
+                        device: torch.device | str | None = None) -> tuple[AgentKind, torch.nn.Module]:
+    """Builds one learned agent kind of ``graph`` and its collection policy, networks, optimiser states and replay
+    buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
+    the Adam moments and the buffers behind.
 
     ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2);
     ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (§5.4);
@@ -192,10 +194,10 @@ def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int,
         policy = EvaluatorPolicy(actor)
     else:
         raise ValueError(f"unknown agent kind {name!r}: expected 'internal', 'external' or 'evaluator'")
-    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=name != "external")
+    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=name != "external").to(device)
     updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
                                 alpha_lr=settings.alpha_lr, tau=settings.tau)
-    buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size)
+    buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)
     return AgentKind(name, buffers, updater), policy
 
 
@@ -261,7 +263,8 @@ def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, see
 
     Returns:
         ``mean_return``, ``success_rate`` and ``mean_length`` [actions]; and the trace of every episode: ``node``,
-        ``in_option``, ``observation`` [episodes, steps, ...], ``length`` and ``success`` [episodes].
+        ``in_option``, ``observation`` [episodes, steps, ...], ``length``, ``success`` and ``episode_return``
+        [episodes].
     """
     random_phase, track = controller.random_phase, controller.track_counters
     controller.random_phase, controller.track_counters = False, False
@@ -290,7 +293,7 @@ def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, see
     finally:
         controller.random_phase, controller.track_counters = random_phase, track
     episodes = {name: torch.stack(values, dim=1) for name, values in trace.items()}
-    episodes.update(length=length, success=success)
+    episodes.update(length=length, success=success, episode_return=returns)
     return ({"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
              "mean_length": float(length.mean())}, episodes)
 
@@ -312,6 +315,14 @@ class GraphTrainer:
         logger: Where scalars go (None: nothing is logged to disk, only :attr:`history`-less runs).
         checkpoint_path: File of the periodic and final checkpoints (None: no checkpoint).
         eval_positions: Optional ``observation [T, obs] -> {label: values [T]}`` for the episode view (cm).
+        groups: Independent runs stacked in this one (e.g. seeds): the training env holds ``groups`` contiguous
+            blocks of N / groups environments and the evaluation env blocks of E / groups episodes, one block per run,
+            and the graph is the runs' disjoint union (a Selector that keeps each block in its run's nodes, see
+            :class:`~cgraph_trl.modules.selector.BlockSelector`), so one stacked update steps every run's agents.
+            Every count of ``config`` (frames, intervals, updates per frame) is per run; evaluation scores and steps
+            to solve are per run (logged as ``eval/group_<g>/...``), and the trainer stops once every run has.
+        capture_updates: Replay each agent kind's update as a captured CUDA graph (:class:`CudaGraphUpdater`,
+            captured at its first update); None: on a CUDA env.
 
     Example:
         >>> trainer = GraphTrainer(env, eval_env, controller, router, agents, config=TrainerConfig(total_frames=600),
@@ -331,12 +342,24 @@ class GraphTrainer:
         logger: TrainingLogger | None = None,
         checkpoint_path: str | Path | None = None,
         eval_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
+        groups: int = 1,
+        capture_updates: bool | None = None,
     ) -> None:
         names = [kind.name for kind in agents]
         if len(set(names)) != len(names):
             raise ValueError(f"each agent kind may appear once, got {names}")
         if env.batch_size.numel() != router.num_envs or len(env.batch_size) != 1:
             raise ValueError(f"env batch size {list(env.batch_size)} does not match the router's {router.num_envs}")
+        if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
+            raise ValueError(f"groups must be a positive integer, got {groups!r}")
+        for what, size in (("training env", env.batch_size.numel()), ("evaluation env", eval_env.batch_size.numel())):
+            if size % groups:
+                raise ValueError(f"the {what} holds {size} environments, not a multiple of groups={groups}")
+        device = torch.device(env.device)
+        if capture_updates is None:
+            capture_updates = device.type == "cuda"
+        if capture_updates and device.type != "cuda":
+            raise ValueError(f"capture_updates needs a CUDA env, got device {device}")
         self.base_env, self.base_eval_env = env, eval_env
         self.env = TransformedEnv(env, Compose(InitTracker(), controller.make_primer()))
         self.eval_env = TransformedEnv(eval_env, Compose(InitTracker(), controller.make_primer()))
@@ -348,6 +371,9 @@ class GraphTrainer:
         self.checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
         self.eval_positions = eval_positions
         self.num_envs = int(env.batch_size[0])
+        self.groups = groups
+        self.capture_updates = capture_updates
+        self._captured: dict[str, Any] = {}
         self.eval_steps = int(getattr(eval_env, "max_episode_steps", config.steps_per_batch))
         self.collector = Collector(self.env, controller, frames_per_batch=self.num_envs * config.steps_per_batch,
                                    total_frames=-1, exploration_type=ExplorationType.RANDOM)
@@ -360,9 +386,9 @@ class GraphTrainer:
         self.next_eval = config.eval_interval
         self.next_checkpoint = config.checkpoint_interval or None
         self.eval_steps_log: list[int] = []
-        self.eval_returns: list[float] = []
-        self.eval_success: list[float] = []
-        self.solved_at: int | None = None
+        self.eval_returns: list[list[float]] = []  # [evaluation][group]
+        self.eval_success: list[list[float]] = []
+        self.solved_at: list[int | None] = [None] * groups
         self.episode_return = torch.zeros(self.num_envs, device=env.device)
         self.last_eval: dict[str, torch.Tensor] = {}
         self.evaluator_choices = torch.zeros(controller.num_nodes, controller.num_nodes, dtype=torch.long)
@@ -433,8 +459,8 @@ class GraphTrainer:
                 batch, ready = kind.buffers.sample()
                 if not bool(ready.any()):
                     continue
-                metrics = kind.updater.update(batch, ready)
-                sums[kind.name] = metrics if kind.name not in sums else sums[kind.name] + metrics
+                metrics = self._updater(kind, batch).update(batch, ready)
+                sums[kind.name] = metrics.clone() if kind.name not in sums else sums[kind.name] + metrics
                 ready_masks[kind.name] = ready
         scalars = {}
         for name, total in sums.items():
@@ -444,9 +470,20 @@ class GraphTrainer:
                     scalars[f"loss/{name}/node_{node}/{metric}"] = value[node]
         self._log(scalars)
 
+    def _updater(self, kind: AgentKind, batch: TensorDictBase):
+        """The kind's updater, or its CUDA-graph replay (captured on the first batch; the networks, optimiser states
+        and buffers it reads are updated in place, so checkpoints see the replayed steps)."""
+        if not self.capture_updates:
+            return kind.updater
+        if kind.name not in self._captured:
+            from cgraph_trl.objectives.capture import CudaGraphUpdater
+
+            self._captured[kind.name] = CudaGraphUpdater(kind.updater, batch)
+        return self._captured[kind.name]
+
     def _train_batch(self, batch: TensorDictBase) -> None:
         start = time.perf_counter()
-        frames = batch.numel()
+        frames = batch.numel() // self.groups
         steps = self._label_next(batch)
         store_evaluator = not self.controller.random_phase
         self.frames += frames
@@ -515,29 +552,44 @@ class GraphTrainer:
         result = self.evaluate()
         self.next_eval = (self.frames // self.config.eval_interval + 1) * self.config.eval_interval
         self.eval_steps_log.append(self.frames)
-        self.eval_returns.append(result["mean_return"])
-        self.eval_success.append(result["success_rate"])
-        window = self.config.solve_window
-        scalars = {f"eval/{name}": value for name, value in result.items()}
-        rolling_success = rolling_mean(self.eval_success[-window:], window)[-1]
-        if not math.isnan(rolling_success):
-            scalars["eval/rolling_success_rate"] = rolling_success
-            scalars["eval/rolling_mean_return"] = rolling_mean(self.eval_returns[-window:], window)[-1]
-        if self.solved_at is None:
-            self.solved_at = steps_to_solve(self.eval_steps_log, self.eval_success, window=window,
-                                            threshold=self.config.solve_threshold)
-        if self.solved_at is not None:
-            scalars["eval/steps_to_solve"] = self.solved_at
+        per_group = {name: self.last_eval[key].float().view(self.groups, -1).mean(1).tolist()
+                     for name, key in (("mean_return", "episode_return"), ("success_rate", "success"),
+                                       ("mean_length", "length"))}
+        self.eval_returns.append(per_group["mean_return"])
+        self.eval_success.append(per_group["success_rate"])
+        window, scalars = self.config.solve_window, {}
+        for group in range(self.groups):
+            prefix = "eval" if self.groups == 1 else f"eval/group_{group}"
+            scalars.update({f"{prefix}/{name}": values[group] for name, values in per_group.items()})
+            success, returns = self._curve(self.eval_success, group), self._curve(self.eval_returns, group)
+            rolling_success = rolling_mean(success[-window:], window)[-1]
+            if not math.isnan(rolling_success):
+                scalars[f"{prefix}/rolling_success_rate"] = rolling_success
+                scalars[f"{prefix}/rolling_mean_return"] = rolling_mean(returns[-window:], window)[-1]
+            if self.solved_at[group] is None:
+                self.solved_at[group] = steps_to_solve(self.eval_steps_log, success, window=window,
+                                                       threshold=self.config.solve_threshold)
+            if self.solved_at[group] is not None:
+                scalars[f"{prefix}/steps_to_solve"] = self.solved_at[group]
+        if self.groups > 1:
+            scalars.update({f"eval/{name}": value for name, value in result.items()})
         self._log(scalars)
         self._log({"time/eval": time.perf_counter() - start})
 
+    @staticmethod
+    def _curve(values: Sequence[Sequence[float]], group: int) -> list[float]:
+        """One group's column of a per-evaluation, per-group record."""
+        return [row[group] for row in values]
+
     @property
     def stopped(self) -> bool:
-        """Solved, and ``stop_after_solved`` evaluations have run since (derived, so a resumed run knows it too)."""
+        """Every run solved, and ``stop_after_solved`` evaluations have run since the last of them solved (derived,
+        so a resumed run knows it too)."""
         margin = self.config.stop_after_solved
-        if margin is None or self.solved_at is None:
+        if margin is None or any(solved is None for solved in self.solved_at):
             return False
-        return len(self.eval_steps_log) - 1 - self.eval_steps_log.index(self.solved_at) >= margin
+        last = max(self.eval_steps_log.index(solved) for solved in self.solved_at)
+        return len(self.eval_steps_log) - 1 - last >= margin
 
     # ------------------------------------------------------------------ main loop
     def train(self, *, progress=None) -> dict[str, Any]:
@@ -561,8 +613,8 @@ class GraphTrainer:
             if progress is not None:
                 progress.update(self.frames - before)
                 if self.eval_success:
-                    progress.set_postfix({"success": f"{self.eval_success[-1]:.2f}",
-                                          "return": f"{self.eval_returns[-1]:.2f}"})
+                    progress.set_postfix({"success": f"{np.mean(self.eval_success[-1]):.2f}",
+                                          "return": f"{np.mean(self.eval_returns[-1]):.2f}"})
             if self.next_checkpoint is not None and self.frames >= self.next_checkpoint:
                 interval = self.config.checkpoint_interval
                 self.next_checkpoint = (self.frames // interval + 1) * interval
@@ -588,18 +640,27 @@ class GraphTrainer:
             self.last_eval["node"][0, :length], in_option=self.last_eval["in_option"][0, :length],
             positions=positions, names=names), self.frames)
 
-    def summary(self) -> dict[str, Any]:
-        """Run summary: steps, evaluations, final and best scores, steps to solve (None if unsolved)."""
+    def summary(self, group: int | None = None) -> dict[str, Any]:
+        """Run summary: steps (per run), evaluations, final and best scores, steps to solve (None if unsolved).
+
+        With several groups, ``group=None`` gives the per-group summaries under ``"groups"``; an int gives that
+        group's summary, shaped as a one-run trainer's.
+        """
+        if group is None and self.groups > 1:
+            return {"frames": self.frames, "evaluations": len(self.eval_steps_log),
+                    "groups": [self.summary(g) for g in range(self.groups)]}
+        group = group or 0
+        success, returns = self._curve(self.eval_success, group), self._curve(self.eval_returns, group)
         return {
             "frames": self.frames,
             "evaluations": len(self.eval_steps_log),
-            "final_mean_return": self.eval_returns[-1] if self.eval_returns else None,
-            "final_success_rate": self.eval_success[-1] if self.eval_success else None,
-            "best_success_rate": max(self.eval_success) if self.eval_success else None,
-            "steps_to_solve": self.solved_at,
+            "final_mean_return": returns[-1] if returns else None,
+            "final_success_rate": success[-1] if success else None,
+            "best_success_rate": max(success) if success else None,
+            "steps_to_solve": self.solved_at[group],
             "eval_steps": list(self.eval_steps_log),
-            "eval_mean_return": list(self.eval_returns),
-            "eval_success_rate": list(self.eval_success),
+            "eval_mean_return": returns,
+            "eval_success_rate": success,
         }
 
     # ------------------------------------------------------------------ checkpoints
@@ -645,10 +706,15 @@ class GraphTrainer:
         self.next_eval = state["next_eval"]
         self.next_checkpoint = state["next_checkpoint"]
         evaluations = state["evaluations"]
+        # checkpoints of one-run trainers before groups existed hold floats and one solved step
+        solved = evaluations["solved_at"]
+        solved = list(solved) if isinstance(solved, list | tuple) else [solved]
+        if len(solved) != self.groups:
+            raise ValueError(f"the checkpoint holds {len(solved)} runs, this trainer has groups={self.groups}")
+        self.solved_at = solved
         self.eval_steps_log = list(evaluations["steps"])
-        self.eval_returns = list(evaluations["returns"])
-        self.eval_success = list(evaluations["success"])
-        self.solved_at = evaluations["solved_at"]
+        self.eval_success = [list(row) if isinstance(row, list | tuple) else [row] for row in evaluations["success"]]
+        self.eval_returns = [list(row) if isinstance(row, list | tuple) else [row] for row in evaluations["returns"]]
         self.last_eval = dict(state.get("last_eval", {}))  # older checkpoints lack it
         self.episode_return = state["episode_return"].to(self.episode_return.device).clone()
         self.evaluator_choices = state["evaluator_choices"].clone()

@@ -227,7 +227,7 @@ def main(config: Config) -> dict:
         kind_settings = dataclasses.replace(settings, alpha_lr=config.optim.evaluator_alpha_lr) \
             if name == "evaluator" else settings
         kinds[name], policies[name] = make_sac_agent_kind(name, graph, obs_dim=8, action_dim=1,
-                                                          settings=kind_settings)
+                                                          settings=kind_settings, device=device)
     internal = CartStemContactQPAgent() if qp else policies["internal"]
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,
                                         [policies["external"]] * graph.num_nodes, action_spec=env.action_spec)

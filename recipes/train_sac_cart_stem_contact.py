@@ -6,12 +6,19 @@ step); ``sb3`` reproduces the reference's stable-baselines3 run (batch 200, 5 gr
 from step 500; algorithm.md §11). Explicit ``--buffer.batch-size`` / ``--optim.updates-per-frame`` /
 ``--optim.learning-starts`` override the preset.
 
+``--stack G`` trains G independent runs in this one process: G disjoint one-node graphs (one stacked update steps
+all G agents), G blocks of ``--env.num-envs`` training environments and of ``--env.eval-episodes`` evaluation
+episodes; every count (frames, intervals, updates per frame) is per run. This is what makes the SB3 preset's 5
+gradient steps per env step affordable on a GPU (see docs/results.md).
+
 Run:
     python recipes/train_sac_cart_stem_contact.py                    # preset same-settings
     python recipes/train_sac_cart_stem_contact.py --preset sb3
+    python recipes/train_sac_cart_stem_contact.py --preset sb3 --stack 5 --env.device cuda:0
     python recipes/train_sac_cart_stem_contact.py --resume runs/train_sac_cart_stem_contact/<timestamp>
 Outputs in runs/train_sac_cart_stem_contact/<timestamp>/: config.json, TensorBoard events, checkpoint.pt,
-learning_curve.png, summary.json (also printed).
+learning_curve.png, summary.json (also printed); with ``--stack G``, learning_curve.png and summary.json per run in
+run_<g>/ and the evaluation scalars under eval/group_<g>/.
 """
 
 from __future__ import annotations
@@ -29,9 +36,9 @@ from cgraph_envs import CartStemContactEnv
 from cgraph_trl.config import CollectorConfig, EnvConfig, LoggerConfig, make_schedule
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
+from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs, write_summary
 from cgraph_trl.modules.controller import HierarchicalController
-from cgraph_trl.modules.selector import RuleSelector
+from cgraph_trl.modules.selector import BlockSelector, RuleSelector
 from cgraph_trl.trainer import GraphTrainer, SACSettings, make_sac_agent_kind, seed_everything
 
 RECIPE = Path(__file__).stem
@@ -77,6 +84,8 @@ class Config:
 
     seed: int = 0
     """run seed (torch, numpy, python; the training env uses 10 * seed as the reference)"""
+    stack: int = 1
+    """independent runs trained together in this process (stacked networks, a batch of num_envs envs per run)"""
     preset: Literal["same-settings", "sb3"] = "same-settings"
     """baseline settings: the graph method's internal agents, or the reference's SB3 run"""
     resume: str | None = None
@@ -116,21 +125,24 @@ def main(config: Config) -> dict:
     device = config.env.device
 
     # ---------------------------------------------------------------- environments
-    env = CartStemContactEnv(config.env.num_envs, device=device, reset_mode=config.env.reset_mode,
-                             seed=10 * config.seed)
-    eval_env = CartStemContactEnv(config.env.eval_episodes, device=device, reset_mode=config.env.reset_mode, seed=0)
+    runs, num_envs = config.stack, config.env.num_envs * config.stack
+    env = CartStemContactEnv(num_envs, device=device, reset_mode=config.env.reset_mode, seed=10 * config.seed)
+    eval_env = CartStemContactEnv(config.env.eval_episodes * runs, device=device, reset_mode=config.env.reset_mode,
+                                  seed=0)
 
     # ---------------------------------------------------------------- modules, losses, buffer
-    graph = ConfigurationGraph([[0]], identifier_dim=1, names=("all",))
+    # one node per run, no edges: run g's environments stay in node g and train only agent g
+    graph = ConfigurationGraph([[node] for node in range(runs)], identifier_dim=1,
+                               names=tuple(f"run_{node}" for node in range(runs)) if runs > 1 else ("all",))
     settings = SACSettings(num_cells=config.network.num_cells, depth=config.network.depth, actor_lr=config.optim.lr,
                            critic_lr=config.optim.lr, alpha_lr=config.optim.lr, gamma=config.optim.gamma,
                            tau=config.optim.tau, capacity=config.buffer.capacity, batch_size=config.buffer.batch_size)
-    kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=settings)
-    selector = RuleSelector(single_node, in_keys=["observation"], num_nodes=1)
-    controller = HierarchicalController(graph, selector, None, [policy], [None], action_spec=env.action_spec)
+    kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=settings, device=device)
+    selector = BlockSelector(RuleSelector(single_node, in_keys=["observation"], num_nodes=1), groups=runs)
+    controller = HierarchicalController(graph, selector, None, [policy] * runs, [None] * runs,
+                                        action_spec=env.action_spec)
     controller.to(device)
-    router = TransitionRouter(graph, config.env.num_envs, obs_dim=8, action_dim=1, gamma=config.optim.gamma,
-                              device=device)
+    router = TransitionRouter(graph, num_envs, obs_dim=8, action_dim=1, gamma=config.optim.gamma, device=device)
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
     schedule = make_schedule(config.collector, config.logger, updates_per_frame=config.optim.updates_per_frame,
@@ -140,7 +152,8 @@ def main(config: Config) -> dict:
         logger.text("config", config_markdown(dataclasses.asdict(config)))
     trainer = GraphTrainer(env, eval_env, controller, router, [kind], config=schedule, logger=logger,
                            checkpoint_path=run_dir / "checkpoint.pt",
-                           eval_positions=lambda obs: {"x_cart": obs[:, 0], "x_tip": obs[:, 1], "x_goal": obs[:, 7]})
+                           eval_positions=lambda obs: {"x_cart": obs[:, 0], "x_tip": obs[:, 1], "x_goal": obs[:, 7]},
+                           groups=runs)
     if state is not None:
         trainer.load_state_dict(state)
 
@@ -149,8 +162,13 @@ def main(config: Config) -> dict:
                    desc=RECIPE) as bar:
         summary = trainer.train(progress=bar)
     logger.close()
-    summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "preset": config.preset, **summary}
-    write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
+    summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "preset": config.preset,
+               "stack": runs, **summary}
+    for folder, run_summary in ([(run_dir / f"run_{g}", s) for g, s in enumerate(summary["groups"])] if runs > 1
+                                else [(run_dir, summary)]):
+        write_run_outputs(folder, run_summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
+    if runs > 1:
+        write_summary(run_dir / "summary.json", summary)
     print(json.dumps(summary, indent=2))
     return summary
 

@@ -13,7 +13,7 @@ from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
-from cgraph_trl.modules.selector import RuleSelector, cart_stem_contact_rule
+from cgraph_trl.modules.selector import BlockSelector, RuleSelector, cart_stem_contact_rule
 from cgraph_trl.trainer import (
     GraphTrainer,
     SACSettings,
@@ -158,3 +158,95 @@ def test_one_node_sac_improves_over_the_random_policy():
                            config=config)
     summary = trainer.train()
     assert max(summary["eval_mean_return"][-2:]) > random_return + 3.0, (random_return, summary["eval_mean_return"])
+
+
+def _stacked_sac_trainer(tmp_path, *, runs: int, config: TrainerConfig, device: str = "cpu",
+                         capture_updates: bool | None = None) -> GraphTrainer:
+    """``runs`` one-node SAC baselines stacked in one trainer: disjoint nodes, 2 training envs and 3 episodes each."""
+    torch.manual_seed(0)
+    graph = ConfigurationGraph([[node] for node in range(runs)], identifier_dim=1)
+    kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=TINY, device=device)
+    one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long), in_keys=["observation"],
+                            num_nodes=1)
+    env = CartStemContactEnv(2 * runs, seed=1, device=device)
+    controller = HierarchicalController(graph, BlockSelector(one_node, groups=runs), None, [policy] * runs,
+                                        [None] * runs, action_spec=env.action_spec).to(device)
+    return GraphTrainer(env, CartStemContactEnv(3 * runs, seed=2, device=device), controller,
+                        TransitionRouter(graph, 2 * runs, obs_dim=8, action_dim=1, device=device), [kind],
+                        config=config, logger=TrainingLogger(tmp_path / "events"), groups=runs,
+                        capture_updates=capture_updates, checkpoint_path=tmp_path / "checkpoint.pt")
+
+
+def test_stacked_runs_keep_to_their_own_nodes_and_count_per_run(tmp_path):
+    """Three stacked runs: every count is per run, each run's transitions fill only its node's buffer, and the
+    evaluation is scored per run (its block of 3 episodes) under eval/group_<g>/."""
+    config = TrainerConfig(total_frames=60, steps_per_batch=10, warmup_frames=20, eval_interval=20)
+    trainer = _stacked_sac_trainer(tmp_path, runs=3, config=config)
+    summary = trainer.train()
+    assert trainer.frames == 60 and [s["eval_steps"] for s in summary["groups"]] == [[20, 40, 60]] * 3
+    buffers = trainer.agents[0].buffers
+    assert buffers.lengths().tolist() == [60, 60, 60]  # 2 envs x 30 steps of each run, nothing crossed over
+    for node, buffer in enumerate(buffers.buffers):
+        stored = buffer.storage.get(torch.arange(len(buffer)))
+        assert bool((stored.get("node") == node).all()) and bool((stored.get(("next", "node")) == node).all())
+    rounds = sum(value for _, value in trainer.logger.history["train/update_rounds"])
+    assert rounds == 60 // 6  # per-run frames at 1/6: one round steps all three agents
+    episodes = trainer.last_eval
+    for group in range(3):
+        points = trainer.logger.history[f"eval/group_{group}/success_rate"]
+        assert [step for step, _ in points] == [20, 40, 60]
+        returns = [value for _, value in trainer.logger.history[f"eval/group_{group}/mean_return"]]
+        assert returns[-1] == pytest.approx(float(episodes["episode_return"][3 * group:3 * group + 3].mean()))
+    assert summary["groups"][0]["eval_mean_return"] != summary["groups"][1]["eval_mean_return"]
+
+
+def test_groups_must_divide_the_env_batches(tmp_path):
+    """Five training envs cannot hold two runs: the error names the env and the group count."""
+    graph = ConfigurationGraph([[0], [1]], identifier_dim=1)
+    kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=TINY)
+    one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long), in_keys=["observation"],
+                            num_nodes=1)
+    env = CartStemContactEnv(5, seed=1)
+    controller = HierarchicalController(graph, BlockSelector(one_node, groups=2), None, [policy] * 2, [None] * 2,
+                                        action_spec=env.action_spec)
+    with pytest.raises(ValueError, match="training env holds 5 environments, not a multiple of groups=2"):
+        GraphTrainer(env, CartStemContactEnv(4, seed=2), controller, TransitionRouter(graph, 5, obs_dim=8,
+                     action_dim=1), [kind], config=TrainerConfig(total_frames=20), groups=2)
+    with pytest.raises(ValueError, match="capture_updates needs a CUDA env"):
+        GraphTrainer(CartStemContactEnv(4, seed=1), CartStemContactEnv(4, seed=2), controller,
+                     TransitionRouter(graph, 4, obs_dim=8, action_dim=1), [kind], config=TrainerConfig(total_frames=20),
+                     groups=2, capture_updates=True)
+
+
+def test_checkpoints_of_one_run_trainers_before_groups_still_load(tmp_path):
+    """A checkpoint that stores one float per evaluation and one solved step (the pre-groups format) resumes."""
+    config = TrainerConfig(total_frames=40, steps_per_batch=10, warmup_frames=20, eval_interval=20)
+    trainer = _graph_trainer(tmp_path, seed=0, config=config, log=False)
+    trainer.train()
+    state = trainer.state_dict()
+    evaluations = state["evaluations"]
+    state["evaluations"] = {"steps": evaluations["steps"], "returns": [row[0] for row in evaluations["returns"]],
+                            "success": [row[0] for row in evaluations["success"]], "solved_at": None}
+    restored = _graph_trainer(tmp_path / "b", seed=1, config=config, log=False)
+    restored.load_state_dict(state)
+    assert restored.summary() == trainer.summary()
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_training_on_cuda_replays_captured_updates_and_resumes_on_the_cpu(tmp_path):
+    """On CUDA the updates are CUDA-graph replays that train the live networks in place (so the checkpoint holds the
+    trained ones), and the checkpoint of the CUDA run loads into a CPU trainer."""
+    config = TrainerConfig(total_frames=120, steps_per_batch=10, warmup_frames=20, eval_interval=60)
+    trainer = _stacked_sac_trainer(tmp_path, runs=2, config=config, device="cuda:0")
+    initial = {name: value.clone() for name, value in trainer.agents[0].updater.loss.state_dict().items()}
+    summary = trainer.train()
+    assert set(trainer._captured) == {"internal"} and trainer.agents[0].buffers.device.type == "cuda"
+    trained = trainer.agents[0].updater.loss.state_dict()
+    assert all(bool(torch.isfinite(value).all()) for value in trained.values())
+    assert not any(torch.equal(trained[name], initial[name]) for name in trained if name.startswith("critic."))
+    cpu = _stacked_sac_trainer(tmp_path / "cpu", runs=2, config=config)
+    cpu.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert cpu.summary() == summary
+    for name, value in cpu.agents[0].updater.loss.state_dict().items():
+        assert torch.equal(value, trained[name].cpu()), name

@@ -19,7 +19,7 @@ from torchrl.modules import MLP
 
 from cgraph_trl.graph import ConfigurationGraph
 
-__all__ = ["AttentionSelector", "ContactLabelSelector", "RuleSelector", "cart_stem_contact_rule"]
+__all__ = ["AttentionSelector", "BlockSelector", "ContactLabelSelector", "RuleSelector", "cart_stem_contact_rule"]
 
 
 class AttentionSelector(TensorDictModuleBase):
@@ -122,6 +122,54 @@ class RuleSelector(TensorDictModuleBase):
         node = self.fn(*(tensordict.get(key) for key in self.in_keys)).long()
         tensordict.set(self.node_key, node)
         tensordict.set(self.probs_key, nn.functional.one_hot(node, self.num_nodes).float())
+        return tensordict
+
+
+class BlockSelector(TensorDictModuleBase):
+    """Selector of independent runs stacked in one batch (e.g. seeds): run g owns nodes [g L, (g + 1) L).
+
+    The batch's leading dimension holds ``groups`` contiguous blocks of environments, one per run (a flattened
+    [N, T] batch too, being environment-major); ``inner`` labels each state with its run-local node in [0, L), and
+    this module offsets it to ``block * L + local``, so that the graph is the runs' disjoint union and every run keeps
+    to its own agents. See ``GraphTrainer(groups=...)``.
+
+    Args:
+        inner: The run's own Selector (writes ``node`` [*B] in [0, L)); reads and writes the same keys as this one.
+        groups: Number of runs.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1]), in_keys=["observation"], num_nodes=1)
+        >>> BlockSelector(one_node, groups=2)(TensorDict({"observation": torch.zeros(4, 8)}, [4]))["node"].tolist()
+        [0, 0, 1, 1]
+    """
+
+    def __init__(self, inner: TensorDictModuleBase, *, groups: int) -> None:
+        super().__init__()
+        if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
+            raise ValueError(f"groups must be a positive integer, got {groups!r}")
+        self.inner = inner
+        self.groups = groups
+        self.nodes_per_group = int(inner.num_nodes if hasattr(inner, "num_nodes") else inner.graph.num_nodes)
+        self.num_nodes = groups * self.nodes_per_group
+        self.node_key, self.probs_key = inner.node_key, inner.probs_key
+        self.in_keys = list(inner.in_keys)
+        self.out_keys = [self.node_key, self.probs_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the run-offset node and the probabilities over all runs' nodes (zero outside the own run's)."""
+        size = tensordict.batch_size[0]
+        if size % self.groups:
+            raise ValueError(f"BlockSelector: a batch of {size} environments does not split into {self.groups} runs")
+        self.inner(tensordict)
+        local, local_probs = tensordict.get(self.node_key), tensordict.get(self.probs_key)
+        block = torch.arange(size, device=local.device) * self.groups // size
+        block = block.view((size,) + (1,) * (local.dim() - 1)).expand_as(local)
+        probs = local_probs.new_zeros(*local.shape, self.groups, self.nodes_per_group)
+        probs.scatter_(-2, block[..., None, None].expand(*local.shape, 1, self.nodes_per_group),
+                       local_probs.unsqueeze(-2))
+        tensordict.set(self.node_key, block * self.nodes_per_group + local)
+        tensordict.set(self.probs_key, probs.flatten(-2))
         return tensordict
 
 

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.modules.selector import AttentionSelector, ContactLabelSelector, RuleSelector, cart_stem_contact_rule
+from cgraph_trl.modules.selector import (
+    AttentionSelector,
+    BlockSelector,
+    ContactLabelSelector,
+    RuleSelector,
+    cart_stem_contact_rule,
+)
 
 CART_STEM = [[0, 1], [0, 1, 2], [1, 2]]
 
@@ -54,3 +61,20 @@ def test_rule_and_contact_selectors_write_one_hot():
     assert out["node"].tolist() == [0, 1, 2] and torch.equal(out["node_probs"], torch.eye(3))
     out = ContactLabelSelector()(td.clone())
     assert out["node"].tolist() == [2, 1, 0] and torch.equal(out["node_probs"], torch.eye(3).flip(0))
+
+
+def test_block_selector_offsets_each_block_into_its_runs_nodes():
+    """Two runs of the three-node rule: envs 0-1 keep nodes 0-2, envs 2-3 get 3-5; a flattened [N, T] batch is
+    labelled by its environment's block; probabilities are one-hot over all six nodes."""
+    rule = RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=3)
+    selector = BlockSelector(rule, groups=2)
+    obs = torch.tensor([[-4.0, -4.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0],   # at the left obstacle: node 0
+                        [0.0, 0.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0]])   # free: node 1
+    td = selector(TensorDict({"observation": obs.repeat(2, 1)}, [4]))
+    assert td["node"].tolist() == [0, 1, 3, 4] and selector.num_nodes == 6
+    assert torch.equal(td["node_probs"], torch.nn.functional.one_hot(td["node"], 6).float())
+    steps = TensorDict({"observation": obs[:, None].expand(2, 5, 8).repeat(2, 1, 1)}, [4, 5])
+    flat = selector(steps.reshape(-1))
+    assert flat["node"].view(4, 5).tolist() == [[0] * 5, [1] * 5, [3] * 5, [4] * 5]
+    with pytest.raises(ValueError, match="a batch of 3 environments does not split into 2 runs"):
+        selector(TensorDict({"observation": obs[:1].repeat(3, 1)}, [3]))
