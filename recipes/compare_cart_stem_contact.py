@@ -4,6 +4,8 @@ Methods (each a recipe of this folder, same simulator, same evaluation: 100 fixe
 ``sac`` (the SAC baseline, same settings as the internal agents), ``sac-sb3`` (the reference's SB3 settings: batch 200,
 5 gradient steps per env step), ``graph`` (the configuration-graph agent with SAC internal agents) and ``graph-qp``
 (the graph agent with ProxSuite QP internal agents). Every run is one single-threaded process; ``--jobs`` run at once.
+With ``--stack G`` the SAC methods train G seeds per process (``--stack`` of their recipe: stacked networks, one
+update for all G); the report counts each of them as a seed, named ``<first seed>.<g>``.
 
 Run:
     python recipes/compare_cart_stem_contact.py run --methods sac graph graph-qp --seeds 0 1 2 3 4 --jobs 2
@@ -39,6 +41,8 @@ METHODS = {
     "graph": ["train_graph_cart_stem_contact.py", "--internal", "sac"],
     "graph-qp": ["train_graph_cart_stem_contact.py", "--internal", "qp"],
 }
+BASELINES = ("sac", "sac-sb3")
+"""The methods a ratio is taken to (the paper's SAC anchor, 140k, is the SB3-settings run)."""
 LABELS = {"sac": "SAC", "sac-sb3": "SAC (SB3 settings)", "graph": "graph (SAC internal)", "graph-qp": "graph + QP"}
 WINDOW, THRESHOLD = 8, 0.9
 MARKERS = ("<!-- comparison:start -->", "<!-- comparison:end -->")
@@ -66,6 +70,10 @@ class Run:
     """hidden layers of every network (the paper: 3)"""
     time_limit: float | None = None
     """seconds after which unfinished runs are stopped (their events so far are kept)"""
+    stack: int = 1
+    """seeds of the SAC methods trained together in one process (the graph methods run one seed per process)"""
+    device: str = "cpu"
+    """device of every run's simulators and networks (e.g. cuda:0; CUDA runs replay their updates as CUDA graphs)"""
 
 
 @dataclasses.dataclass
@@ -83,24 +91,33 @@ class Report:
 
 def launch(config: Run) -> None:
     """Runs every (method, seed) as a subprocess, ``jobs`` at a time."""
-    queue = [(method, seed) for seed in config.seeds for method in config.methods]
+    if config.stack < 1:
+        raise ValueError(f"--stack must be >= 1, got {config.stack}")
+    queue = []
+    for method in config.methods:
+        size = config.stack if method.startswith("sac") else 1
+        queue += [(method, config.seeds[i:i + size]) for i in range(0, len(config.seeds), size)]
+    queue.sort(key=lambda item: item[1][0])  # seed-major, as before: every method's seed 0 first
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     running: list[tuple[subprocess.Popen, str]] = []
     start = time.monotonic()
     while queue or running:
         while queue and len(running) < config.jobs:
-            method, seed = queue.pop(0)
-            root = Path(config.root) / method / f"seed_{seed}"
+            method, seeds = queue.pop(0)
+            name = f"seed_{seeds[0]}" if len(seeds) == 1 else f"stack_{seeds[0]}x{len(seeds)}"
+            root = Path(config.root) / method / name
             root.mkdir(parents=True, exist_ok=True)
             script, *flags = METHODS[method]
-            command = [sys.executable, str(RECIPES / script), *flags, "--seed", str(seed),
+            stacking = ["--stack", str(len(seeds))] if len(seeds) > 1 else []
+            command = [sys.executable, str(RECIPES / script), *flags, "--seed", str(seeds[0]), *stacking,
                        "--collector.total-frames", str(config.frames[method]), "--network.num-cells",
-                       str(config.num_cells), "--network.depth", str(config.depth), "--logger.root", str(root),
-                       "--logger.no-progress"]
+                       str(config.num_cells), "--network.depth", str(config.depth), "--env.device", config.device,
+                       "--logger.root", str(root), "--logger.no-progress"]
             with open(root / "log.txt", "w") as log:  # the child keeps its own handle
                 process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-            running.append((process, f"{method}/{seed}"))
-            print(f"started {method} seed {seed}", flush=True)
+            label = f"{method}/{seeds[0]}" if len(seeds) == 1 else f"{method}/{seeds[0]}x{len(seeds)}"
+            running.append((process, label))
+            print(f"started {label}", flush=True)
         time.sleep(2.0)
         over = config.time_limit is not None and time.monotonic() - start > config.time_limit
         for process, name in list(running):
@@ -113,28 +130,34 @@ def launch(config: Run) -> None:
             queue.clear()
 
 
-def read_run(folder: Path) -> dict | None:
-    """Evaluation curve and wall clock of one run folder, from its TensorBoard events."""
+def read_runs(folder: Path) -> list[dict]:
+    """Evaluation curves and wall clock of the run(s) of one folder, from its TensorBoard events: one run, or each
+    group ``eval/group_<g>/`` of a stacked run (with ``"group"`` set)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = sorted(folder.glob("**/events.out.tfevents.*"))
     if not events:
-        return None
+        return []
     accumulator = EventAccumulator(str(events[-1].parent), size_guidance={"scalars": 0})
     accumulator.Reload()
     scalars = accumulator.Tags()["scalars"]
-    if "eval/success_rate" not in scalars:
-        return None
-    success = accumulator.Scalars("eval/success_rate")
-    returns = accumulator.Scalars("eval/mean_return")
-    summary_files = sorted(folder.glob("**/summary.json"))
-    return {
-        "steps": [event.step for event in success],
-        "success": [event.value for event in success],
-        "returns": [event.value for event in returns],
-        "wall": success[-1].wall_time - success[0].wall_time,
-        "complete": bool(summary_files),
-    }
+    groups = sorted(int(tag.split("/")[1].split("_")[1]) for tag in scalars
+                    if tag.startswith("eval/group_") and tag.endswith("/success_rate"))
+    prefixes = [(f"eval/group_{g}", g) for g in groups] if groups else [("eval", None)]
+    config_files = sorted(folder.glob("**/config.json"))
+    device = json.loads(config_files[-1].read_text())["env"]["device"] if config_files else "?"
+    complete = bool(sorted(folder.glob("**/summary.json")))
+    runs = []
+    for prefix, group in prefixes:
+        if f"{prefix}/success_rate" not in scalars:
+            continue
+        success = accumulator.Scalars(f"{prefix}/success_rate")
+        returns = accumulator.Scalars(f"{prefix}/mean_return")
+        runs.append({"steps": [event.step for event in success], "success": [event.value for event in success],
+                     "returns": [event.value for event in returns],
+                     "wall": success[-1].wall_time - success[0].wall_time, "complete": complete, "group": group,
+                     "device": device})
+    return runs
 
 
 def write_report(config: Report) -> None:
@@ -147,15 +170,16 @@ def write_report(config: Report) -> None:
     root, output = Path(config.runs), Path(config.output)
     results: dict[str, list[dict]] = {}
     for method in METHODS:
-        for seed_dir in sorted((root / method).glob("seed_*")):
-            run = read_run(seed_dir)
-            if run is not None:
-                results.setdefault(method, []).append(run | {"seed": int(seed_dir.name.split("_")[1])})
+        for seed_dir in sorted((root / method).glob("seed_*")) + sorted((root / method).glob("stack_*")):
+            first = seed_dir.name.split("_")[1].split("x")[0]
+            for run in read_runs(seed_dir):
+                seed = first if run["group"] is None else f"{first}.{run['group']}"
+                results.setdefault(method, []).append(run | {"seed": seed})
     figures = output.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     figure, axes = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
     rows = []
-    sac_median, sac_cap = None, None
+    baselines: dict[str, tuple[float, int]] = {}  # SAC method -> (median steps to solve, steps evaluated)
     for method, runs in results.items():
         # Runs share the evaluation grid; one that stopped early (solved, then 8 more evaluations) keeps its last
         # evaluation to the end of the longest run of its method.
@@ -173,8 +197,8 @@ def write_report(config: Report) -> None:
         # an unsolved seed counts as "later than every solved one": the median is finite while most seeds solved
         median = float(np.median([np.inf if step is None else step for step in solved]))
         cap = max(run["steps"][-1] for run in runs)
-        if method == "sac":
-            sac_median, sac_cap = median, cap
+        if method in BASELINES:
+            baselines[method] = (median, cap)
         rows.append((method, runs, solved, median))
     axes[0].axhline(THRESHOLD, color="grey", lw=0.8, ls="--")
     axes[0].set_ylabel(f"success rate (rolling {WINDOW})")
@@ -194,27 +218,33 @@ def write_report(config: Report) -> None:
         "",
         "![learning curves](figures/cart_stem_contact_learning_curves.png)",
         "",
-        "| method | seeds | steps to solve per seed | median | ratio to SAC | final success (mean) | evaluated up to "
-        "| wall-clock per run (mean) |",
-        "|---|---:|---|---:|---:|---:|---:|---:|",
+        "| method | seeds | steps to solve per seed | median | "
+        + "".join(f"ratio to {LABELS[b]} | " for b in baselines)
+        + "final success (mean) | evaluated up to | wall-clock per run (mean) | device |",
+        "|---|---:|---|---:|" + "---:|" * len(baselines) + "---:|---:|---:|---|",
     ]
     for method, runs, solved, median in rows:
         per_seed = ", ".join("–" if s is None else f"{s:,}" for s in solved)
-        if sac_median is None or not np.isfinite(median):
-            ratio = "–"
-        elif np.isfinite(sac_median):
-            ratio = f"{median / sac_median:.2f}"
-        else:  # SAC's median seed never solved: its steps to solve exceed the steps it was evaluated for
-            ratio = f"< {median / sac_cap:.2f}"
+        ratios = []
+        for sac_median, sac_cap in baselines.values():
+            if not np.isfinite(median):
+                ratios.append("–")
+            elif np.isfinite(sac_median):
+                ratios.append(f"{median / sac_median:.2f}")
+            else:  # SAC's median seed never solved: its steps to solve exceed the steps it was evaluated for
+                ratios.append(f"< {median / sac_cap:.2f}")
         final = np.mean([run["success"][-1] for run in runs])
         last = max(run["steps"][-1] for run in runs)
         wall = np.mean([run["wall"] for run in runs])
         shown = f"{median:,.0f}" if np.isfinite(median) else "–"
-        lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {shown} | {ratio} | {final:.2f} | {last:,} "
-                     f"| {wall / 60:.1f} min |")
+        devices = ", ".join(sorted({run["device"] for run in runs}))
+        lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {shown} | " + "".join(f"{r} | " for r in ratios)
+                     + f"{final:.2f} | {last:,} | {wall / 60:.1f} min | {devices} |")
     lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated; the median counts an unsolved "
-              "seed as later than every solved one. '< r': SAC's median seed did not solve within the steps it was "
-              "evaluated for, so the ratio is below r.", MARKERS[1]]
+              "seed as later than every solved one. '< r': that SAC's median seed did not solve within the steps it "
+              "was evaluated for, so the ratio is below r. A seed 'a.g' is run g of the stacked process of seed a. "
+              "Wall-clock: first to last evaluation of a process (a stacked process trains all its seeds at once).",
+              MARKERS[1]]
     section = "\n".join(lines)
     page = output.read_text() if output.exists() else ""
     if MARKERS[0] in page and MARKERS[1] in page:
@@ -224,7 +254,8 @@ def write_report(config: Report) -> None:
         page = (page.rstrip() + "\n\n" if page else "# Results\n\n") + section + "\n"
     output.write_text(page)
     (figures / "cart_stem_contact_comparison.json").write_text(json.dumps(
-        {method: [{k: run[k] for k in ("seed", "steps", "success", "returns", "wall", "complete")} for run in runs]
+        {method: [{k: run[k] for k in ("seed", "steps", "success", "returns", "wall", "complete", "device")}
+                  for run in runs]
          for method, runs in results.items()}))
     print("\n".join(lines))
 
