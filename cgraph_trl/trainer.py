@@ -165,7 +165,7 @@ def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int, sett
     buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
     the Adam moments and the buffers behind.
 
-    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2);
+    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2) when the graph has edges;
     ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (§5.4);
     ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes.
 
@@ -194,7 +194,9 @@ def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int, sett
         policy = EvaluatorPolicy(actor)
     else:
         raise ValueError(f"unknown agent kind {name!r}: expected 'internal', 'external' or 'evaluator'")
-    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=name != "external").to(device)
+    # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.
+    bootstrap = name != "external" and graph.max_degree > 1
+    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap).to(device)
     updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
                                 alpha_lr=settings.alpha_lr, tau=settings.tau)
     buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)
