@@ -165,7 +165,8 @@ def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int, sett
     buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
     the Adam moments and the buffers behind.
 
-    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2) when the graph has edges;
+    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2; when
+    the graph has edges);
     ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (§5.4);
     ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes.
 
