@@ -333,6 +333,9 @@ class GraphTrainer:
         >>> summary = trainer.train()  # doctest: +SKIP
     """
 
+    ROUND_CHUNK = 256
+    """Update rounds whose batches a CUDA-graph updater draws at once (bounds the GPU memory of the draw)."""
+
     def __init__(
         self,
         env: EnvBase,
@@ -452,24 +455,46 @@ class GraphTrainer:
         return out
 
     def _update(self, rounds: int) -> None:
-        """``rounds`` update rounds: one stacked SAC step of each agent kind per round, in the configured order."""
-        sums: dict[str, TensorDictBase] = {}
+        """``rounds`` update rounds: one stacked SAC step of each agent kind per round, in the configured order.
+
+        A CUDA-graph updater gets the round's batches drawn at once per kind (``sample_rounds``, in chunks of
+        :attr:`ROUND_CHUNK`): per-call sampling would cost more host time than the replayed update itself. The eager
+        path samples per update (the CPU's recorded curves stay reproducible). The CUDA path checks readiness on the
+        buffers' host-side lengths: no host sync between replays.
+        """
+        sums: dict[str, list[torch.Tensor]] = {}
+        metric_names: dict[str, list[str]] = {}
         ready_masks: dict[str, torch.Tensor] = {}
-        for _ in range(rounds):
+        done = 0
+        while done < rounds:
+            chunk = min(rounds - done, self.ROUND_CHUNK) if self.capture_updates else 1
             for kind in self.agents:
-                if len(kind.buffers) == 0:
-                    continue
-                batch, ready = kind.buffers.sample()
-                if not bool(ready.any()):
-                    continue
-                metrics = self._updater(kind, batch).update(batch, ready)
-                sums[kind.name] = metrics.clone() if kind.name not in sums else sums[kind.name] + metrics
+                if self.capture_updates:
+                    if not bool(kind.buffers.ready().any()):
+                        continue
+                    batches, ready = kind.buffers.sample_rounds(chunk)
+                    steps = [batches[r] for r in range(chunk)]
+                else:
+                    if len(kind.buffers) == 0:
+                        continue
+                    batch, ready = kind.buffers.sample()  # drawn before the check: the recorded CPU curves' order
+                    if not bool(ready.any()):
+                        continue
+                    steps = [batch]
+                for batch in steps:
+                    metrics = self._updater(kind, batch).update(batch, ready)
+                    if kind.name not in sums:
+                        metric_names[kind.name] = list(metrics.keys())
+                        sums[kind.name] = [metrics.get(name).clone() for name in metric_names[kind.name]]
+                    else:
+                        torch._foreach_add_(sums[kind.name], [metrics.get(name) for name in metric_names[kind.name]])
                 ready_masks[kind.name] = ready
+            done += chunk
         scalars = {}
-        for name, total in sums.items():
-            mean = total / rounds
+        for name, totals in sums.items():
+            means = dict(zip(metric_names[name], (total / rounds for total in totals), strict=True))
             for node in ready_masks[name].nonzero().flatten().tolist():
-                for metric, value in mean.items():
+                for metric, value in means.items():
                     scalars[f"loss/{name}/node_{node}/{metric}"] = value[node]
         self._log(scalars)
 

@@ -121,6 +121,26 @@ class NodeReplayBuffers:
         batch = torch.stack([sample if sample is not None else template.clone().zero_() for sample in samples], dim=0)
         return batch, lengths.to(self.device) > self.batch_size
 
+    def sample_rounds(self, rounds: int) -> tuple[TensorDictBase, torch.Tensor]:
+        """``rounds`` batches at once, TensorDict [rounds, num_nodes, batch_size], and ``ready`` [num_nodes]: the
+        distribution of ``rounds`` calls of :meth:`sample` (uniform with replacement, independent draws), with one
+        draw per node instead of one per node and round (what bounds a CUDA-graph update loop otherwise).
+
+        Raises:
+            ValueError: If every buffer is empty, or ``rounds`` is not a positive integer.
+        """
+        if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+            raise ValueError(f"rounds must be a positive integer, got {rounds!r}.")
+        lengths = self.lengths()
+        if int(lengths.sum()) == 0:
+            raise ValueError("NodeReplayBuffers.sample_rounds: every buffer is empty.")
+        size = rounds * self.batch_size
+        samples = [buffer.sample(size) if len(buffer) else None for buffer in self.buffers]
+        template = next(sample for sample in samples if sample is not None)
+        batch = torch.stack([sample if sample is not None else template.clone().zero_() for sample in samples], dim=0)
+        return batch.reshape(self.num_nodes, rounds, self.batch_size).transpose(0, 1), lengths.to(self.device) > \
+            self.batch_size
+
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Contents (only the filled part, in storage order), writer cursors and generator states of every node."""

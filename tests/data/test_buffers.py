@@ -88,3 +88,18 @@ def test_bad_input_is_rejected():
         buffers.extend(transitions([1], [2]))
     with pytest.raises(ValueError, match="flat"):
         buffers.extend(transitions([1, 2], [0, 0]).reshape(1, 2))
+
+
+def test_sample_rounds_draws_every_rounds_batch_from_each_nodes_own_data():
+    """sample_rounds(R): [R, K, B] with row k only from node k's transitions, independent rounds, the ready mask of
+    sample(), and a clear error for R = 0."""
+    buffers = NodeReplayBuffers(2, capacity=100, batch_size=4, seed=0)
+    node = torch.tensor([0] * 10 + [1] * 3)
+    buffers.extend(TensorDict({"node": node, "value": torch.arange(13.0)}, [13]))
+    batches, ready = buffers.sample_rounds(50)
+    assert batches.batch_size == torch.Size([50, 2, 4]) and ready.tolist() == [True, False]
+    assert bool((batches["node"][:, 0] == 0).all()) and bool((batches["node"][:, 1] == 1).all())
+    assert set(batches["value"][:, 0].flatten().tolist()) == set(range(10))  # 200 draws cover node 0's 10 values
+    assert not torch.equal(batches["value"][0], batches["value"][1])
+    with pytest.raises(ValueError, match="rounds must be a positive integer"):
+        buffers.sample_rounds(0)
