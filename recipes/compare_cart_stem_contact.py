@@ -160,6 +160,35 @@ def read_runs(folder: Path) -> list[dict]:
     return runs
 
 
+SWAPS = {"qp_node_1": "QP in node 1 (free)", "qp_nodes_0_2": "QP in nodes 0 and 2 (contact)",
+         "qp_all_nodes": "QP in every node"}
+
+
+def transfer_lines(root: Path) -> list[str]:
+    """The transfer experiment of every finished graph (SAC internal) run, from its summary.json: the change of mean
+    return when its internal agents are swapped for QP agents, per seed and on average."""
+    results, episodes = {}, set()
+    for summary_file in sorted((root / "graph").glob("seed_*/**/summary.json")):
+        summary = json.loads(summary_file.read_text())
+        if "transfer" in summary:
+            results[summary["seed"]] = summary["transfer"]
+            episodes.add(json.loads((summary_file.parent / "config.json").read_text())["transfer_episodes"])
+    if not results:
+        return []
+    seeds = sorted(results)
+    count = " or ".join(f"{n:,}" for n in sorted(episodes))
+    lines = ["", f"Transfer (graph with SAC internal agents, each seed's final agent, {count} fixed episodes): "
+             "change of the mean return when the internal agents of the listed nodes are replaced by QP agents "
+             "(Selector, Evaluators, external agents unchanged).", "",
+             "| swap | " + " | ".join(f"seed {seed}" for seed in seeds) + " | mean | mean of \\|change\\| |",
+             "|---|" + "---:|" * (len(seeds) + 2)]
+    for key, label in SWAPS.items():
+        changes = [results[seed][key]["return_change_percent"] for seed in seeds]
+        lines.append(f"| {label} | " + " | ".join(f"{c:+.2f} %" for c in changes)
+                     + f" | {np.mean(changes):+.2f} % | {np.mean(np.abs(changes)):.2f} % |")
+    return lines
+
+
 def write_report(config: Report) -> None:
     """Aggregates the runs into learning curves (PNG) and a markdown table."""
     import matplotlib
@@ -240,6 +269,7 @@ def write_report(config: Report) -> None:
         devices = ", ".join(sorted({run["device"] for run in runs}))
         lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {shown} | " + "".join(f"{r} | " for r in ratios)
                      + f"{final:.2f} | {last:,} | {wall / 60:.1f} min | {devices} |")
+    lines += transfer_lines(root)
     lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated; the median counts an unsolved "
               "seed as later than every solved one. '< r': that SAC's median seed did not solve within the steps it "
               "was evaluated for, so the ratio is below r. A seed 'a.g' is run g of the stacked process of seed a. "
