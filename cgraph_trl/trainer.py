@@ -703,6 +703,11 @@ class GraphTrainer:
     def _load_env_state(env: EnvBase, state: Mapping[str, Any]) -> None:
         env.load_state_dict(_like(env.state_dict(), state))
 
+    def _cuda_rng_state(self) -> torch.Tensor | None:
+        """The CUDA generator state of a CUDA env's device (the policies sample there), else None."""
+        device = torch.device(self.base_env.device)
+        return torch.cuda.get_rng_state(device) if device.type == "cuda" else None
+
     def state_dict(self) -> dict[str, Any]:
         """Everything a resumed run needs to continue the same curve (see the module docstring)."""
         return {
@@ -723,7 +728,7 @@ class GraphTrainer:
             "env": self._env_state(self.base_env),
             "carrier": self.collector._carrier.clone(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002 (global stream)
-                    "python": random.getstate()},
+                    "python": random.getstate(), "cuda": self._cuda_rng_state()},
             "logger": self.logger.state_dict() if self.logger is not None else None,
         }
 
@@ -758,8 +763,10 @@ class GraphTrainer:
             kind.buffers.load_state_dict(saved["buffers"])
         self.router.load_state_dict(state["router"])
         self._load_env_state(self.base_env, state["env"])
-        self.collector._carrier.update(state["carrier"])
+        self.collector._carrier.update(state["carrier"].to(self.base_env.device))
         torch.set_rng_state(state["rng"]["torch"])
+        if state["rng"].get("cuda") is not None and self._cuda_rng_state() is not None:
+            torch.cuda.set_rng_state(state["rng"]["cuda"], torch.device(self.base_env.device))
         np.random.set_state(state["rng"]["numpy"])  # noqa: NPY002 (the global stream a recipe seeds)
         random.setstate(state["rng"]["python"])
         if self.logger is not None and state["logger"] is not None:

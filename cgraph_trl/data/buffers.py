@@ -11,6 +11,7 @@ every node's batch the same size, so the node batches stack.
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import torch
@@ -166,4 +167,15 @@ class NodeReplayBuffers:
             if node["data"] is not None:
                 buffer.extend(node["data"].to(self.device))
             buffer.writer.load_state_dict(node["writer"])
-            generator.set_state(node["generator"])
+            _restore_generator(generator, node["generator"])
+
+
+def _restore_generator(generator: torch.Generator, state: torch.Tensor) -> None:
+    """Sets a generator to a saved state; a state saved on another device type (a CUDA Philox state loaded into a
+    CPU Mersenne-Twister generator, or back) cannot be set, so the generator is seeded from it instead: a checkpoint
+    moved across devices continues with the same sampling distribution, not the same draws."""
+    try:
+        generator.set_state(state)
+    except RuntimeError:
+        digest = hashlib.sha256(state.cpu().numpy().tobytes()).digest()
+        generator.manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))

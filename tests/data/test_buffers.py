@@ -103,3 +103,18 @@ def test_sample_rounds_draws_every_rounds_batch_from_each_nodes_own_data():
     assert not torch.equal(batches["value"][0], batches["value"][1])
     with pytest.raises(ValueError, match="rounds must be a positive integer"):
         buffers.sample_rounds(0)
+
+
+def test_a_generator_state_of_another_device_type_seeds_the_generator_instead():
+    """A saved state that a CPU generator cannot take (here a Philox-sized state, as CUDA saves) still loads: the
+    generator is seeded from it, deterministically."""
+    buffers = NodeReplayBuffers(1, capacity=10, batch_size=2, seed=0)
+    buffers.extend(TensorDict({"node": torch.zeros(5, dtype=torch.long), "value": torch.arange(5.0)}, [5]))
+    state = buffers.state_dict()
+    state["nodes"][0]["generator"] = torch.arange(16, dtype=torch.uint8)
+    draws = []
+    for _ in range(2):
+        restored = NodeReplayBuffers(1, capacity=10, batch_size=2, seed=1)
+        restored.load_state_dict(state)
+        draws.append(restored.sample()[0]["value"])
+    assert torch.equal(draws[0], draws[1])
