@@ -45,6 +45,9 @@ BASELINES = ("sac", "sac-sb3")
 """The methods a ratio is taken to (the paper's SAC anchor, 140k, is the SB3-settings run)."""
 LABELS = {"sac": "SAC", "sac-sb3": "SAC (SB3 settings)", "graph": "graph (SAC internal)", "graph-qp": "graph + QP"}
 WINDOW, THRESHOLD = 8, 0.9
+LOWER_BAR = 0.5
+"""A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a
+measured ratio (not the paper's criterion, reported as such)."""
 MARKERS = ("<!-- comparison:start -->", "<!-- comparison:end -->")
 
 
@@ -172,7 +175,8 @@ def transfer_lines(root: Path) -> list[str]:
         summary = json.loads(summary_file.read_text())
         if "transfer" in summary:
             results[summary["seed"]] = summary["transfer"]
-            episodes.add(json.loads((summary_file.parent / "config.json").read_text())["transfer_episodes"])
+            # a config written before the field existed resumed with the recipe's default, 1,000
+            episodes.add(json.loads((summary_file.parent / "config.json").read_text()).get("transfer_episodes", 1000))
     if not results:
         return []
     seeds = sorted(results)
@@ -187,6 +191,24 @@ def transfer_lines(root: Path) -> list[str]:
         lines.append(f"| {label} | " + " | ".join(f"{c:+.2f} %" for c in changes)
                      + f" | {np.mean(changes):+.2f} % | {np.mean(np.abs(changes)):.2f} % |")
     return lines
+
+
+def steps_to_reach(runs: list[dict], threshold: float) -> tuple[list[int | None], float]:
+    """Per-seed steps to a rolling success of ``threshold`` and their median, an unsolved seed counting as later
+    than every solved one (so the median is finite while most seeds reach it)."""
+    reached = [steps_to_solve(run["steps"], run["success"], window=WINDOW, threshold=threshold) for run in runs]
+    return reached, float(np.median([np.inf if step is None else step for step in reached]))
+
+
+def ratio_text(median: float, baseline: tuple[float, int]) -> str:
+    """median / the baseline's median; a bound "< r" when the baseline's median seed never got there within the
+    steps it was evaluated for; "–" when this method's median did not."""
+    base_median, base_cap = baseline
+    if not np.isfinite(median):
+        return "–"
+    if np.isfinite(base_median):
+        return f"{median / base_median:.2f}"
+    return f"< {median / base_cap:.2f}"
 
 
 def write_report(config: Report) -> None:
@@ -209,6 +231,7 @@ def write_report(config: Report) -> None:
     figure, axes = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
     rows = []
     baselines: dict[str, tuple[float, int]] = {}  # SAC method -> (median steps to solve, steps evaluated)
+    lower_baselines: dict[str, tuple[float, int]] = {}  # the same at LOWER_BAR
     for method, runs in results.items():
         # Runs share the evaluation grid; one that stopped early (solved, then 8 more evaluations) keeps its last
         # evaluation to the end of the longest run of its method.
@@ -222,13 +245,13 @@ def write_report(config: Report) -> None:
                 mean, spread = np.nanmean(curves, 0), np.nanstd(curves, 0)
             axis.plot(steps, mean, label=f"{LABELS[method]} ({len(runs)} seeds)")
             axis.fill_between(steps, mean - spread, mean + spread, alpha=0.2)
-        solved = [steps_to_solve(run["steps"], run["success"], window=WINDOW, threshold=THRESHOLD) for run in runs]
-        # an unsolved seed counts as "later than every solved one": the median is finite while most seeds solved
-        median = float(np.median([np.inf if step is None else step for step in solved]))
+        solved, median = steps_to_reach(runs, THRESHOLD)
+        reached, lower_median = steps_to_reach(runs, LOWER_BAR)
         cap = max(run["steps"][-1] for run in runs)
         if method in BASELINES:
             baselines[method] = (median, cap)
-        rows.append((method, runs, solved, median))
+            lower_baselines[method] = (lower_median, cap)
+        rows.append((method, runs, solved, median, reached, lower_median))
     axes[0].axhline(THRESHOLD, color="grey", lw=0.8, ls="--")
     axes[0].set_ylabel(f"success rate (rolling {WINDOW})")
     axes[1].set_ylabel(f"return (rolling {WINDOW})")
@@ -252,16 +275,9 @@ def write_report(config: Report) -> None:
         + "final success (mean) | evaluated up to | wall-clock per run (mean) | device |",
         "|---|---:|---|---:|" + "---:|" * len(baselines) + "---:|---:|---:|---|",
     ]
-    for method, runs, solved, median in rows:
+    for method, runs, solved, median, _, _ in rows:
         per_seed = ", ".join("–" if s is None else f"{s:,}" for s in solved)
-        ratios = []
-        for sac_median, sac_cap in baselines.values():
-            if not np.isfinite(median):
-                ratios.append("–")
-            elif np.isfinite(sac_median):
-                ratios.append(f"{median / sac_median:.2f}")
-            else:  # SAC's median seed never solved: its steps to solve exceed the steps it was evaluated for
-                ratios.append(f"< {median / sac_cap:.2f}")
+        ratios = [ratio_text(median, baseline) for baseline in baselines.values()]
         final = np.mean([run["success"][-1] for run in runs])
         last = max(run["steps"][-1] for run in runs)
         wall = np.mean([run["wall"] for run in runs])
@@ -269,6 +285,15 @@ def write_report(config: Report) -> None:
         devices = ", ".join(sorted({run["device"] for run in runs}))
         lines.append(f"| {LABELS[method]} | {len(runs)} | {per_seed} | {shown} | " + "".join(f"{r} | " for r in ratios)
                      + f"{final:.2f} | {last:,} | {wall / 60:.1f} min | {devices} |")
+    lines += ["", f"Steps to a rolling success of {LOWER_BAR} (a lower bar than the paper's criterion, for the methods "
+              "that do not solve within their cap):", "",
+              "| method | per seed | median |" + "".join(f" ratio to {LABELS[b]} |" for b in lower_baselines),
+              "|---|---|---:|" + "---:|" * len(lower_baselines)]
+    for method, _, _, _, reached, lower_median in rows:
+        per_seed = ", ".join("–" if s is None else f"{s:,}" for s in reached)
+        shown = f"{lower_median:,.0f}" if np.isfinite(lower_median) else "–"
+        lines.append(f"| {LABELS[method]} | {per_seed} | {shown} |"
+                     + "".join(f" {ratio_text(lower_median, b)} |" for b in lower_baselines.values()))
     lines += transfer_lines(root)
     lines += ["", "'–': not solved (rolling success < 0.9) within the steps evaluated; the median counts an unsolved "
               "seed as later than every solved one. '< r': that SAC's median seed did not solve within the steps it "
