@@ -340,13 +340,17 @@ def new_run_dir(root: str | Path, recipe: str) -> Path:
 
 
 def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path | None = None,
-             ) -> tuple[Path, Any, dict[str, Any] | None]:
+             extend_to: int | None = None) -> tuple[Path, Any, dict[str, Any] | None]:
     """Starts a run folder, or reopens one to resume.
 
     A new run gets ``<root>/<recipe>/<timestamp>/`` and its ``config.json``. With ``resume`` (a run folder or its
     ``checkpoint.pt``), the run's own ``config.json`` replaces ``config`` (so the resumed run is the same
     experiment; its ``resume`` field is set to the checkpoint) and the checkpoint is loaded (a trusted file: it is
-    unpickled).
+    unpickled). ``extend_to`` raises the resumed run's cap (``config.collector.total_frames``) to continue a run
+    that reached it; the new cap is written to its ``config.json``.
+
+    Raises:
+        ValueError: If there is no checkpoint to resume, or ``extend_to`` is given without ``resume`` or lowers the cap.
 
     Returns:
         The run folder, the config to use, and the checkpoint state (None for a new run).
@@ -354,6 +358,8 @@ def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path |
     import dataclasses
 
     if resume is None:
+        if extend_to is not None:
+            raise ValueError("extend_to raises the cap of a resumed run: pass resume too")
         run_dir = new_run_dir(root, recipe)
         save_config(run_dir / "config.json", config)
         return run_dir, config, None
@@ -362,6 +368,12 @@ def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path |
     if not checkpoint.is_file():
         raise ValueError(f"cannot resume: no checkpoint at {checkpoint}")
     config = dataclasses.replace(load_config(type(config), run_dir / "config.json"), resume=str(checkpoint))
+    if extend_to is not None:
+        cap = config.collector.total_frames
+        if extend_to < cap:
+            raise ValueError(f"extend_to={extend_to} would lower the run's cap of {cap} training env steps")
+        config = dataclasses.replace(config, collector=dataclasses.replace(config.collector, total_frames=extend_to))
+        save_config(run_dir / "config.json", config)
     return run_dir, config, torch.load(checkpoint, weights_only=False)
 
 

@@ -114,6 +114,8 @@ class Config:
     """external relabelling rewards (step, success, failure)"""
     resume: str | None = None
     """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
+    extend_to: int | None = None
+    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     collector: CollectorConfig = dataclasses.field(default_factory=lambda: CollectorConfig(total_frames=60_000))
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
@@ -202,7 +204,8 @@ def transfer_experiment(config: Config, graph: ConfigurationGraph, selector, pol
 def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding
     root = Path(config.logger.root) if config.logger.root else Path(__file__).resolve().parents[1] / "runs"
-    run_dir, config, state = open_run(RECIPE, config, root=root, resume=config.resume)
+    run_dir, config, state = open_run(RECIPE, config, root=root, resume=config.resume,
+                                      extend_to=config.extend_to)
     seed_everything(config.seed)
     device, qp = config.env.device, config.internal == "qp"
 

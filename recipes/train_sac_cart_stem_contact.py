@@ -90,6 +90,8 @@ class Config:
     """baseline settings: the graph method's internal agents, or the reference's SB3 run"""
     resume: str | None = None
     """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
+    extend_to: int | None = None
+    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     collector: CollectorConfig = dataclasses.field(default_factory=lambda: CollectorConfig(total_frames=250_000))
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
@@ -120,7 +122,8 @@ def single_node(observation: torch.Tensor) -> torch.Tensor:
 def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding
     root = Path(config.logger.root) if config.logger.root else Path(__file__).resolve().parents[1] / "runs"
-    run_dir, config, state = open_run(RECIPE, resolve_preset(config), root=root, resume=config.resume)
+    run_dir, config, state = open_run(RECIPE, resolve_preset(config), root=root, resume=config.resume,
+                                      extend_to=config.extend_to)
     seed_everything(config.seed)
     device = config.env.device
 

@@ -58,6 +58,14 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert json.loads((run_dir / "summary.json").read_text()) == summary
 
+    extended = _run("train_graph_cart_stem_contact.py", "--resume", str(run_dir), "--extend-to", "140")
+    assert extended.returncode == 0, extended.stderr[-3000:]
+    longer = json.loads((run_dir / "summary.json").read_text())
+    assert longer["frames"] == 140 and longer["eval_steps"][:2] == [60, 100]
+    assert json.loads((run_dir / "config.json").read_text())["collector"]["total_frames"] == 140
+    lowered = _run("train_graph_cart_stem_contact.py", "--resume", str(run_dir), "--extend-to", "100")
+    assert lowered.returncode != 0 and "would lower the run's cap of 140" in lowered.stderr
+
 
 def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     """A 100-step SAC run with the sb3 preset records batch 200 and 5 updates per step in its resolved config."""
