@@ -367,8 +367,8 @@ class GraphTrainer:
         if capture_updates and device.type != "cuda":
             raise ValueError(f"capture_updates needs a CUDA env, got device {device}")
         self.base_env, self.base_eval_env = env, eval_env
-        self.env = TransformedEnv(env, Compose(InitTracker(), controller.make_primer()))
-        self.eval_env = TransformedEnv(eval_env, Compose(InitTracker(), controller.make_primer()))
+        self.env = TransformedEnv(env, Compose(InitTracker(), controller.make_primer(env.device)))
+        self.eval_env = TransformedEnv(eval_env, Compose(InitTracker(), controller.make_primer(eval_env.device)))
         self.controller = controller
         self.router = router
         self.agents = list(agents)
@@ -420,7 +420,8 @@ class GraphTrainer:
     def _route(self, steps: TensorDictBase, *, store_evaluator: bool) -> dict[str, int]:
         """Feeds the router step by step in time order and extends every kind's buffers once."""
         n, horizon = steps.shape
-        steps.set("store_evaluator", torch.full((n, horizon), store_evaluator, dtype=torch.bool))
+        steps.set("store_evaluator", torch.full((n, horizon), store_evaluator, dtype=torch.bool,
+                                                device=steps.get("node").device))
         routed: dict[str, list[TensorDictBase]] = {kind.name: [] for kind in self.agents}
         # Episode statistics stay on the env's device: sums, no per-step host copy.
         finished = torch.zeros((), device=self.episode_return.device)

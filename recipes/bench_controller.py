@@ -53,7 +53,7 @@ def controller_rate(config: Config, num_envs: int) -> float:
     base = CartStemContactEnv(num_envs, device=config.device, seed=0)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [policies["internal"]] * 3,
                                         [policies["external"]] * 3, action_spec=base.action_spec).to(config.device)
-    env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer()))
+    env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
     state: TensorDict = env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         for _ in range(10):

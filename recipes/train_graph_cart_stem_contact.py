@@ -192,7 +192,7 @@ def transfer_experiment(config: Config, graph: ConfigurationGraph, selector, pol
         for name, nodes in swaps.items()}
     base = CartStemContactEnv(config.transfer_episodes, device=config.env.device, reset_mode=config.env.reset_mode,
                               linearisation=True, seed=0)
-    env = TransformedEnv(base, Compose(InitTracker(), controllers["learned"].make_primer()))
+    env = TransformedEnv(base, Compose(InitTracker(), controllers["learned"].make_primer(base.device)))
     results = {name: evaluate_controller(controller, env, seed=TRANSFER_SEED, max_steps=base.max_episode_steps)[0]
                for name, controller in controllers.items()}
     learned = results["learned"]["mean_return"]

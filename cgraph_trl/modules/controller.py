@@ -170,14 +170,15 @@ class HierarchicalController(TensorDictModuleBase):
         option_keys = {*OPTION_KEYS, *self._carried}
         return {"node", "node_probs", "action", *_EVALUATOR_KEYS, *option_keys, *(("next", *k) for k in option_keys)}
 
-    def _option_specs(self) -> dict:
+    def _option_specs(self, device: torch.device | str | None = None) -> dict:
         return {
-            **{key: spec.clone() for key, spec in self._carried.items()},
-            ("option", "active"): Categorical(2, shape=(), dtype=torch.bool),
-            ("option", "start_node"): Unbounded(shape=(), dtype=torch.long),
-            ("option", "goal"): Unbounded(shape=(), dtype=torch.long),
-            ("option", "steps"): Unbounded(shape=(), dtype=torch.long),
-            ("option", "probs"): Unbounded(shape=(self.max_degree,)),
+            **{key: spec.clone().to(device) if device is not None else spec.clone()
+               for key, spec in self._carried.items()},
+            ("option", "active"): Categorical(2, shape=(), dtype=torch.bool, device=device),
+            ("option", "start_node"): Unbounded(shape=(), dtype=torch.long, device=device),
+            ("option", "goal"): Unbounded(shape=(), dtype=torch.long, device=device),
+            ("option", "steps"): Unbounded(shape=(), dtype=torch.long, device=device),
+            ("option", "probs"): Unbounded(shape=(self.max_degree,), device=device),
         }
 
     def _output_spec(self) -> Composite:
@@ -195,13 +196,14 @@ class HierarchicalController(TensorDictModuleBase):
             specs[("next", *key)] = spec.clone()
         return Composite(specs)
 
-    def make_primer(self) -> TensorDictPrimer:
+    def make_primer(self, device: torch.device | str | None = None) -> TensorDictPrimer:
         """A ``TensorDictPrimer`` declaring the option keys in the env's specs (zeros = no option) at reset.
 
         Append it (after an ``InitTracker``) to the training and evaluation envs, so that ``step_mdp`` carries
         ``("next", "option", ...)`` to the next step and partial resets clear the option of the reset envs.
+        ``device``: the env's (the primer makes its zeros there; torchrl does not move them to the env's device).
         """
-        return TensorDictPrimer(self._option_specs(), expand_specs=True)
+        return TensorDictPrimer(self._option_specs(device), expand_specs=True)
 
     # ------------------------------------------------------------------ counters
     def _register_counters(self) -> None:
