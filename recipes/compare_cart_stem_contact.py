@@ -174,7 +174,8 @@ def transfer_lines(root: Path) -> list[str]:
     for summary_file in sorted((root / "graph").glob("seed_*/**/summary.json")):
         summary = json.loads(summary_file.read_text())
         if "transfer" in summary:
-            results[summary["seed"]] = summary["transfer"]
+            results[summary["seed"]] = summary["transfer"] | {"frames": summary["frames"],
+                                                               "success": summary["final_success_rate"]}
             # a config written before the field existed resumed with the recipe's default, 1,000
             episodes.add(json.loads((summary_file.parent / "config.json").read_text()).get("transfer_episodes", 1000))
     if not results:
@@ -185,7 +186,9 @@ def transfer_lines(root: Path) -> list[str]:
              "change of the mean return when the internal agents of the listed nodes are replaced by QP agents "
              "(Selector, Evaluators, external agents unchanged).", "",
              "| swap | " + " | ".join(f"seed {seed}" for seed in seeds) + " | mean | mean of \\|change\\| |",
-             "|---|" + "---:|" * (len(seeds) + 2)]
+             "|---|" + "---:|" * (len(seeds) + 2),
+             "| (trained env steps; own success rate) | " + " | ".join(
+                 f"{results[seed]['frames']:,}; {results[seed]['success']:.2f}" for seed in seeds) + " | | |"]
     for key, label in SWAPS.items():
         changes = [results[seed][key]["return_change_percent"] for seed in seeds]
         lines.append(f"| {label} | " + " | ".join(f"{c:+.2f} %" for c in changes)
