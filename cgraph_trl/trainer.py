@@ -221,6 +221,11 @@ def steps_to_solve(steps: Sequence[int], success_rates: Sequence[float], *, wind
     return None
 
 
+def _as_row(value: Any) -> list:
+    """A per-group record as a list; a one-run trainer's checkpoint from before groups holds the bare value."""
+    return list(value) if isinstance(value, list | tuple) else [value]
+
+
 def _host_copy(value: Any) -> Any:
     """Copies a (nested) env state to host memory: Warp arrays and tensors become numpy/CPU tensors."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
@@ -461,7 +466,8 @@ class GraphTrainer:
         A CUDA-graph updater gets the round's batches drawn at once per kind (``sample_rounds``, in chunks of
         :attr:`ROUND_CHUNK`): per-call sampling would cost more host time than the replayed update itself. The eager
         path samples per update (the CPU's recorded curves stay reproducible). The CUDA path checks readiness on the
-        buffers' host-side lengths: no host sync between replays.
+        buffers' host-side lengths: no host sync between replays. Within a chunk it runs each kind's steps in turn
+        rather than round by round: no kind's loss reads another kind's networks, so the updates are the same.
         """
         sums: dict[str, list[torch.Tensor]] = {}
         metric_names: dict[str, list[str]] = {}
@@ -474,15 +480,15 @@ class GraphTrainer:
                     if not bool(kind.buffers.ready().any()):
                         continue
                     batches, ready = kind.buffers.sample_rounds(chunk)
-                    steps = [batches[r] for r in range(chunk)]
+                    batches = [batches[r] for r in range(chunk)]
                 else:
                     if len(kind.buffers) == 0:
                         continue
                     batch, ready = kind.buffers.sample()  # drawn before the check: the recorded CPU curves' order
                     if not bool(ready.any()):
                         continue
-                    steps = [batch]
-                for batch in steps:
+                    batches = [batch]
+                for batch in batches:
                     metrics = self._updater(kind, batch).update(batch, ready)
                     if kind.name not in sums:
                         metric_names[kind.name] = list(metrics.keys())
@@ -741,14 +747,13 @@ class GraphTrainer:
         self.next_checkpoint = state["next_checkpoint"]
         evaluations = state["evaluations"]
         # checkpoints of one-run trainers before groups existed hold floats and one solved step
-        solved = evaluations["solved_at"]
-        solved = list(solved) if isinstance(solved, list | tuple) else [solved]
+        solved = _as_row(evaluations["solved_at"])
         if len(solved) != self.groups:
             raise ValueError(f"the checkpoint holds {len(solved)} runs, this trainer has groups={self.groups}")
         self.solved_at = solved
         self.eval_steps_log = list(evaluations["steps"])
-        self.eval_success = [list(row) if isinstance(row, list | tuple) else [row] for row in evaluations["success"]]
-        self.eval_returns = [list(row) if isinstance(row, list | tuple) else [row] for row in evaluations["returns"]]
+        self.eval_success = [_as_row(row) for row in evaluations["success"]]
+        self.eval_returns = [_as_row(row) for row in evaluations["returns"]]
         self.last_eval = dict(state.get("last_eval", {}))  # older checkpoints lack it
         self.episode_return = state["episode_return"].to(self.episode_return.device).clone()
         self.evaluator_choices = state["evaluator_choices"].clone()

@@ -107,8 +107,8 @@ def launch(config: Run) -> None:
     while queue or running:
         while queue and len(running) < config.jobs:
             method, seeds = queue.pop(0)
-            name = f"seed_{seeds[0]}" if len(seeds) == 1 else f"stack_{seeds[0]}x{len(seeds)}"
-            root = Path(config.root) / method / name
+            tag = str(seeds[0]) if len(seeds) == 1 else f"{seeds[0]}x{len(seeds)}"
+            root = Path(config.root) / method / f"{'seed' if len(seeds) == 1 else 'stack'}_{tag}"
             root.mkdir(parents=True, exist_ok=True)
             script, *flags = METHODS[method]
             stacking = ["--stack", str(len(seeds))] if len(seeds) > 1 else []
@@ -118,9 +118,8 @@ def launch(config: Run) -> None:
                        "--logger.root", str(root), "--logger.no-progress"]
             with open(root / "log.txt", "w") as log:  # the child keeps its own handle
                 process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-            label = f"{method}/{seeds[0]}" if len(seeds) == 1 else f"{method}/{seeds[0]}x{len(seeds)}"
-            running.append((process, label))
-            print(f"started {label}", flush=True)
+            running.append((process, f"{method}/{tag}"))
+            print(f"started {method}/{tag}", flush=True)
         time.sleep(2.0)
         over = config.time_limit is not None and time.monotonic() - start > config.time_limit
         for process, name in list(running):

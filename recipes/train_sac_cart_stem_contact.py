@@ -167,10 +167,12 @@ def main(config: Config) -> dict:
     logger.close()
     summary = {"recipe": RECIPE, "run_dir": str(run_dir), "seed": config.seed, "preset": config.preset,
                "stack": runs, **summary}
-    for folder, run_summary in ([(run_dir / f"run_{g}", s) for g, s in enumerate(summary["groups"])] if runs > 1
-                                else [(run_dir, summary)]):
-        write_run_outputs(folder, run_summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
-    if runs > 1:
+    curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
+    if runs == 1:
+        write_run_outputs(run_dir, summary, **curve)
+    else:
+        for group, run_summary in enumerate(summary["groups"]):
+            write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
         write_summary(run_dir / "summary.json", summary)
     print(json.dumps(summary, indent=2))
     return summary

@@ -114,13 +114,7 @@ class NodeReplayBuffers:
         Raises:
             ValueError: If every buffer is empty.
         """
-        lengths = self.lengths()
-        if int(lengths.sum()) == 0:
-            raise ValueError("NodeReplayBuffers.sample: every buffer is empty.")
-        samples = [buffer.sample() if len(buffer) else None for buffer in self.buffers]
-        template = next(sample for sample in samples if sample is not None)
-        batch = torch.stack([sample if sample is not None else template.clone().zero_() for sample in samples], dim=0)
-        return batch, lengths.to(self.device) > self.batch_size
+        return self._draw(self.batch_size)
 
     def sample_rounds(self, rounds: int) -> tuple[TensorDictBase, torch.Tensor]:
         """``rounds`` batches at once, TensorDict [rounds, num_nodes, batch_size], and ``ready`` [num_nodes]: the
@@ -132,15 +126,18 @@ class NodeReplayBuffers:
         """
         if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
             raise ValueError(f"rounds must be a positive integer, got {rounds!r}.")
+        batch, ready = self._draw(rounds * self.batch_size)
+        return batch.reshape(self.num_nodes, rounds, self.batch_size).transpose(0, 1), ready
+
+    def _draw(self, size: int) -> tuple[TensorDictBase, torch.Tensor]:
+        """``size`` transitions per node, stacked [num_nodes, size] (zeros for an empty node), and ``ready``."""
         lengths = self.lengths()
         if int(lengths.sum()) == 0:
-            raise ValueError("NodeReplayBuffers.sample_rounds: every buffer is empty.")
-        size = rounds * self.batch_size
+            raise ValueError("NodeReplayBuffers.sample: every buffer is empty.")
         samples = [buffer.sample(size) if len(buffer) else None for buffer in self.buffers]
         template = next(sample for sample in samples if sample is not None)
         batch = torch.stack([sample if sample is not None else template.clone().zero_() for sample in samples], dim=0)
-        return batch.reshape(self.num_nodes, rounds, self.batch_size).transpose(0, 1), lengths.to(self.device) > \
-            self.batch_size
+        return batch, lengths.to(self.device) > self.batch_size
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:

@@ -68,6 +68,11 @@ class AttentionSelector(TensorDictModuleBase):
         self.in_keys = [observation_key]
         self.out_keys = [node_key, probs_key]
 
+    @property
+    def num_nodes(self) -> int:
+        """Number of nodes (the graph's), as every Selector exposes."""
+        return self.graph.num_nodes
+
     def logits(self, observation: torch.Tensor) -> torch.Tensor:
         """Attention logits F(s) h^T / sqrt(d), shape [*B, num_nodes], for observations [*B, obs_dim]."""
         return self.encoder(observation) @ self.graph.identifiers.T * self.scale
@@ -150,7 +155,7 @@ class BlockSelector(TensorDictModuleBase):
             raise ValueError(f"groups must be a positive integer, got {groups!r}")
         self.inner = inner
         self.groups = groups
-        self.nodes_per_group = int(inner.num_nodes if hasattr(inner, "num_nodes") else inner.graph.num_nodes)
+        self.nodes_per_group = int(inner.num_nodes)
         self.num_nodes = groups * self.nodes_per_group
         self.node_key, self.probs_key = inner.node_key, inner.probs_key
         self.in_keys = list(inner.in_keys)
