@@ -147,6 +147,8 @@ class GraphTask:
         env_options: A dataclass of the task-specific environment options (passed to ``make_env`` as keywords),
             or None; recipes take them as ``--env.options key=value``.
         defaults: Recipe defaults of this task (e.g. ``{"internal": "qp", "total_frames": 60_000}``).
+        gym_id: The Gymnasium id of the single-environment face (for off-the-shelf agents such as
+            Stable-Baselines3), or None.
         docs: The task's documentation page, relative to the repository (``docs/envs/<name>.md``).
     """
 
@@ -166,6 +168,7 @@ class GraphTask:
     positions_label: str = "position"
     env_options: type | None = None
     defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    gym_id: str | None = None
     docs: str = ""
 
     def __post_init__(self) -> None:
