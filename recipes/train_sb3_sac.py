@@ -25,7 +25,7 @@ recipes, which collect 240 env steps per batch, evaluate at the first batch end 
 1,920...): one evaluation per 600 steps in both.
 
 Seeding: SB3's ``seed`` (python, numpy, torch, action space) is ``--seed``; the env's first reset seed is
-10 * seed, as the kit's recipes seed their training env. SB3's own scalars (``rollout/``, ``train/``, ``time/fps``)
+10 * seed, as the kit's recipes seed their training env. SB3's own scalars (``rollout/``, ``train/``, ``time/``)
 go to the run's TensorBoard events file, next to the kit's (one writer: a reader of ``eval/`` finds one folder).
 
 Resume: every ``--logger.checkpoint-interval`` env steps and at the end, the run folder gets SB3's ``model.zip``
