@@ -1,17 +1,36 @@
-"""Config groups shared by the training recipes: one definition each, so recipes override defaults, never copy.
+"""Config groups shared by the training recipes, defined once, and the recipes' command-line entry point.
 
 Each group is a dataclass with a one-line docstring per field (tyro turns them into ``--help``); a recipe nests them
-in its own ``Config`` and changes a default with ``dataclasses.field(default_factory=lambda: Group(x=...))``.
+in its own ``Config`` and changes a default with ``dataclasses.field(default_factory=lambda: Group(x=...))``. A
+field left at ``None`` takes the task's or the recipe's default, and the resolved value is what ``config.json``
+records, so that a resumed run is the same experiment.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import sys
+from collections.abc import Callable, Mapping
+from typing import Any, TypeVar
 
+from cgraph_trl.agents import SACSettings
+from cgraph_trl.errors import CheckpointError, ConfigError
 from cgraph_trl.trainer import TrainerConfig
 
-__all__ = ["CollectorConfig", "EnvConfig", "LoggerConfig", "make_schedule"]
+__all__ = [
+    "BufferConfig",
+    "CollectorConfig",
+    "ConfigError",
+    "EnvConfig",
+    "LoggerConfig",
+    "NetworkConfig",
+    "OptimConfig",
+    "RECIPE_DEFAULTS",
+    "fill_defaults",
+    "make_schedule",
+    "run_cli",
+    "sac_settings",
+]
 
 
 @dataclasses.dataclass
@@ -20,16 +39,17 @@ class EnvConfig:
     """training environments simulated together (N)"""
     eval_episodes: int = 100
     """fixed evaluation episodes, run as one batch"""
-    reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
-    """reset distribution (envs.md 1.8): the fixed clamp, or the reference's sign-flip clamp with goal lag"""
     device: str = "cpu"
     """torch/Warp device of the simulators and networks"""
+    options: tuple[str, ...] = ()
+    """task-specific environment options as key=value (e.g. reset_mode=sofagym2022 for cart_stem_contact; each
+    task's page in docs/envs/ lists its options)"""
 
 
 @dataclasses.dataclass
 class CollectorConfig:
-    total_frames: int = 150_000
-    """training env steps of the whole run (cap)"""
+    total_frames: int | None = None
+    """training env steps of the whole run (cap; None: the task's default for the recipe)"""
     steps_per_batch: int = 30
     """collector steps per environment per batch [actions]"""
     warmup_frames: int = 500
@@ -50,11 +70,106 @@ class LoggerConfig:
     """show a progress bar"""
 
 
-def make_schedule(collector: CollectorConfig, logger: LoggerConfig, *, updates_per_frame: float,
-                  learning_starts: int = 0) -> TrainerConfig:
-    """The trainer's schedule from the recipe's collector and logger groups."""
-    return TrainerConfig(total_frames=collector.total_frames, steps_per_batch=collector.steps_per_batch,
-                         warmup_frames=collector.warmup_frames, learning_starts=learning_starts,
-                         updates_per_frame=updates_per_frame, eval_interval=collector.eval_interval,
-                         stop_after_solved=collector.stop_after_solved,
-                         checkpoint_interval=logger.checkpoint_interval)
+@dataclasses.dataclass
+class BufferConfig:
+    capacity: int = 1_000_000
+    """transitions kept per node and agent kind"""
+    batch_size: int | None = None
+    """transitions per node per gradient step (None: the recipe's default, 128; the SAC recipe's preset)"""
+
+
+@dataclasses.dataclass
+class OptimConfig:
+    lr: float | None = None
+    """Adam learning rate of actors, critics and temperatures (None: the recipe's default, 1e-4; the SAC recipe's
+    preset)"""
+    evaluator_alpha_lr: float = 3e-4
+    """Adam learning rate of the Evaluators' temperatures (reference: 3e-4)"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak coefficient of the target critics"""
+    updates_per_frame: float | None = None
+    """gradient steps per env step per agent (None: the recipe's default, 1/6 = the reference's 5 per 30-step
+    episode; the SAC recipe's preset)"""
+    learning_starts: int | None = None
+    """no gradient step before this many env steps (None: the recipe's default, 0; the SAC recipe's preset)"""
+    selector_lr: float = 1e-4
+    """Adam learning rate of the learned Selector"""
+    selector_epochs: int = 30
+    """epochs of the learned Selector's supervised training (at most)"""
+
+
+@dataclasses.dataclass
+class NetworkConfig:
+    num_cells: int | None = None
+    """hidden width of the SAC actors, critics and Evaluators (None: the recipe's default, 128, which keeps a CPU
+    run to minutes; the SAC recipe's preset; paper: 512)"""
+    depth: int | None = None
+    """hidden layers of the SAC actors, critics and Evaluators (None: the recipe's default, 2; the SAC recipe's
+    preset; paper: 3)"""
+    identifier_dim: int = 64
+    """dimension of the node identifiers h_i"""
+    selector_num_cells: int = 256
+    """hidden width of the learned Selector's encoder"""
+
+
+RECIPE_DEFAULTS = {"network": {"num_cells": 128, "depth": 2}, "optim": {"lr": 1e-4, "updates_per_frame": 1.0 / 6.0,
+                                                                     "learning_starts": 0},
+                   "buffer": {"batch_size": 128}}
+"""The values a None field of the shared groups takes in the graph recipe (the SAC recipe's presets override them)."""
+
+
+def fill_defaults(config: Any, defaults: Mapping[str, Mapping[str, Any]] = RECIPE_DEFAULTS) -> Any:
+    """``config`` with every None field of its ``network``, ``optim`` and ``buffer`` groups set from ``defaults``
+    (``{group: {field: value}}``); explicit values are kept."""
+    groups = {}
+    for group, values in defaults.items():
+        current = getattr(config, group)
+        groups[group] = dataclasses.replace(current, **{name: value for name, value in values.items()
+                                                        if getattr(current, name) is None})
+    return dataclasses.replace(config, **groups)
+
+
+def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfig) -> SACSettings:
+    """The stacked SAC agents' settings from the recipe's groups (their None fields resolved first)."""
+    unresolved = [name for name, value in (("buffer.batch_size", buffer.batch_size), ("optim.lr", optim.lr),
+                                           ("network.num_cells", network.num_cells), ("network.depth", network.depth))
+                  if value is None]
+    if unresolved:
+        raise ConfigError(f"{unresolved} are unresolved: the recipe must fill its defaults first (fill_defaults)")
+    return SACSettings(num_cells=network.num_cells, depth=network.depth, actor_lr=optim.lr, critic_lr=optim.lr,
+                       alpha_lr=optim.lr, gamma=optim.gamma, tau=optim.tau, capacity=buffer.capacity,
+                       batch_size=buffer.batch_size)
+
+
+def make_schedule(collector: CollectorConfig, logger: LoggerConfig, optim: OptimConfig) -> TrainerConfig:
+    """The trainer's schedule from the recipe's resolved collector, logger and optimiser groups.
+
+    Raises:
+        ConfigError: A value the trainer rejects (the message names the field).
+    """
+    try:
+        return TrainerConfig(total_frames=collector.total_frames, steps_per_batch=collector.steps_per_batch,
+                             warmup_frames=collector.warmup_frames, learning_starts=optim.learning_starts,
+                             updates_per_frame=optim.updates_per_frame, eval_interval=collector.eval_interval,
+                             stop_after_solved=collector.stop_after_solved,
+                             checkpoint_interval=logger.checkpoint_interval)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(str(error)) from None
+
+
+ConfigT = TypeVar("ConfigT")
+
+
+def run_cli(main: Callable[[ConfigT], Any], config_type: type[ConfigT], *, prog: str | None = None) -> None:
+    """Parses the command line into ``config_type`` (tyro) and runs ``main``; a configuration or checkpoint error
+    is printed as one line naming the problem, and the process exits with status 2 (no Python traceback)."""
+    import tyro
+
+    config = tyro.cli(config_type, prog=prog)
+    try:
+        main(config)
+    except (ConfigError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)

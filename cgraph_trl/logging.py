@@ -1,11 +1,10 @@
-"""TensorBoard logging and the interpretability views of a configuration-graph run.
+"""TensorBoard logging, run folders and run outputs of a configuration-graph run.
 
 :class:`TrainingLogger` wraps ``torch.utils.tensorboard.SummaryWriter`` and keeps every scalar it writes in memory
 (``history``), so that the learning-curve PNG, the summary JSON and the checkpoint/resume tests read the same numbers
-TensorBoard shows. The x-axis of every scalar is the number of training env steps (design.md, "Measuring").
-
-The views turn the controller's counters and an evaluation episode into pictures and tags: which node the state is
-in along an episode, and which moves the Evaluator chooses (``evaluator/choice_<i>_to_<j>``).
+TensorBoard shows. The x-axis of every scalar is the number of training env steps. :func:`controller_scalars` turns
+the controller's counters into tags (node occupancy, ``evaluator/choice_<i>_to_<j>``, options); the pictures are in
+:mod:`cgraph_trl.views`.
 """
 
 from __future__ import annotations
@@ -19,12 +18,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from cgraph_trl.errors import ConfigError
+
 __all__ = [
     "TrainingLogger",
     "config_markdown",
     "controller_scalars",
-    "episode_nodes_figure",
-    "evaluator_moves_figure",
     "flatten_config",
     "load_config",
     "save_config",
@@ -168,73 +167,6 @@ def controller_scalars(counters: Mapping[str, torch.Tensor], *, names: Sequence[
     return out
 
 
-def episode_nodes_figure(nodes: torch.Tensor, *, in_option: torch.Tensor | None = None,
-                         positions: Mapping[str, torch.Tensor] | None = None, names: Sequence[str] | None = None):
-    """The node along one episode (top) and, optionally, positions such as x_cart, x_tip, x_goal (bottom).
-
-    Args:
-        nodes: Selector node per step, int [T].
-
-    Keyword Args:
-        in_option: Whether an option ran at each step, bool [T] (shaded).
-        positions: ``label -> values [T]`` in cm, plotted against the step.
-        names: Node names for the y-axis.
-
-    Returns:
-        A matplotlib figure (Agg backend), to pass to :meth:`TrainingLogger.figure` or save.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = np.arange(nodes.shape[0])
-    rows = 2 if positions else 1
-    figure, axes = plt.subplots(rows, 1, figsize=(6, 2.2 * rows), sharex=True, squeeze=False)
-    axis = axes[0, 0]
-    axis.step(steps, nodes.cpu().numpy(), where="post", color="tab:blue")
-    if in_option is not None:
-        for step in steps[in_option.cpu().numpy().astype(bool)]:
-            axis.axvspan(step, step + 1, color="tab:orange", alpha=0.2, linewidth=0)
-    num_nodes = len(names) if names is not None else int(nodes.max()) + 1
-    axis.set_yticks(range(num_nodes), labels=list(names) if names is not None else None)
-    axis.set_ylabel("node")
-    axis.set_title("Selector node (shaded: option running)")
-    if positions:
-        axis = axes[1, 0]
-        for label, values in positions.items():
-            axis.plot(steps, values.cpu().numpy(), label=label)
-        axis.set_ylabel("x [cm]")
-        axis.legend(loc="best", fontsize="small")
-    axes[-1, 0].set_xlabel("step [actions]")
-    figure.tight_layout()
-    return figure
-
-
-def evaluator_moves_figure(choices: torch.Tensor, *, names: Sequence[str] | None = None):
-    """Heat map of the Evaluator's choices: row i = current node, column j = chosen node, normalised per row."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    counts = choices.double().cpu().numpy()
-    rates = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1.0)
-    figure, axis = plt.subplots(figsize=(3.5, 3))
-    image = axis.imshow(rates, vmin=0.0, vmax=1.0, cmap="viridis")
-    labels = list(names) if names is not None else [str(k) for k in range(counts.shape[0])]
-    axis.set_xticks(range(len(labels)), labels=labels)
-    axis.set_yticks(range(len(labels)), labels=labels)
-    axis.set_xlabel("chosen node")
-    axis.set_ylabel("current node")
-    for i in range(counts.shape[0]):
-        for j in range(counts.shape[1]):
-            axis.text(j, i, f"{rates[i, j]:.2f}", ha="center", va="center", color="w", fontsize="small")
-    figure.colorbar(image, ax=axis)
-    figure.tight_layout()
-    return figure
-
-
 def write_learning_curve(path: str | Path, curves: Mapping[str, tuple[Sequence[int], Sequence[float]]], *,
                          window: int = 8, ylabel: str = "value", threshold: float | None = None) -> Path:
     """Saves a learning-curve PNG: raw evaluation points and their rolling mean over ``window`` evaluations.
@@ -244,7 +176,7 @@ def write_learning_curve(path: str | Path, curves: Mapping[str, tuple[Sequence[i
         curves: ``label -> (training steps, values)``.
 
     Keyword Args:
-        window: Rolling window [evaluations] (design decision 6: 8).
+        window: Rolling window [evaluations] (docs/method.md#decision-6-evaluation: 8).
         ylabel: The y-axis label.
         threshold: A horizontal line (e.g. the 0.9 success rate that defines "solved").
     """
@@ -350,31 +282,42 @@ def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path |
     that reached it; the new cap is written to its ``config.json``.
 
     Raises:
-        ValueError: If there is no checkpoint to resume, or ``extend_to`` is given without ``resume`` or lowers the cap.
+        ConfigError: There is no checkpoint or config to resume, or ``extend_to`` is given without ``resume`` or
+            lowers the cap.
+        CheckpointError: The checkpoint file is not a readable checkpoint.
 
     Returns:
         The run folder, the config to use, and the checkpoint state (None for a new run).
     """
     import dataclasses
 
+    from cgraph_trl.checkpoint import load_checkpoint
+
     if resume is None:
         if extend_to is not None:
-            raise ValueError("extend_to raises the cap of a resumed run: pass resume too")
+            raise ConfigError("--extend-to raises the cap of a resumed run: pass --resume too")
         run_dir = new_run_dir(root, recipe)
         save_config(run_dir / "config.json", config)
         return run_dir, config, None
     path = Path(resume)
     run_dir, checkpoint = (path.parent, path) if path.is_file() else (path, path / "checkpoint.pt")
     if not checkpoint.is_file():
-        raise ValueError(f"cannot resume: no checkpoint at {checkpoint}")
-    config = dataclasses.replace(load_config(type(config), run_dir / "config.json"), resume=str(checkpoint))
+        raise ConfigError(f"cannot resume: no checkpoint at {checkpoint}")
+    if not (run_dir / "config.json").is_file():
+        raise ConfigError(f"cannot resume: no config.json in {run_dir}")
+    try:
+        saved = load_config(type(config), run_dir / "config.json")
+    except (ValueError, TypeError, KeyError) as error:
+        raise ConfigError(f"cannot resume: {run_dir / 'config.json'} is not a config of this recipe ({error})") \
+            from None
+    config = dataclasses.replace(saved, resume=str(checkpoint))
     if extend_to is not None:
         cap = config.collector.total_frames
         if extend_to < cap:
-            raise ValueError(f"extend_to={extend_to} would lower the run's cap of {cap} training env steps")
+            raise ConfigError(f"--extend-to {extend_to} would lower the run's cap of {cap} training env steps")
         config = dataclasses.replace(config, collector=dataclasses.replace(config.collector, total_frames=extend_to))
         save_config(run_dir / "config.json", config)
-    return run_dir, config, torch.load(checkpoint, weights_only=False)
+    return run_dir, config, load_checkpoint(checkpoint, required=("format", "frames"))
 
 
 def write_run_outputs(run_dir: str | Path, summary: Mapping[str, Any], *, window: int = 8,

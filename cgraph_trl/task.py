@@ -23,7 +23,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple, Protocol
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
@@ -46,9 +45,11 @@ __all__ = [
 class EnvFactory(Protocol):
     """Builds a task's batched TorchRL environment.
 
-    Called as ``make_env(num_envs, device=..., seed=..., features=..., **options)``: ``features`` are the optional
-    env outputs that the chosen agents read (:attr:`AgentOffer.env_features`, e.g. ``"linearisation"``), ``options``
-    the fields of the task's :attr:`GraphTask.env_options` dataclass.
+    Called as ``make_env(num_envs, device=..., seed=..., features=..., **options)``: ``features`` are optional env
+    behaviours: outputs that the chosen agents read (:attr:`AgentOffer.env_features`, e.g. ``"linearisation"``) and
+    ``"reset_nonfinite"`` (a diverged environment is reset and flagged inside the step instead of raising, for long
+    data-collection runs); ``options`` are the fields of the task's :attr:`GraphTask.env_options` dataclass. An env
+    raises ValueError for a feature it does not offer.
     """
 
     def __call__(self, num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
@@ -128,9 +129,9 @@ class GraphTask:
         make_env: The batched TorchRL environment factory (:class:`EnvFactory`).
         neighbours: The graph: for each node, the nodes the Evaluator may move to (the node itself optional).
         node_names: One short name per node (logs, figures).
-        selectors: The non-learned Selectors, by name (``--selector``): ``make() -> TensorDictModuleBase`` writing
-            ``"node"`` and ``"node_probs"`` (a rule on the observation, the simulated contact label). The first is
-            the default.
+        selectors: The non-learned Selectors, by name (``--selector``): ``make(env) -> TensorDictModuleBase`` writing
+            ``"node"`` and ``"node_probs"`` (a rule on the observation with the env's own parameters, the simulated
+            contact label). The first is the default.
         label_keys: Env entries that hold a node label, by TensorBoard tag: the trainer logs, for each,
             ``selector/<tag>`` = how often the running Selector agrees with it.
         selector_label_key: The env entry the learned Selector is trained to predict.
@@ -156,7 +157,7 @@ class GraphTask:
     make_env: EnvFactory
     neighbours: tuple[tuple[int, ...], ...]
     node_names: tuple[str, ...]
-    selectors: Mapping[str, Callable[[], TensorDictModuleBase]]
+    selectors: Mapping[str, Callable[[EnvBase], TensorDictModuleBase]]
     label_keys: Mapping[str, str]
     selector_label_key: str
     exploration: ExplorationPolicy
@@ -251,14 +252,21 @@ def env_sizes(env: EnvBase) -> EnvSizes:
     return EnvSizes(int(observation.shape[-1]), int(action.shape[-1]), steps)
 
 
-def parse_env_options(task: GraphTask, options: Mapping[str, str] | None) -> dict[str, Any]:
-    """The task's env options from ``key=value`` strings (the recipes' ``--env.options``), typed and checked.
+def parse_env_options(task: GraphTask, options: Sequence[str] | Mapping[str, Any] | None) -> dict[str, Any]:
+    """The task's env options from ``key=value`` strings (the recipes' ``--env.options``) or a mapping, typed and
+    checked.
 
     Raises:
-        ValueError: An option the task does not have, or a value of the wrong type / outside a Literal's choices;
-            the message names the option and what it accepts.
+        ValueError: A string without '=', an option the task does not have, or a value of the wrong type / outside a
+            Literal's choices; the message names the option and what it accepts.
     """
-    options = dict(options or {})
+    if options is None or isinstance(options, Mapping):
+        options = dict(options or {})
+    else:
+        malformed = [item for item in options if "=" not in item]
+        if malformed:
+            raise ValueError(f"env options are key=value strings, got {malformed}")
+        options = dict(item.split("=", 1) for item in options)
     if task.env_options is None:
         if options:
             raise ValueError(f"task {task.name!r} takes no env options, got {sorted(options)}")

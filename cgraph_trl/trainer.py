@@ -1,6 +1,6 @@
-"""GraphTrainer: collection, warm-up, update schedule, evaluation, checkpoints and logging of a graph controller.
+"""GraphTrainer: collection, routing and update schedule of a graph controller, with its evaluations and checkpoints.
 
-One training iteration (algorithm.md §3, §5.5, §10 and the project decisions 4 and 6):
+One training iteration (docs/method.md#control-loop, #schedule-and-hyperparameters, #evaluation-protocol):
 
 1. a torchrl ``Collector`` runs the :class:`~cgraph_trl.modules.controller.HierarchicalController` on N training
    environments for T steps (a batch [N, T]); during the warm-up the controller acts uniformly with a random
@@ -11,11 +11,10 @@ One training iteration (algorithm.md §3, §5.5, §10 and the project decisions 
 3. update rounds, at an update-to-data ratio (default 1/6 gradient step per env step per agent, the reference's 5 per
    agent per 30-step episode): each round is one stacked SAC step of every learned agent kind, in the order given
    (external, internal, Evaluator), with the buffers' ready masks;
-4. every ``eval_interval`` training env steps, one batch of fixed evaluation episodes (same seed every time) with
-   deterministic policies; "steps to solve" is the first training step at which the rolling mean (window 8
-   evaluations) of the success rate reaches 0.9;
-5. periodic checkpoints that hold everything a resumed run needs to continue the same curve: networks, optimisers,
-   buffers, router and controller state, RNG states, the environments' simulator state and the collector's carrier.
+4. every ``eval_interval`` training env steps, one batch of fixed evaluation episodes (:mod:`cgraph_trl.evaluation`);
+5. periodic checkpoints (:mod:`cgraph_trl.checkpoint`) that hold everything a resumed run needs to continue the same
+   curve: networks, optimisers, buffers, router and controller state, RNG states, the environments' simulator state
+   and the collector's carrier.
 
 The SAC baseline is this trainer with a one-node graph ``[[0]]`` and only an internal agent kind.
 """
@@ -35,16 +34,15 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.envs.utils import ExplorationType
 
-from cgraph_trl.logging import (
-    TrainingLogger,
-    controller_scalars,
-    episode_nodes_figure,
-    evaluator_moves_figure,
-    rolling_mean,
-)
+from cgraph_trl.agents import AgentKind
+from cgraph_trl.checkpoint import collector_carrier, host_copy, load_checkpoint, restore_like, save_checkpoint
+from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.evaluation import EvaluationRecord, rollout
+from cgraph_trl.logging import TrainingLogger, controller_scalars
 from cgraph_trl.modules.controller import HierarchicalController
+from cgraph_trl.views import episode_nodes_figure, evaluator_moves_figure
 
 with warnings.catch_warnings():
     # torchrl 0.15 deprecates its own VanillaWeightUpdater when torchrl.collectors is first imported; the warning is
@@ -53,16 +51,10 @@ with warnings.catch_warnings():
                             category=DeprecationWarning)
     from torchrl.collectors import Collector
 
-__all__ = [
-    "AgentKind",
-    "GraphTrainer",
-    "SACSettings",
-    "TrainerConfig",
-    "evaluate_controller",
-    "make_sac_agent_kind",
-    "seed_everything",
-    "steps_to_solve",
-]
+__all__ = ["CHECKPOINT_FORMAT", "GraphTrainer", "TrainerConfig", "seed_everything"]
+
+CHECKPOINT_FORMAT = "cgraph_trl.graph_trainer/2"
+"""The ``format`` entry of a :class:`GraphTrainer` checkpoint."""
 
 
 @dataclasses.dataclass
@@ -79,8 +71,8 @@ class TrainerConfig:
         updates_per_frame: Gradient steps per env step per agent (reference: 5 per 30-step episode = 1/6; SB3: 5).
         eval_interval: Env steps between evaluations (reference: 600).
         eval_seed: Seed of the evaluation env before every evaluation (the same episodes each time).
-        solve_threshold: Rolling success rate that counts as solved (design decision 6: 0.9).
-        solve_window: Rolling window [evaluations] (design decision 6: 8).
+        solve_threshold: Rolling success rate that counts as solved (docs/method.md#decision-6-evaluation: 0.9).
+        solve_window: Rolling window [evaluations] (docs/method.md#decision-6-evaluation: 8).
         stop_after_solved: Stop once solved and this many more evaluations have run (None: run to total_frames).
         checkpoint_interval: Env steps between checkpoints (0: only at the end).
     """
@@ -112,98 +104,6 @@ class TrainerConfig:
             raise ValueError(f"TrainerConfig.stop_after_solved must be None or >= 0, got {self.stop_after_solved}")
 
 
-@dataclasses.dataclass
-class AgentKind:
-    """One learned agent kind: its per-node replay buffers and the stacked SAC updater of its K agents.
-
-    Attributes:
-        name: "internal", "evaluator" or "external": the router output that fills the buffers, and the TensorBoard
-            group ``loss/<name>/node_<k>/...``.
-        buffers: ``NodeReplayBuffers`` (extend(td) routed by ``"node"``; sample() -> (batch [K, B], ready [K])).
-        updater: ``StackedSACUpdater`` (update(batch, ready) -> per-agent metrics [K]; ``loss`` owns the networks).
-    """
-
-    name: str
-    buffers: Any
-    updater: Any
-
-    def __post_init__(self) -> None:
-        if self.name not in ("internal", "evaluator", "external"):
-            raise ValueError(f"AgentKind.name must be 'internal', 'evaluator' or 'external', got {self.name!r}")
-
-
-@dataclasses.dataclass
-class SACSettings:
-    """Networks, optimisers and buffers of one stacked SAC agent kind (project decision 4 defaults).
-
-    Attributes:
-        num_cells: Hidden width of actors and critics.
-        depth: Hidden layers.
-        actor_lr: Adam learning rate of the actors.
-        critic_lr: Adam learning rate of the critics.
-        alpha_lr: Adam learning rate of the temperatures (reference: 3e-4 for the Evaluators, 1e-4 otherwise).
-        gamma: Discount.
-        tau: Polyak coefficient of the target critics.
-        capacity: Replay capacity per node [transitions].
-        batch_size: Transitions per node per gradient step.
-    """
-
-    num_cells: int = 512
-    depth: int = 3
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-4
-    alpha_lr: float = 1e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    capacity: int = 1_000_000
-    batch_size: int = 128
-
-
-def make_sac_agent_kind(name: str, graph, *, obs_dim: int, action_dim: int, settings: SACSettings | None = None,
-                        device: torch.device | str | None = None) -> tuple[AgentKind, torch.nn.Module]:
-    """Builds one learned agent kind of ``graph`` and its collection policy, networks, optimiser states and replay
-    buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
-    the Adam moments and the buffers behind.
-
-    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (§5.2; when
-    the graph has edges);
-    ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (§5.4);
-    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes.
-
-    Returns:
-        The :class:`AgentKind` (buffers and updater) and the policy module to give the controller.
-    """
-    from cgraph_trl.data.buffers import NodeReplayBuffers
-    from cgraph_trl.modules.evaluator import EvaluatorPolicy, StackedEvaluatorActor, StackedEvaluatorCritic
-    from cgraph_trl.modules.sac import GoalConditionedSACPolicy, NodeSACPolicy, StackedTanhGaussianActor, StackedTwinQ
-    from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
-
-    settings = SACSettings() if settings is None else settings
-    k, net = graph.num_nodes, {"num_cells": settings.num_cells, "depth": settings.depth}
-    if name == "internal":
-        actor = StackedTanhGaussianActor(k, obs_dim, action_dim, **net)
-        critic = StackedTwinQ(k, obs_dim, action_dim, **net)
-        policy = NodeSACPolicy(actor)
-    elif name == "external":
-        width = obs_dim + graph.goal_code_dim
-        actor = StackedTanhGaussianActor(k, width, action_dim, **net)
-        critic = StackedTwinQ(k, width, action_dim, **net)
-        policy = GoalConditionedSACPolicy(actor, graph)
-    elif name == "evaluator":
-        actor = StackedEvaluatorActor(graph, obs_dim, **net)
-        critic = StackedEvaluatorCritic(graph, obs_dim, **net)
-        policy = EvaluatorPolicy(actor)
-    else:
-        raise ValueError(f"unknown agent kind {name!r}: expected 'internal', 'external' or 'evaluator'")
-    # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.
-    bootstrap = name != "external" and graph.max_degree > 1
-    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap).to(device)
-    updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
-                                alpha_lr=settings.alpha_lr, tau=settings.tau)
-    buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)
-    return AgentKind(name, buffers, updater), policy
-
-
 def seed_everything(seed: int) -> None:
     """Seeds python's, numpy's global and torch's global generators (the envs and buffers have their own)."""
     random.seed(seed)
@@ -211,107 +111,12 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def steps_to_solve(steps: Sequence[int], success_rates: Sequence[float], *, window: int = 8,
-                   threshold: float = 0.9) -> int | None:
-    """The first training step whose rolling mean success rate (full windows of ``window`` evaluations) reaches
-    ``threshold``; None if it never does (design decision 6)."""
-    for step, value in zip(steps, rolling_mean(success_rates, window), strict=True):
-        if not math.isnan(value) and value >= threshold - 1e-12:
-            return int(step)
-    return None
-
-
-def _as_row(value: Any) -> list:
-    """A per-group record as a list; a one-run trainer's checkpoint from before groups holds the bare value."""
-    return list(value) if isinstance(value, list | tuple) else [value]
-
-
-def _host_copy(value: Any) -> Any:
-    """Copies a (nested) env state to host memory: Warp arrays and tensors become numpy/CPU tensors."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {field.name: _host_copy(getattr(value, field.name)) for field in dataclasses.fields(value)}
-    if isinstance(value, Mapping):
-        return {key: _host_copy(item) for key, item in value.items()}
-    if isinstance(value, torch.Tensor):
-        return value.detach().cpu().clone()
-    if hasattr(value, "numpy") and hasattr(value, "dtype") and hasattr(value, "device"):  # a Warp array
-        return np.array(value.numpy(), copy=True)
-    return value
-
-
-def _like(template: Any, saved: Any) -> Any:
-    """Rebuilds a state saved by :func:`_host_copy` with the types, dtypes and devices of a live ``template``."""
-    if dataclasses.is_dataclass(template) and not isinstance(template, type):
-        return type(template)(**{f.name: _like(getattr(template, f.name), saved[f.name])
-                                 for f in dataclasses.fields(template)})
-    if isinstance(template, Mapping):
-        return {key: _like(item, saved[key]) for key, item in template.items()}
-    if isinstance(template, torch.Tensor):
-        return saved.to(device=template.device, dtype=template.dtype)
-    if hasattr(template, "numpy") and hasattr(template, "dtype") and hasattr(template, "device"):
-        import warp as wp
-
-        return wp.array(saved, dtype=template.dtype, device=template.device)
-    return saved
-
-
-@torch.no_grad()
-def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, seed: int,
-                        max_steps: int) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
-    """One batch of evaluation episodes: ``env`` reseeded with ``seed`` (the same episodes every time), deterministic
-    policies, no random phase, no logging counters, the caller's RNG streams untouched.
-
-    Args:
-        controller: The controller to evaluate.
-        env: A batched env wrapped with ``InitTracker`` and the controller's primer; one episode per environment.
-
-    Keyword Args:
-        seed: Seed of ``env`` before its reset.
-        max_steps: Actions at most per episode.
-
-    Returns:
-        ``mean_return``, ``success_rate`` and ``mean_length`` [actions]; and the trace of every episode: ``node``,
-        ``in_option``, ``observation`` [episodes, steps, ...], ``length``, ``success`` and ``episode_return``
-        [episodes].
-    """
-    random_phase, track = controller.random_phase, controller.track_counters
-    controller.random_phase, controller.track_counters = False, False
-    try:
-        with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
-            env.set_seed(seed)
-            td = env.reset()
-            n = td.batch_size[0]
-            alive = torch.ones(n, dtype=torch.bool)
-            returns, success, length = torch.zeros(n), torch.zeros(n, dtype=torch.bool), torch.zeros(n)
-            trace = {"node": [], "in_option": [], "observation": []}
-            for _ in range(max_steps):
-                td = controller(td)
-                trace["node"].append(td.get("node").cpu())
-                trace["in_option"].append(td.get(("option", "active")).cpu())
-                trace["observation"].append(td.get("observation").cpu())
-                td = env.step(td)
-                reward = td.get(("next", "reward")).reshape(n).cpu()
-                returns += torch.where(alive, reward, 0.0)
-                length += alive.float()
-                success |= alive & td.get(("next", "terminated")).reshape(n).cpu()
-                alive &= ~td.get(("next", "done")).reshape(n).cpu()
-                if not bool(alive.any()):
-                    break
-                td = step_mdp(td)
-    finally:
-        controller.random_phase, controller.track_counters = random_phase, track
-    episodes = {name: torch.stack(values, dim=1) for name, values in trace.items()}
-    episodes.update(length=length, success=success, episode_return=returns)
-    return ({"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
-             "mean_length": float(length.mean())}, episodes)
-
-
 class GraphTrainer:
     """Trains a :class:`HierarchicalController` on a batched env (see the module docstring for the loop).
 
     Args:
-        env: The training env, batch size [N] (a ``CartStemContactEnv``); wrapped here with ``InitTracker`` and the
-            controller's option primer.
+        env: The training env, batch size [N], with ``state_dict()`` / ``load_state_dict()`` (checkpoints) and
+            ``max_episode_steps``; wrapped here with ``InitTracker`` and the controller's option primer.
         eval_env: The evaluation env, batch size [E] (E fixed episodes, default 100, run as one batch).
         controller: The hierarchical controller (Selector, Evaluator, agents).
         router: The ``TransitionRouter`` of N environments.
@@ -322,7 +127,11 @@ class GraphTrainer:
         config: The schedule.
         logger: Where scalars go (None: nothing is logged to disk, only :attr:`history`-less runs).
         checkpoint_path: File of the periodic and final checkpoints (None: no checkpoint).
-        eval_positions: Optional ``observation [T, obs] -> {label: values [T]}`` for the episode view (cm).
+        eval_positions: Optional ``observation [T, obs] -> {label: values [T]}`` for the episode view (the task's
+            ``episode_positions``).
+        positions_label: The y-axis label of those values, with its unit.
+        label_keys: Env entries that hold a node label, by TensorBoard tag (the task's ``label_keys``): each batch
+            logs ``selector/<tag>``, the fraction of steps where the running Selector agrees with it.
         groups: Independent runs stacked in this one (e.g. seeds): the training env holds ``groups`` contiguous
             blocks of N / groups environments and the evaluation env blocks of E / groups episodes, one block per run,
             and the graph is the runs' disjoint union (a Selector that keeps each block in its run's nodes, see
@@ -346,13 +155,15 @@ class GraphTrainer:
         env: EnvBase,
         eval_env: EnvBase,
         controller: HierarchicalController,
-        router,
+        router: TransitionRouter,
         agents: Sequence[AgentKind],
         *,
         config: TrainerConfig,
         logger: TrainingLogger | None = None,
         checkpoint_path: str | Path | None = None,
         eval_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
+        positions_label: str = "position",
+        label_keys: Mapping[str, str] | None = None,
         groups: int = 1,
         capture_updates: bool | None = None,
     ) -> None:
@@ -381,6 +192,8 @@ class GraphTrainer:
         self.logger = logger
         self.checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
         self.eval_positions = eval_positions
+        self.positions_label = positions_label
+        self.label_keys = dict(label_keys or {})
         self.num_envs = int(env.batch_size[0])
         self.groups = groups
         self.capture_updates = capture_updates
@@ -388,18 +201,14 @@ class GraphTrainer:
         self.eval_steps = int(getattr(eval_env, "max_episode_steps", config.steps_per_batch))
         self.collector = Collector(self.env, controller, frames_per_batch=self.num_envs * config.steps_per_batch,
                                    total_frames=-1, exploration_type=ExplorationType.RANDOM)
-        if not hasattr(self.collector, "_carrier"):
-            raise TypeError("this torchrl Collector has no '_carrier': checkpoint/resume needs torchrl 0.15")
+        collector_carrier(self.collector)  # fail now, not at the first checkpoint
         controller.reset_counters()
         self._iterator = None
         self.frames = 0
         self.update_credit = 0.0
         self.next_eval = config.eval_interval
         self.next_checkpoint = config.checkpoint_interval or None
-        self.eval_steps_log: list[int] = []
-        self.eval_returns: list[list[float]] = []  # [evaluation][group]
-        self.eval_success: list[list[float]] = []
-        self.solved_at: list[int | None] = [None] * groups
+        self.evaluations = EvaluationRecord(groups, window=config.solve_window, threshold=config.solve_threshold)
         self.episode_return = torch.zeros(self.num_envs, device=env.device)
         self.last_eval: dict[str, torch.Tensor] = {}
         self.evaluator_choices = torch.zeros(controller.num_nodes, controller.num_nodes, dtype=torch.long)
@@ -412,7 +221,7 @@ class GraphTrainer:
     # ------------------------------------------------------------------ one batch
     def _label_next(self, batch: TensorDictBase) -> TensorDictBase:
         """The steps the router reads, with the Selector's node of every s_{t+1} as ``("next", "node")``."""
-        steps = batch.select("observation", "action", "node", "evaluator", "option", "contact", "config_rule",
+        steps = batch.select("observation", "action", "node", "evaluator", "option", *self.label_keys.values(),
                              ("next", "observation"), ("next", "reward"), ("next", "terminated"), ("next", "done"),
                              strict=False)
         selector = self.controller.selector
@@ -455,9 +264,9 @@ class GraphTrainer:
 
     def _selector_scalars(self, steps: TensorDictBase) -> dict[str, torch.Tensor]:
         node, out = steps.get("node"), {}
-        for key, tag in (("contact", "selector/accuracy"), ("config_rule", "selector/accuracy_rule")):
+        for tag, key in self.label_keys.items():
             if key in steps.keys():
-                out[tag] = (node == steps.get(key)).float().mean()
+                out[f"selector/{tag}"] = (node == steps.get(key)).float().mean()
         return out
 
     def _update(self, rounds: int) -> None:
@@ -547,84 +356,36 @@ class GraphTrainer:
         self._log({"time/route": routed_time - start, "time/update": update_time - routed_time})
 
     # ------------------------------------------------------------------ evaluation
-    @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
         """Runs the fixed evaluation episodes (one batch, reseeded each time, deterministic policies).
 
         Returns ``mean_return`` (undiscounted, until each episode's end), ``success_rate`` (episodes that reached
         the goal) and ``mean_length`` [actions]. The training RNG streams are left untouched.
         """
-        result, self.last_eval = evaluate_controller(self.controller, self.eval_env, seed=self.config.eval_seed,
-                                                     max_steps=self.eval_steps)
-        return result
+        scores, self.last_eval, _ = rollout(self.controller, self.eval_env, seed=self.config.eval_seed,
+                                            max_steps=self.eval_steps)
+        return scores
 
     def episode_frames(self, index: int) -> list[Any]:
-        """Replays evaluation episode ``index`` (the same fixed episodes and deterministic policies as
-        :meth:`evaluate`) and returns its pictures, one per action plus the start, from the env's ``render``."""
-        controller, env = self.controller, self.eval_env
-        base = env.base_env
-        random_phase, track = controller.random_phase, controller.track_counters
-        controller.random_phase, controller.track_counters = False, False
-        try:
-            with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
-                env.set_seed(self.config.eval_seed)
-                td = env.reset()
-                frames = [base.render(index)]
-                for _ in range(self.eval_steps):
-                    td = env.step(controller(td))
-                    frames.append(base.render(index))
-                    if bool(td.get(("next", "done"))[index].any()):
-                        break
-                    td = step_mdp(td)
-        finally:
-            controller.random_phase, controller.track_counters = random_phase, track
-        return frames
+        """Replays the fixed evaluation episodes of :meth:`evaluate` and returns the pictures of episode ``index``,
+        one after the reset and one per action, from the env's ``render``."""
+        return rollout(self.controller, self.eval_env, seed=self.config.eval_seed, max_steps=self.eval_steps,
+                       render_index=index)[2]
 
     def _maybe_evaluate(self) -> None:
         if self.frames < self.next_eval:
             return
         start = time.perf_counter()
-        result = self.evaluate()
+        self.evaluate()
         self.next_eval = (self.frames // self.config.eval_interval + 1) * self.config.eval_interval
-        self.eval_steps_log.append(self.frames)
-        per_group = {name: self.last_eval[key].float().view(self.groups, -1).mean(1).tolist()
-                     for name, key in (("mean_return", "episode_return"), ("success_rate", "success"),
-                                       ("mean_length", "length"))}
-        self.eval_returns.append(per_group["mean_return"])
-        self.eval_success.append(per_group["success_rate"])
-        window, scalars = self.config.solve_window, {}
-        for group in range(self.groups):
-            prefix = "eval" if self.groups == 1 else f"eval/group_{group}"
-            scalars.update({f"{prefix}/{name}": values[group] for name, values in per_group.items()})
-            success, returns = self._curve(self.eval_success, group), self._curve(self.eval_returns, group)
-            rolling_success = rolling_mean(success[-window:], window)[-1]
-            if not math.isnan(rolling_success):
-                scalars[f"{prefix}/rolling_success_rate"] = rolling_success
-                scalars[f"{prefix}/rolling_mean_return"] = rolling_mean(returns[-window:], window)[-1]
-            if self.solved_at[group] is None:
-                self.solved_at[group] = steps_to_solve(self.eval_steps_log, success, window=window,
-                                                       threshold=self.config.solve_threshold)
-            if self.solved_at[group] is not None:
-                scalars[f"{prefix}/steps_to_solve"] = self.solved_at[group]
-        if self.groups > 1:
-            scalars.update({f"eval/{name}": value for name, value in result.items()})
-        self._log(scalars)
+        self._log(self.evaluations.add(self.frames, self.last_eval))
         self._log({"time/eval": time.perf_counter() - start})
-
-    @staticmethod
-    def _curve(values: Sequence[Sequence[float]], group: int) -> list[float]:
-        """One group's column of a per-evaluation, per-group record."""
-        return [row[group] for row in values]
 
     @property
     def stopped(self) -> bool:
         """Every run solved, and ``stop_after_solved`` evaluations have run since the last of them solved (derived,
         so a resumed run knows it too)."""
-        margin = self.config.stop_after_solved
-        if margin is None or any(solved is None for solved in self.solved_at):
-            return False
-        last = max(self.eval_steps_log.index(solved) for solved in self.solved_at)
-        return len(self.eval_steps_log) - 1 - last >= margin
+        return self.evaluations.stopped(self.config.stop_after_solved)
 
     # ------------------------------------------------------------------ main loop
     def train(self, *, progress=None) -> dict[str, Any]:
@@ -647,9 +408,9 @@ class GraphTrainer:
             self._maybe_evaluate()
             if progress is not None:
                 progress.update(self.frames - before)
-                if self.eval_success:
-                    progress.set_postfix({"success": f"{np.mean(self.eval_success[-1]):.2f}",
-                                          "return": f"{np.mean(self.eval_returns[-1]):.2f}"})
+                if self.evaluations.steps:
+                    progress.set_postfix({"success": f"{np.mean(self.evaluations.success[-1]):.2f}",
+                                          "return": f"{np.mean(self.evaluations.returns[-1]):.2f}"})
             if self.next_checkpoint is not None and self.frames >= self.next_checkpoint:
                 interval = self.config.checkpoint_interval
                 self.next_checkpoint = (self.frames // interval + 1) * interval
@@ -673,7 +434,7 @@ class GraphTrainer:
         positions = self.eval_positions(self.last_eval["observation"][0, :length]) if self.eval_positions else None
         self.logger.figure("views/episode_nodes", episode_nodes_figure(
             self.last_eval["node"][0, :length], in_option=self.last_eval["in_option"][0, :length],
-            positions=positions, names=names), self.frames)
+            positions=positions, names=names, positions_label=self.positions_label), self.frames)
 
     def summary(self, group: int | None = None) -> dict[str, Any]:
         """Run summary: steps (per run), evaluations, final and best scores, steps to solve (None if unsolved).
@@ -682,48 +443,32 @@ class GraphTrainer:
         group's summary, shaped as a one-run trainer's.
         """
         if group is None and self.groups > 1:
-            return {"frames": self.frames, "evaluations": len(self.eval_steps_log),
+            return {"frames": self.frames, "evaluations": len(self.evaluations.steps),
                     "groups": [self.summary(g) for g in range(self.groups)]}
-        group = group or 0
-        success, returns = self._curve(self.eval_success, group), self._curve(self.eval_returns, group)
-        return {
-            "frames": self.frames,
-            "evaluations": len(self.eval_steps_log),
-            "final_mean_return": returns[-1] if returns else None,
-            "final_success_rate": success[-1] if success else None,
-            "best_success_rate": max(success) if success else None,
-            "steps_to_solve": self.solved_at[group],
-            "eval_steps": list(self.eval_steps_log),
-            "eval_mean_return": returns,
-            "eval_success_rate": success,
-        }
+        return {"frames": self.frames, **self.evaluations.summary(group or 0)}
 
     # ------------------------------------------------------------------ checkpoints
-    @staticmethod
-    def _env_state(env: EnvBase) -> dict[str, Any]:
-        if not hasattr(env, "state_dict"):
-            raise TypeError(f"{type(env).__name__} has no state_dict(): a checkpoint cannot restore the episodes "
-                            "in progress")
-        return _host_copy(env.state_dict())
-
-    @staticmethod
-    def _load_env_state(env: EnvBase, state: Mapping[str, Any]) -> None:
-        env.load_state_dict(_like(env.state_dict(), state))
-
     def _cuda_rng_state(self) -> torch.Tensor | None:
         """The CUDA generator state of a CUDA env's device (the policies sample there), else None."""
         device = torch.device(self.base_env.device)
         return torch.cuda.get_rng_state(device) if device.type == "cuda" else None
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything a resumed run needs to continue the same curve (see the module docstring)."""
+        """Everything a resumed run needs to continue the same curve (see the module docstring).
+
+        Raises:
+            TypeError: The training env has no ``state_dict()``, so the episodes in progress could not be restored.
+        """
+        if not hasattr(self.base_env, "state_dict"):
+            raise TypeError(f"{type(self.base_env).__name__} has no state_dict(): a checkpoint cannot restore the "
+                            "episodes in progress")
         return {
+            "format": CHECKPOINT_FORMAT,
             "frames": self.frames,
             "update_credit": self.update_credit,
             "next_eval": self.next_eval,
             "next_checkpoint": self.next_checkpoint,
-            "evaluations": {"steps": self.eval_steps_log, "returns": self.eval_returns,
-                            "success": self.eval_success, "solved_at": self.solved_at},
+            "evaluations": self.evaluations.state_dict(),
             "last_eval": self.last_eval,
             "episode_return": self.episode_return.cpu().clone(),
             "evaluator_choices": self.evaluator_choices.clone(),
@@ -732,44 +477,43 @@ class GraphTrainer:
             "agents": {kind.name: {"loss": kind.updater.loss.state_dict(), "optimisers": kind.updater.state_dict(),
                                    "buffers": kind.buffers.state_dict()} for kind in self.agents},
             "router": self.router.state_dict(),
-            "env": self._env_state(self.base_env),
-            "carrier": self.collector._carrier.clone(),
+            "env": host_copy(self.base_env.state_dict()),
+            "carrier": collector_carrier(self.collector).clone(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002 (global stream)
                     "python": random.getstate(), "cuda": self._cuda_rng_state()},
             "logger": self.logger.state_dict() if self.logger is not None else None,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restores :meth:`state_dict` into a trainer built with the same components and sizes."""
+        """Restores :meth:`state_dict` into a trainer built with the same components and sizes.
+
+        Raises:
+            ValueError: The state is of another format, another number of stacked runs, or lacks an agent kind.
+        """
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"not a GraphTrainer checkpoint of format {CHECKPOINT_FORMAT!r} (found "
+                             f"{state.get('format')!r})")
+        missing = {kind.name for kind in self.agents} - set(state["agents"])
+        if missing:
+            raise ValueError(f"the checkpoint has no state for agent kinds {sorted(missing)}")
         self.frames = state["frames"]
         self.update_credit = state["update_credit"]
         self.next_eval = state["next_eval"]
         self.next_checkpoint = state["next_checkpoint"]
-        evaluations = state["evaluations"]
-        # checkpoints of one-run trainers before groups existed hold floats and one solved step
-        solved = _as_row(evaluations["solved_at"])
-        if len(solved) != self.groups:
-            raise ValueError(f"the checkpoint holds {len(solved)} runs, this trainer has groups={self.groups}")
-        self.solved_at = solved
-        self.eval_steps_log = list(evaluations["steps"])
-        self.eval_success = [_as_row(row) for row in evaluations["success"]]
-        self.eval_returns = [_as_row(row) for row in evaluations["returns"]]
-        self.last_eval = dict(state.get("last_eval", {}))  # older checkpoints lack it
+        self.evaluations.load_state_dict(state["evaluations"])
+        self.last_eval = dict(state["last_eval"])
         self.episode_return = state["episode_return"].to(self.episode_return.device).clone()
         self.evaluator_choices = state["evaluator_choices"].clone()
         self.controller.load_state_dict(state["controller"])
         self.controller.random_phase = state["random_phase"]
-        missing = {kind.name for kind in self.agents} - set(state["agents"])
-        if missing:
-            raise ValueError(f"the checkpoint has no state for agent kinds {sorted(missing)}")
         for kind in self.agents:
             saved = state["agents"][kind.name]
             kind.updater.loss.load_state_dict(saved["loss"])
             kind.updater.load_state_dict(saved["optimisers"])
             kind.buffers.load_state_dict(saved["buffers"])
         self.router.load_state_dict(state["router"])
-        self._load_env_state(self.base_env, state["env"])
-        self.collector._carrier.update(state["carrier"].to(self.base_env.device))
+        self.base_env.load_state_dict(restore_like(self.base_env.state_dict(), state["env"]))
+        collector_carrier(self.collector).update(state["carrier"].to(self.base_env.device))
         torch.set_rng_state(state["rng"]["torch"])
         if state["rng"].get("cuda") is not None and self._cuda_rng_state() is not None:
             torch.cuda.set_rng_state(state["rng"]["cuda"], torch.device(self.base_env.device))
@@ -779,17 +523,16 @@ class GraphTrainer:
             self.logger.load_state_dict(state["logger"])
 
     def save_checkpoint(self, path: str | Path | None = None) -> Path:
-        """Writes :meth:`state_dict` atomically (temporary file, then rename) to ``path`` or ``checkpoint_path``."""
+        """Writes :meth:`state_dict` atomically to ``path`` or ``checkpoint_path``."""
         path = Path(path) if path is not None else self.checkpoint_path
         if path is None:
             raise ValueError("no checkpoint path: pass one or build the trainer with checkpoint_path")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.state_dict(), temporary)
-        temporary.replace(path)
-        return path
+        return save_checkpoint(self.state_dict(), path)
 
     def load_checkpoint(self, path: str | Path) -> None:
-        """Restores a checkpoint written by :meth:`save_checkpoint` (a trusted file: it is unpickled)."""
-        self.load_state_dict(torch.load(Path(path), weights_only=False))
+        """Restores a checkpoint written by :meth:`save_checkpoint` (a trusted file: it is unpickled).
 
+        Raises:
+            CheckpointError: The file is not a readable checkpoint of this trainer (the message names it).
+        """
+        self.load_state_dict(load_checkpoint(path, required=("format", "frames", "agents")))

@@ -17,14 +17,15 @@ import time
 import torch
 import tyro
 from cgraph_envs import CartStemContactEnv
+from cgraph_envs.cart_stem_contact.task import config_rule
 from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from cgraph_trl.agents import SACSettings, make_sac_agent_kind
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.controller import HierarchicalController
-from cgraph_trl.modules.selector import RuleSelector, cart_stem_contact_rule
-from cgraph_trl.trainer import SACSettings, make_sac_agent_kind
+from cgraph_trl.modules.selector import RuleSelector
 
 
 @dataclasses.dataclass
@@ -49,7 +50,7 @@ def controller_rate(config: Config, num_envs: int) -> float:
     settings = SACSettings(num_cells=config.num_cells, depth=config.depth)
     policies = {name: make_sac_agent_kind(name, graph, obs_dim=8, action_dim=1, settings=settings)[1]
                 for name in ("internal", "external", "evaluator")}
-    selector = RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=graph.num_nodes)
+    selector = RuleSelector(config_rule, in_keys=["observation"], num_nodes=graph.num_nodes)
     base = CartStemContactEnv(num_envs, device=config.device, seed=0)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [policies["internal"]] * 3,
                                         [policies["external"]] * 3, action_spec=base.action_spec).to(config.device)

@@ -7,20 +7,18 @@ import math
 import pytest
 import torch
 from cgraph_envs import CartStemContactEnv
+from cgraph_envs.cart_stem_contact.task import config_rule
 from torchrl.envs.utils import step_mdp
 
+from cgraph_trl.agents import SACSettings, make_sac_agent_kind
 from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.errors import CheckpointError
+from cgraph_trl.evaluation import steps_to_solve
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
-from cgraph_trl.modules.selector import BlockSelector, RuleSelector, cart_stem_contact_rule
-from cgraph_trl.trainer import (
-    GraphTrainer,
-    SACSettings,
-    TrainerConfig,
-    make_sac_agent_kind,
-    steps_to_solve,
-)
+from cgraph_trl.modules.selector import BlockSelector, RuleSelector
+from cgraph_trl.trainer import GraphTrainer, TrainerConfig
 
 TINY = SACSettings(num_cells=16, depth=1, batch_size=8, capacity=10_000)
 
@@ -34,7 +32,7 @@ def _graph_trainer(tmp_path, *, seed: int, config: TrainerConfig, num_envs: int 
                             for name in ("external", "internal", "evaluator")), strict=True)
     external, internal, evaluator = policies
     env = CartStemContactEnv(num_envs, seed=seed + 1)
-    controller = HierarchicalController(graph, RuleSelector(cart_stem_contact_rule, in_keys=["observation"],
+    controller = HierarchicalController(graph, RuleSelector(config_rule, in_keys=["observation"],
                                                             num_nodes=3),
                                         evaluator, [internal] * 3, [external] * 3, action_spec=env.action_spec)
     router = TransitionRouter(graph, num_envs, obs_dim=8, action_dim=1)
@@ -218,18 +216,23 @@ def test_groups_must_divide_the_env_batches(tmp_path):
                      groups=2, capture_updates=True)
 
 
-def test_checkpoints_of_one_run_trainers_before_groups_still_load(tmp_path):
-    """A checkpoint that stores one float per evaluation and one solved step (the pre-groups format) resumes."""
-    config = TrainerConfig(total_frames=40, steps_per_batch=10, warmup_frames=20, eval_interval=20)
+@pytest.mark.parametrize("content", [b"garbage\n", b"", "not a dict"])
+def test_a_corrupt_checkpoint_is_named_and_explained(tmp_path, content):
+    """Loading a file that is not a checkpoint (garbage, empty, a pickle of something else) raises CheckpointError
+    naming the file, and the trainer's state is untouched."""
+    config = TrainerConfig(total_frames=20, steps_per_batch=10, warmup_frames=20, eval_interval=20)
     trainer = _graph_trainer(tmp_path, seed=0, config=config, log=False)
-    trainer.train()
-    state = trainer.state_dict()
-    evaluations = state["evaluations"]
-    state["evaluations"] = {"steps": evaluations["steps"], "returns": [row[0] for row in evaluations["returns"]],
-                            "success": [row[0] for row in evaluations["success"]], "solved_at": None}
-    restored = _graph_trainer(tmp_path / "b", seed=1, config=config, log=False)
-    restored.load_state_dict(state)
-    assert restored.summary() == trainer.summary()
+    path = tmp_path / "bad" / "checkpoint.pt"
+    path.parent.mkdir()
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        torch.save(content, path)
+    with pytest.raises(CheckpointError, match=f"{path}.*not a valid checkpoint"):
+        trainer.load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="no checkpoint file"):
+        trainer.load_checkpoint(tmp_path / "missing.pt")
+    assert trainer.frames == 0
 
 
 @pytest.mark.gpu

@@ -107,6 +107,8 @@ class TransitionRouter:
             of the goal's slot), which the external policies also use.
         flush_segment_at_episode_end: The reference's ``-ft``: at an episode end without a node change, the segment
             is still stored for every candidate goal, every step with R_step and no terminal flag.
+        timeouts_terminal: Treat every episode end as terminal, time-outs included (the reference's SB3 baseline did;
+            docs/method.md#sac-baseline). Off by default: a time-out is not a terminal state.
         device: Device of the records and of the returned transitions.
 
     Example:
@@ -132,6 +134,7 @@ class TransitionRouter:
         her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0),
         goal_code: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
         flush_segment_at_episode_end: bool = False,
+        timeouts_terminal: bool = False,
         device: torch.device | str | None = None,
     ) -> None:
         for name, value in (("num_envs", num_envs), ("obs_dim", obs_dim), ("action_dim", action_dim),
@@ -159,6 +162,7 @@ class TransitionRouter:
         self.gamma = float(gamma)
         self.her_rewards = tuple(float(r) for r in her_rewards)
         self.flush_segment_at_episode_end = bool(flush_segment_at_episode_end)
+        self.timeouts_terminal = bool(timeouts_terminal)
         self._goal_code = goal_code if goal_code is not None else (lambda start, goal: graph.goal_code(goal, start))
 
         self.neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long).to(self.device)
@@ -405,7 +409,8 @@ class TransitionRouter:
             "next_observation": get(("next", "observation"), self.obs_dim, dtype=torch.float32),
             "next_node": get(("next", "node"), dtype=torch.long),
             "reward": get(("next", "reward"), dtype=torch.float32),
-            "terminated": get(("next", "terminated"), dtype=torch.bool),
+            "terminated": get(("next", "done") if self.timeouts_terminal else ("next", "terminated"),
+                              dtype=torch.bool),
             "done": get(("next", "done"), dtype=torch.bool),
             "store_evaluator": get("store_evaluator", dtype=torch.bool),
         }

@@ -1,9 +1,10 @@
-"""Selector data: labelled states from the reference exploration policy, and the Selector checkpoint format.
+"""Selector data: labelled states from an exploration policy, and the Selector checkpoint format.
 
-:func:`collect_labelled_states` drives a batched environment with the exploration policy of the reference data script
-(algorithm.md 6) and labels every pre-action observation, so that the attention Selector can be trained by
-:func:`~cgraph_trl.objectives.selector.train_selector`. :func:`save_selector` / :func:`load_selector` write and read
-a trained Selector together with the graph it belongs to, so that a graph-training recipe can start from it.
+:func:`collect_labelled_states` drives a batched environment with the task's exploration policy
+(docs/method.md#selector-training) and labels every pre-action observation, so that the attention Selector can be
+trained by :func:`~cgraph_trl.objectives.selector.train_selector`. :func:`save_selector` / :func:`load_selector`
+write and read a trained Selector together with the graph it belongs to, so that a graph-training recipe can start
+from it.
 
 Checkpoint format (:data:`SELECTOR_CHECKPOINT_FORMAT`, one ``torch.save`` dict, readable with ``weights_only=True``):
 
@@ -23,8 +24,10 @@ key                   content
 
 Example:
     >>> from cgraph_envs import CartStemContactEnv
+    >>> from cgraph_trl.task import UniformExploration
     >>> env = CartStemContactEnv(4, seed=0)
-    >>> data = collect_labelled_states(env, 60, generator=torch.Generator().manual_seed(0))
+    >>> data = collect_labelled_states(env, 60, label_key="contact", exploration=UniformExploration(),
+    ...                                generator=torch.Generator().manual_seed(0))
     >>> data["observation"].shape, data["label"].shape
     (torch.Size([60, 8]), torch.Size([60]))
 """
@@ -44,24 +47,15 @@ from tqdm.auto import tqdm
 
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.selector import AttentionSelector
+from cgraph_trl.task import ExplorationPolicy
 
 __all__ = [
-    "EXPLORATION_POLICIES",
-    "REFERENCE_HOLD_STEPS",
     "SELECTOR_CHECKPOINT_FORMAT",
     "collect_labelled_states",
     "load_selector",
     "load_selector_checkpoint",
     "save_selector",
 ]
-
-EXPLORATION_POLICIES = ("reference", "uniform")
-"""Exploration policies of :func:`collect_labelled_states`: "reference" (a random +-1 action held for the first
-:data:`REFERENCE_HOLD_STEPS` actions of each episode, then uniform actions: the reference data script, which pushes
-the cart into the obstacles) and "uniform" (uniform actions in [-1, 1] at every step)."""
-
-REFERENCE_HOLD_STEPS = 9
-"""Actions of the held +-1 phase of the reference policy: drawn at episode step 0, held at steps 1-8."""
 
 SELECTOR_CHECKPOINT_FORMAT = "cgraph_trl.attention_selector/1"
 """Value of the ``format`` entry of a Selector checkpoint (see the module docstring)."""
@@ -71,8 +65,8 @@ def collect_labelled_states(
     env: EnvBase,
     num_steps: int,
     *,
-    label_key: str = "config_rule",
-    policy: str = "reference",
+    label_key: str,
+    exploration: ExplorationPolicy,
     record_keys: Sequence[str] = (),
     generator: torch.Generator | None = None,
     progress: bool = False,
@@ -80,9 +74,9 @@ def collect_labelled_states(
     """Run the exploration policy on all of the env's environments at once and label each pre-action observation.
 
     Every environment is reset first, so each one starts at episode step 0. The policy follows each environment's
-    own episode step (it restarts after every ``done``, success or time-out, through ``env.step_and_maybe_reset``):
-    with "reference", step 0 draws a = +-1 (a random sign per action entry), steps 1-8 hold it and later steps draw
-    a ~ U[-1, 1]. The rows are ordered time-major (all environments at time 0, then time 1, ...) and cut to
+    own episode step (it restarts after every ``done``, success or time-out, through ``env.step_and_maybe_reset``),
+    e.g. :class:`~cgraph_trl.task.HeldSignExploration` holds a random +-1 action for its first steps, then draws
+    uniform actions. The rows are ordered time-major (all environments at time 0, then time 1, ...) and cut to
     exactly ``num_steps``.
 
     Args:
@@ -91,9 +85,8 @@ def collect_labelled_states(
         num_steps: Labelled states to return in total, over all N environments (ceil(num_steps / N) env steps).
 
     Keyword Args:
-        label_key: The env entry used as the label [N] int64 ("config_rule": the paper's geometric rule;
-            "contact": the simulated contact label).
-        policy: One of :data:`EXPLORATION_POLICIES`.
+        label_key: The env entry used as the label [N] int64 (the task's ``selector_label_key``).
+        exploration: The exploration policy (the task's ``exploration``).
         record_keys: Further per-state entries to keep (e.g. the other label), each as the env returns it.
         generator: Generator of the policy's random draws (on the env's device); ``None`` uses torch's global RNG.
         progress: Show a progress bar over env steps.
@@ -104,13 +97,11 @@ def collect_labelled_states(
         ``episode_step`` [num_steps] int64 (0 for the first action of an episode) and every ``record_keys`` entry.
 
     Raises:
-        ValueError: ``num_steps`` is not a positive integer, the policy is unknown, the env is not batched over one
-            dimension, or a requested entry is missing from the env's outputs.
+        ValueError: ``num_steps`` is not a positive integer, the env is not batched over one dimension, or a
+            requested entry is missing from the env's outputs.
     """
     if isinstance(num_steps, bool) or not isinstance(num_steps, Integral) or num_steps < 1:
         raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}.")
-    if policy not in EXPLORATION_POLICIES:
-        raise ValueError(f"policy must be one of {EXPLORATION_POLICIES}, got {policy!r}.")
     if len(env.batch_size) != 1:
         raise ValueError(f"collect_labelled_states needs an env batched as [N], got batch size {env.batch_size}.")
     num_envs = env.batch_size[0]
@@ -131,16 +122,8 @@ def collect_labelled_states(
 
     episode_step = torch.zeros(num_envs, dtype=torch.int64, device=device)
     held = torch.zeros((num_envs, *action_shape), device=device)
-    hold_shape = (num_envs, *([1] * len(action_shape)))
     for t in tqdm(range(time_steps), desc="labelled states", disable=not progress):
-        uniform = torch.rand((num_envs, *action_shape), generator=generator, device=device) * 2 - 1
-        if policy == "reference":
-            sign = torch.where(torch.rand((num_envs, *action_shape), generator=generator, device=device) < 0.5,
-                               -1.0, 1.0)
-            held = torch.where((episode_step == 0).view(hold_shape), sign, held)
-            action = torch.where((episode_step < REFERENCE_HOLD_STEPS).view(hold_shape), held, uniform)
-        else:
-            action = uniform
+        action, held = exploration(episode_step, held, generator)
         for key in keys:
             recorded[key][t] = tensordict.get(key)
         actions[t] = action

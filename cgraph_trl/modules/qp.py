@@ -1,5 +1,5 @@
-"""ProxSuite QP internal agents: one box-constrained least-squares move per environment and action (envs.md 1.10,
-decision 5).
+"""ProxSuite QP internal agents: one box-constrained least-squares move per environment and action
+(docs/method.md#qp-internal-agent).
 
 The reference's QP twin minimises, in its current contact configuration, the effector error plus a small actuation
 energy under the actuator's displacement and speed bounds (SoftRobots.Inverse, epsilon 1e-3). Here the simulator
@@ -9,18 +9,17 @@ actuator with the active contacts kept, and each action solves
     minimise_u  0.5 ||y0 + S u - y_goal||^2 + 0.5 eps ||u||^2   subject to  lower <= u <= upper,
 
 i.e. H = S^T S + eps I, g = S^T (y0 - y_goal), with ProxSuite's dense solver, all environments in one
-``proxsuite.proxqp.dense.BatchQP`` solved by ``solve_in_parallel`` (C++ threads).
+``proxsuite.proxqp.dense.BatchQP`` solved by ``solve_in_parallel`` (C++ threads). An environment package wraps
+:class:`QPInternalAgent` into a tensordict module that reads its own effector, sensitivity and bounds.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-__all__ = ["CartStemContactQPAgent", "QPInternalAgent"]
+__all__ = ["QPInternalAgent"]
 
 
 class QPInternalAgent(nn.Module):
@@ -146,66 +145,3 @@ class QPInternalAgent(nn.Module):
         self.last_fallback = fallback
         self.fallbacks += int(fallback.sum())
         return torch.from_numpy(move).to(device=sensitivity.device, dtype=sensitivity.dtype)
-
-
-class CartStemContactQPAgent(TensorDictModuleBase):
-    """The QP internal agent of CartStemContact: move the cart so the tip x goes to the goal x (envs.md 1.10).
-
-    Per environment, m = p = 1: u is the cart displacement over the action [cm], y0 = x_tip, S = d x_tip / d x_cart
-    (the environment's ``tip_sensitivity``, built with ``linearisation=True``), y_goal = x_goal. The bounds combine
-    the speed limit |u| <= max_speed * dt * substeps (0.6 cm per action by default) and the cart range
-    |x_cart + u| <= max_move; where the cart already lies farther out than one action can correct, the box is the
-    full-speed move back toward the range. The action is the cart target in the environment's normalised units:
-    clip((x_cart + u) / max_move, -1, 1).
-
-    Reads ``observation`` [N, 8] (x_cart at index 0, x_tip at 1, x_goal at 7), ``tip_sensitivity`` [N, 1] and
-    ``max_move`` [N, 1]; writes ``action`` [N, 1].
-
-    Keyword Args:
-        max_speed: Cart speed limit [cm/s] (envs.md 1.5: 2).
-        dt: Substep [s].
-        substeps: Substeps per action.
-        solver: The :class:`QPInternalAgent` (default: a new one with its defaults); its ``fallbacks`` count the
-            fallback (hold-position) actions.
-
-    Example:
-        >>> agent = CartStemContactQPAgent()
-        >>> td = agent(env.reset())  # env = CartStemContactEnv(..., linearisation=True)  # doctest: +SKIP
-    """
-
-    def __init__(
-        self,
-        *,
-        max_speed: float = 2.0,
-        dt: float = 0.01,
-        substeps: int = 30,
-        solver: QPInternalAgent | None = None,
-    ) -> None:
-        super().__init__()
-        if not (max_speed > 0 and dt > 0 and substeps > 0):
-            raise ValueError(f"max_speed, dt and substeps must be positive, got {max_speed!r}, {dt!r}, {substeps!r}.")
-        self.max_step = float(max_speed) * float(dt) * int(substeps)
-        self.solver = solver if solver is not None else QPInternalAgent()
-        self.in_keys = ["observation", "tip_sensitivity", "max_move"]
-        self.out_keys = ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes the QP action for every environment of ``tensordict`` (batch size [N])."""
-        observation = tensordict.get("observation")
-        sensitivity = tensordict.get("tip_sensitivity")
-        max_move = tensordict.get("max_move")
-        n = observation.shape[0]
-        if observation.ndim != 2 or observation.shape[-1] != 8:
-            raise ValueError(f"observation must have shape [N, 8], got {list(observation.shape)}.")
-        for name, value in (("tip_sensitivity", sensitivity), ("max_move", max_move)):
-            if tuple(value.shape) != (n, 1):
-                raise ValueError(f"{name} must have shape [{n}, 1], got {list(value.shape)}.")
-        if bool((max_move <= 0).any()):
-            raise ValueError("max_move must be positive (it normalises the action).")
-        x_cart, x_tip, x_goal = observation[:, 0:1], observation[:, 1:2], observation[:, 7:8]
-        lower = (-max_move - x_cart).clamp(-self.max_step, self.max_step)
-        upper = (max_move - x_cart).clamp(-self.max_step, self.max_step)
-        move = self.solver(x_tip, sensitivity.unsqueeze(-1), x_goal, lower, upper)
-        action = ((x_cart + move) / max_move).clamp(-1.0, 1.0)
-        tensordict.set("action", action.to(observation.dtype))
-        return tensordict

@@ -1,8 +1,9 @@
 """Selectors: which node (configuration space) each environment is in.
 
 The learned :class:`AttentionSelector` attends from an encoding of the state to the node identifiers (paper Eq.
-attention); :class:`RuleSelector` wraps any batched labelling function (the paper's geometric rule, the simulator's
-contact label), so that a hand-written labeller plugs in where the learned one would.
+attention); :class:`RuleSelector` wraps any batched labelling function (an environment's geometric rule) and
+:class:`LabelSelector` reads a label the environment computes (its simulated contacts), so that a hand-written
+labeller plugs in where the learned one would. Environment packages offer theirs through their task description.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from torchrl.modules import MLP
 
 from cgraph_trl.graph import ConfigurationGraph
 
-__all__ = ["AttentionSelector", "BlockSelector", "ContactLabelSelector", "RuleSelector", "cart_stem_contact_rule"]
+__all__ = ["AttentionSelector", "BlockSelector", "LabelSelector", "RuleSelector"]
 
 
 class AttentionSelector(TensorDictModuleBase):
@@ -97,10 +98,9 @@ class RuleSelector(TensorDictModuleBase):
 
     Example:
         >>> from tensordict import TensorDict
-        >>> selector = RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=3)
-        >>> obs = torch.tensor([[-4.0, -4.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0]])
-        >>> selector(TensorDict({"observation": obs}, [1]))["node"].tolist()
-        [0]
+        >>> sign = RuleSelector(lambda obs: (obs[:, 0] > 0).long(), in_keys=["observation"], num_nodes=2)
+        >>> sign(TensorDict({"observation": torch.tensor([[-1.0], [2.0]])}, [2]))["node"].tolist()
+        [0, 1]
     """
 
     def __init__(
@@ -178,47 +178,35 @@ class BlockSelector(TensorDictModuleBase):
         return tensordict
 
 
-def cart_stem_contact_rule(observation: torch.Tensor) -> torch.Tensor:
-    """The paper's geometric labels of CartStemContact observations.
-
-    With L = 0.5 sqrt((2 o_4)^2 + (2 o_6)^2) (half-diagonal of the rotated square obstacle, 2.83 cm for the
-    default sizes): node 0 if x_cart <= x_left + L, else node 2 if x_cart >= x_right - L, else node 1.
-
-    Args:
-        observation: [*B, 8] rows ``[x_cart, x_tip, x_left, x_right, 2, 1, 2, x_goal]`` (cm).
-
-    Returns:
-        Node labels, int64 [*B].
-    """
-    x_cart, x_left, x_right = observation[..., 0], observation[..., 2], observation[..., 3]
-    half_diagonal = 0.5 * torch.sqrt((2.0 * observation[..., 4]) ** 2 + (2.0 * observation[..., 6]) ** 2)
-    node = torch.ones_like(x_cart, dtype=torch.int64)
-    node = torch.where(x_cart >= x_right - half_diagonal, 2, node)
-    return torch.where(x_cart <= x_left + half_diagonal, 0, node)
+def _label_is_node(label: torch.Tensor) -> torch.Tensor:
+    """An environment label that already is the node index."""
+    return label
 
 
-def _contact_label(contact: torch.Tensor) -> torch.Tensor:
-    """The simulator's contact label is already the node (0 left, 1 none, 2 right)."""
-    return contact
-
-
-class ContactLabelSelector(RuleSelector):
-    """Selector reading the environment's simulated contact label (CartStemContact ``"contact"``: 0, 1, 2).
+class LabelSelector(RuleSelector):
+    """Selector reading a node label the environment computes itself (e.g. from its simulated contacts: the
+    collision-test Selector).
 
     Args:
-        contact_key: Input contact label [N] int64.
+        label_key: Input label [N] int64 in [0, num_nodes).
         num_nodes: Number of nodes.
         node_key: Output node [N] int64.
         probs_key: Output one-hot probabilities [N, num_nodes].
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> selector = LabelSelector("contact", num_nodes=3)
+        >>> selector(TensorDict({"contact": torch.tensor([2, 0])}, [2]))["node"].tolist()
+        [2, 0]
     """
 
     def __init__(
         self,
+        label_key: NestedKey,
         *,
-        contact_key: NestedKey = "contact",
-        num_nodes: int = 3,
+        num_nodes: int,
         node_key: NestedKey = "node",
         probs_key: NestedKey = "node_probs",
     ) -> None:
-        super().__init__(_contact_label, in_keys=[contact_key], num_nodes=num_nodes, node_key=node_key,
+        super().__init__(_label_is_node, in_keys=[label_key], num_nodes=num_nodes, node_key=node_key,
                          probs_key=probs_key)

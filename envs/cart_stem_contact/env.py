@@ -220,9 +220,13 @@ class CartStemContactEnv(EnvBase):
             The output entries, including ``reward`` and the done flags.
 
         Raises:
-            ValueError: Some action is NaN or infinite (the message names the environments); the state is unchanged.
+            ValueError: The action is not of shape [num_envs, 1], or some action is NaN or infinite (the message names
+                the environments); the state is unchanged.
             RuntimeError: With ``on_nonfinite="raise"``, the simulation of some environments became non-finite.
         """
+        if tuple(action.shape) not in ((self.num_envs, 1), (self.num_envs,)):
+            raise ValueError(f"'action' must have shape [{self.num_envs}, 1] (num_envs, cart target), got "
+                             f"{list(action.shape)}")
         action = action.to(self.device)
         command = action_to_command(action, self._max_move)
         with self._warp_stream():
@@ -290,7 +294,7 @@ class CartStemContactEnv(EnvBase):
         out = {
             "observation": observation,
             "contact": self._view("contact").reshape(-1).to(torch.int64),
-            "config_rule": config_rule(observation),
+            "config_rule": config_rule(observation, half_diagonal=self.sim.params.obstacle_half_diagonal),
             "tip": tip,
             "success": compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
             "max_move": self._max_move.unsqueeze(-1).clone(),

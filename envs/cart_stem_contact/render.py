@@ -1,4 +1,4 @@
-"""Pictures of CartStemContact: one RGB frame per state, and episodes written as GIF or MP4.
+"""Pictures of CartStemContact: one RGB frame per state (cgraph_trl.views writes episodes as GIF or MP4).
 
 Pure numpy, no GUI and no font: each shape is painted from its signed distance with a one-pixel anti-aliased edge,
 inside its own bounding box, so a frame costs milliseconds and looks the same everywhere (README, TensorBoard).
@@ -14,15 +14,13 @@ Example:
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 
 from .task import OBSTACLE_HALF_DIAGONAL, OBSTACLE_Z
 
-__all__ = ["DEFAULT_VIEW", "render_frame", "write_episode"]
+__all__ = ["DEFAULT_VIEW", "render_frame"]
 
 DEFAULT_VIEW: tuple[float, float, float, float] = (-17.5, 17.5, -2.5, 32.5)
 """World window (x_min, x_max, z_min, z_max) in cm: both obstacles, the cart box and a fully bent beam."""
@@ -188,47 +186,3 @@ def render_frame(
     for point in contact_points:
         canvas.disc(point, 0.35, _CONTACT)
     return canvas.to_uint8()
-
-
-def write_episode(frames: Sequence[np.ndarray], path: str | Path, *, fps: float = 10.0) -> Path:
-    """Write frames as an animation; the suffix of ``path`` chooses the format.
-
-    ``.gif`` always works (imageio's Pillow plugin, looping forever). ``.mp4`` needs an ffmpeg backend for imageio
-    (the ``av`` or ``imageio-ffmpeg`` package); without one this raises rather than writing something else.
-
-    Args:
-        frames: RGB frames, each uint8 [H, W, 3], all the same size.
-        path: Output file, ``.gif`` or ``.mp4``; parent folders are created.
-
-    Keyword Args:
-        fps: Frames per second.
-
-    Returns:
-        The path written.
-
-    Raises:
-        ValueError: No frames, frames of different shapes, or an unsupported suffix.
-        RuntimeError: ``.mp4`` was asked for and no ffmpeg backend is installed.
-    """
-    path = Path(path)
-    if len(frames) == 0:
-        raise ValueError("write_episode needs at least one frame")
-    shapes = {np.shape(frame) for frame in frames}
-    if len(shapes) != 1:
-        raise ValueError(f"all frames must have the same shape, got {sorted(shapes)}")
-    stack = np.stack([np.asarray(frame, dtype=np.uint8) for frame in frames])
-    suffix = path.suffix.lower()
-    if suffix not in (".gif", ".mp4"):
-        raise ValueError(f"write_episode writes .gif or .mp4, got {path.name!r}")
-    import imageio.v3 as iio  # imported here: only writing an episode needs it
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".gif":
-        iio.imwrite(path, stack, extension=".gif", duration=1000.0 / fps, loop=0)
-    elif importlib.util.find_spec("av") is not None:
-        iio.imwrite(path, stack, plugin="pyav", codec="libx264", fps=fps)
-    elif importlib.util.find_spec("imageio_ffmpeg") is not None:
-        iio.imwrite(path, stack, plugin="FFMPEG", fps=fps)
-    else:
-        raise RuntimeError("writing .mp4 needs an ffmpeg backend for imageio (pip install av); write a .gif instead")
-    return path

@@ -48,8 +48,9 @@ ResetMode = Literal["fixed", "sofagym2022"]
 RESET_MODES: tuple[str, ...] = ("fixed", "sofagym2022")
 CUBE_SIZE: tuple[float, float, float] = (2.0, 1.0, 2.0)
 """Obstacle scale factors (half side lengths, cm) that the observation carries as entries 4, 5 and 6."""
-OBSTACLE_HALF_DIAGONAL = 0.5 * math.sqrt((2 * CUBE_SIZE[0]) ** 2 + (2 * CUBE_SIZE[2]) ** 2)
-"""Half-diagonal of a diamond obstacle (2.828 cm): the distance from its centre to its inner corner."""
+OBSTACLE_HALF_DIAGONAL = 2.0 * math.sqrt(2.0)
+"""Half-diagonal of a diamond obstacle (2.828 cm, the default of ``CartStemContactParams.obstacle_half_diagonal``;
+the sizes 2, 1, 2 of the observation describe the same square): the distance from its centre to its inner corner."""
 OBSTACLE_Z = 12.0
 """Height (cm) of both diamond centres, and so of their inner corners."""
 START_MARGIN = 3.0
@@ -242,20 +243,25 @@ def compute_success(x_tip: torch.Tensor, x_goal: torch.Tensor) -> torch.Tensor:
     return (x_tip - x_goal).abs() < SUCCESS_DISTANCE
 
 
-def config_rule(observation: torch.Tensor) -> torch.Tensor:
-    """The paper's geometric contact-configuration label of an observation (``envs.md`` 1.9).
+def config_rule(observation: torch.Tensor, *, half_diagonal: float = OBSTACLE_HALF_DIAGONAL) -> torch.Tensor:
+    """The paper's geometric contact-configuration label of an observation.
 
     0 (left) if ``x_cart <= x_left + m``, else 2 (right) if ``x_cart >= x_right - m``, else 1 (no contact), with the
-    margin ``m = sqrt((2 o[4])^2 + (2 o[6])^2) / 2 = |(o[4], o[6])| = 2.828`` cm read from the observation as the
-    authors' code does. The comparisons are non-strict and checked in that order.
+    margin ``m`` = ``half_diagonal`` (2.828 cm), the obstacles' own half-diagonal. The authors' code
+    recomputes m from the observation's constant entries 4 and 6 with a square root; this takes the environment's
+    constant instead, so that a state lying exactly on a boundary gets the same label on every CPU (a vectorised
+    square root may differ by one ulp between machines). The comparisons are non-strict and checked in that order
+    (docs/envs/cart_stem_contact.md#contact-configuration-rule).
 
     Args:
         observation: Observations, shape [..., 8].
 
+    Keyword Args:
+        half_diagonal: The obstacles' half-diagonal [cm] (the env's ``params.obstacle_half_diagonal``).
+
     Returns:
         Labels, int64, shape [...].
     """
-    margin = torch.linalg.vector_norm(observation[..., 4:7:2], dim=-1)
     x_cart = observation[..., 0]
-    right = torch.where(x_cart >= observation[..., 3] - margin, 2, 1)
-    return torch.where(x_cart <= observation[..., 2] + margin, 0, right)
+    right = torch.where(x_cart >= observation[..., 3] - half_diagonal, 2, 1)
+    return torch.where(x_cart <= observation[..., 2] + half_diagonal, 0, right)

@@ -1,23 +1,22 @@
-"""Selector data: the reference exploration policy on a real CartStemContactEnv, labels, and the checkpoint format."""
+"""Selector data: the task's exploration policy on a real CartStemContactEnv, labels, and the checkpoint format."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from cgraph_envs import CartStemContactEnv
+from cgraph_envs.cart_stem_contact.graph_task import REFERENCE_HOLD_STEPS
+from cgraph_envs.cart_stem_contact.task import config_rule
 
-from cgraph_trl.data.selector_data import (
-    REFERENCE_HOLD_STEPS,
-    collect_labelled_states,
-    load_selector,
-    save_selector,
-)
+from cgraph_trl.data.selector_data import collect_labelled_states, load_selector, save_selector
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.modules.selector import AttentionSelector, cart_stem_contact_rule
+from cgraph_trl.modules.selector import AttentionSelector
+from cgraph_trl.task import HeldSignExploration, UniformExploration
 
 NUM_ENVS = 4
 TIME_STEPS = 70  # more than two 30-step episodes per environment
 NEIGHBOURS = [[0, 1], [0, 1, 2], [1, 2]]
+REFERENCE = {"label_key": "config_rule", "exploration": HeldSignExploration(hold_steps=REFERENCE_HOLD_STEPS)}
 
 
 @pytest.fixture(scope="module")
@@ -25,13 +24,13 @@ def collected():
     """States of the reference policy on 4 environments for 70 env steps, with both labels recorded."""
     env = CartStemContactEnv(NUM_ENVS, seed=3)
     data = collect_labelled_states(env, NUM_ENVS * TIME_STEPS, record_keys=("config_rule", "contact"),
-                                   generator=torch.Generator().manual_seed(0))
+                                   generator=torch.Generator().manual_seed(0), **REFERENCE)
     return data.reshape(TIME_STEPS, NUM_ENVS)  # rows are time-major
 
 
 def test_shapes_and_exact_count():
     """The output holds exactly num_steps rows (a partial last env step is cut) with the documented entries."""
-    data = collect_labelled_states(CartStemContactEnv(NUM_ENVS, seed=0), 10, generator=torch.Generator())
+    data = collect_labelled_states(CartStemContactEnv(NUM_ENVS, seed=0), 10, generator=torch.Generator(), **REFERENCE)
     assert data.batch_size == torch.Size([10])
     assert data["observation"].shape == (10, 8) and data["observation"].dtype == torch.float32
     assert data["label"].shape == (10,) and data["label"].dtype == torch.int64
@@ -65,17 +64,17 @@ def test_reference_policy_pattern(collected):
 
 
 def test_uniform_policy_never_holds():
-    """The "uniform" policy draws a fresh U[-1, 1] action at every step, step 0 included."""
-    data = collect_labelled_states(CartStemContactEnv(NUM_ENVS, seed=0), NUM_ENVS * 12, policy="uniform",
-                                   generator=torch.Generator().manual_seed(1))
+    """UniformExploration draws a fresh U[-1, 1] action at every step, step 0 included."""
+    data = collect_labelled_states(CartStemContactEnv(NUM_ENVS, seed=0), NUM_ENVS * 12, label_key="config_rule",
+                                   exploration=UniformExploration(), generator=torch.Generator().manual_seed(1))
     action = data["action"][:, 0]
     assert (action.abs() < 1).all() and len(set(action.tolist())) == len(action)
 
 
 def test_labels_are_the_rule_of_the_pre_action_observation(collected):
-    """label = cart_stem_contact_rule(observation) exactly; reset states (step 0) are "no contact" in fixed mode."""
+    """label = the geometric rule of the observation exactly; reset states (step 0) are "no contact" in fixed mode."""
     observation, label = collected["observation"], collected["label"]
-    assert torch.equal(label, cart_stem_contact_rule(observation))
+    assert torch.equal(label, config_rule(observation))
     assert torch.equal(label, collected["config_rule"])
     assert (label[collected["episode_step"] == 0] == 1).all()  # starts are >= 3 cm from an obstacle, margin 2.83
     assert set(label.flatten().tolist()) == {0, 1, 2}  # the held +-1 phase reaches both obstacles
@@ -94,19 +93,20 @@ def test_observations_are_recorded_before_their_action(collected):
 def test_contact_label_key():
     """label_key="contact" labels with the simulated contact entry."""
     data = collect_labelled_states(CartStemContactEnv(NUM_ENVS, seed=1), NUM_ENVS * 20, label_key="contact",
-                                   record_keys=("contact",), generator=torch.Generator().manual_seed(2))
+                                   exploration=REFERENCE["exploration"], record_keys=("contact",),
+                                   generator=torch.Generator().manual_seed(2))
     assert torch.equal(data["label"], data["contact"]) and set(data["label"].tolist()) <= {0, 1, 2}
 
 
 def test_bad_arguments_raise():
-    """A non-positive count, an unknown policy or a missing entry raises ValueError naming the problem."""
+    """A non-positive count or a missing entry raises ValueError naming the problem; a negative hold too."""
     env = CartStemContactEnv(2, seed=0)
     with pytest.raises(ValueError, match="num_steps"):
-        collect_labelled_states(env, 0)
-    with pytest.raises(ValueError, match="policy"):
-        collect_labelled_states(env, 4, policy="greedy")
+        collect_labelled_states(env, 0, **REFERENCE)
     with pytest.raises(ValueError, match="no entries"):
-        collect_labelled_states(env, 4, label_key="node")
+        collect_labelled_states(env, 4, label_key="node", exploration=UniformExploration())
+    with pytest.raises(ValueError, match="hold_steps"):
+        HeldSignExploration(hold_steps=-1)
 
 
 def _selector(seed: int) -> AttentionSelector:

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import torch
 from cgraph_envs import CartStemContactEnv
-from cgraph_envs.cart_stem_contact.render import render_frame, write_episode
+from cgraph_envs.cart_stem_contact.render import render_frame
 from cgraph_envs.cart_stem_contact.task import compute_reward, config_rule
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
+
+from cgraph_trl.views import write_episode
 
 SIM_ARRAYS = ("base_x", "theta", "target_x", "obstacle_x", "nodes", "contact", "nonfinite")
 
@@ -126,6 +128,23 @@ def test_episode_counter_is_per_env():
     env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))
     truncations = [env.step(td)["next", "truncated"][:, 0].tolist() for _ in range(3)]
     assert truncations == [[False, False], [False, True], [True, True]]
+
+
+@pytest.mark.parametrize("shape", [(2, 2), (3, 1), (2, 1, 1)])
+def test_wrongly_shaped_action_raises_naming_the_expected_shape(shape):
+    """An action batch of the wrong shape raises ValueError naming the key and the shape [num_envs, 1], not a
+    reshape error from deep inside, and leaves the state unchanged."""
+    env = CartStemContactEnv(2, seed=0)
+    env.reset()
+    before = _sim_arrays(env)
+    with pytest.raises(ValueError, match=r"'action' must have shape \[2, 1\]"):
+        env.step_tensors(torch.zeros(shape))
+    if shape[0] == 2:  # the TorchRL face, with a batch the tensordict accepts
+        with pytest.raises(ValueError, match=r"'action' must have shape \[2, 1\]"):
+            env.step(TensorDict({"action": torch.zeros(shape)}, batch_size=[2]))
+    after = _sim_arrays(env)
+    for name in SIM_ARRAYS:
+        assert np.array_equal(before[name], after[name]), name
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])

@@ -150,3 +150,37 @@ def test_config_rule_boundaries_are_non_strict_and_ordered():
     narrow = make_observation(torch.tensor([0.0]), torch.tensor([0.0]), torch.tensor([[-2.0, 2.0]]), torch.zeros(1))
     assert config_rule(narrow).tolist() == [0]  # both conditions hold: the left one is checked first
     assert config_rule(obs).dtype == torch.int64
+
+
+def test_config_rule_on_a_boundary_does_not_depend_on_the_last_bit_of_a_square_root():
+    """Regression (a fresh Intel AVX-512 VM labelled [1, 1, 1, 1, 1, 0, 2, 0]): states exactly on a boundary, in
+    float64, get the non-strict labels on every CPU. The margin is the obstacles' own half-diagonal (a Python float,
+    correctly rounded), not torch.sqrt of the observation, whose last bit differs between CPUs; adding it to x_left
+    is one IEEE addition, the same everywhere."""
+    half = 0.5 * math.sqrt(4.0**2 + 4.0**2)
+
+    def obs(x_cart: float, x_left: float = -5.0, x_right: float = 5.0) -> list[float]:
+        return [x_cart, x_cart, x_left, x_right, 2.0, 1.0, 2.0, 0.0]
+
+    states = torch.tensor([obs(-5.0 + half), obs(-5.0 + half + 1e-3), obs(0.0), obs(5.0 - half - 1e-3),
+                           obs(5.0 - half), obs(-7.0), obs(7.0), obs(-1.5, x_left=-4.0, x_right=4.0)],
+                          dtype=torch.float64)
+    assert config_rule(states).tolist() == [0, 1, 1, 1, 2, 0, 2, 0]
+    assert config_rule(states[None]).shape == (1, 8)
+
+
+def test_one_half_diagonal_everywhere():
+    """The rule's default margin is the simulator's obstacle half-diagonal, and the env's label uses the env's own
+    parameter: an env with smaller obstacles labels with its smaller margin."""
+    import dataclasses
+
+    from cgraph_envs import CartStemContactEnv
+    from cgraph_envs.cart_stem_contact.sim import CartStemContactParams
+
+    assert OBSTACLE_HALF_DIAGONAL == CartStemContactParams().obstacle_half_diagonal
+    small = dataclasses.replace(CartStemContactParams(), obstacle_half_diagonal=2.0)
+    env = CartStemContactEnv(1, seed=0, params=small)
+    pins = {"x_left": torch.tensor([-6.0]), "x_right": torch.tensor([6.0]), "x_cart": torch.tensor([-3.5])}
+    out = env.reset_tensors(pins=pins)  # 2.5 cm from the left centre: inside 2.828, outside 2.0
+    assert out["config_rule"].tolist() == [1]
+    assert config_rule(out["observation"]).tolist() == [0]

@@ -226,9 +226,10 @@ def test_rejects_bad_configuration_and_bad_selector_output():
 def test_collector_carries_the_option_state_with_a_real_env():
     """With the primer, a torchrl Collector on CartStemContactEnv carries ("next", "option") to the next step."""
     from cgraph_envs import CartStemContactEnv
+    from cgraph_envs.cart_stem_contact.task import config_rule
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-    from cgraph_trl.modules.selector import RuleSelector, cart_stem_contact_rule
+    from cgraph_trl.modules.selector import RuleSelector
 
     with warnings.catch_warnings():  # torchrl 0.15 deprecates its own class on first import (see cgraph_trl.trainer)
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -238,7 +239,7 @@ def test_collector_carries_the_option_state_with_a_real_env():
     base = CartStemContactEnv(4, seed=0, max_episode_steps=6)
     internal = [_constant_agent(0.0)] * 3
     external = [_goal_agent(0.0), _goal_agent(0.5), _goal_agent(0.0)]
-    selector = RuleSelector(cart_stem_contact_rule, in_keys=["observation"], num_nodes=3)
+    selector = RuleSelector(config_rule, in_keys=["observation"], num_nodes=3)
     controller = HierarchicalController(GRAPH, selector, _random_goal_evaluator(), internal, external,
                                         action_spec=base.action_spec)
     env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer()))

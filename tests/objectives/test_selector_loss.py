@@ -6,10 +6,11 @@ import time
 
 import pytest
 import torch
+from cgraph_envs.cart_stem_contact.task import config_rule
 from torch.nn import functional as F
 
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.modules.selector import AttentionSelector, cart_stem_contact_rule
+from cgraph_trl.modules.selector import AttentionSelector
 from cgraph_trl.objectives.selector import SelectorLoss, train_selector
 
 CART_STEM = [[0, 1], [0, 1, 2], [1, 2]]
@@ -43,7 +44,7 @@ def test_train_selector_learns_geometric_rule(single_thread):
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
     obs = sample_observations(30_000, gen)
-    labels = cart_stem_contact_rule(obs)
+    labels = config_rule(obs)
     graph = ConfigurationGraph(CART_STEM, identifier_dim=16)
     selector = AttentionSelector(graph, 8, num_cells=64)
     identifiers_before = graph.identifiers.detach().clone()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -28,7 +29,7 @@ def _only_run_dir(root: Path, recipe: str) -> Path:
     return runs[0]
 
 
-@pytest.mark.parametrize("script", ["train_graph_cart_stem_contact.py", "train_sac_cart_stem_contact.py"])
+@pytest.mark.parametrize("script", ["train_graph.py", "train_sac.py"])
 def test_help_lists_the_config_groups(script):
     """--help works and documents the nested, kebab-case groups."""
     result = _run(script, "--help")
@@ -40,10 +41,10 @@ def test_help_lists_the_config_groups(script):
 
 def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     """A 100-step QP graph run writes config, events, checkpoint, curve and summary; resuming it reproduces them."""
-    result = _run("train_graph_cart_stem_contact.py", *TINY, "--internal", "qp", "--buffer.batch-size", "8",
+    result = _run("train_graph.py", *TINY, "--internal", "qp", "--buffer.batch-size", "8",
                   "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
-    run_dir = _only_run_dir(tmp_path, "train_graph_cart_stem_contact")
+    run_dir = _only_run_dir(tmp_path, "train_graph")
     outputs = ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt", "episode.gif", "episode_nodes.png")
     for name in outputs:
         assert (run_dir / name).is_file(), name
@@ -54,24 +55,24 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
     assert '"steps_to_solve"' in result.stdout  # the summary is printed
 
-    resumed = _run("train_graph_cart_stem_contact.py", "--resume", str(run_dir))
+    resumed = _run("train_graph.py", "--resume", str(run_dir))
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert json.loads((run_dir / "summary.json").read_text()) == summary
 
-    extended = _run("train_graph_cart_stem_contact.py", "--resume", str(run_dir), "--extend-to", "140")
+    extended = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "140")
     assert extended.returncode == 0, extended.stderr[-3000:]
     longer = json.loads((run_dir / "summary.json").read_text())
     assert longer["frames"] == 140 and longer["eval_steps"][:2] == [60, 100]
     assert json.loads((run_dir / "config.json").read_text())["collector"]["total_frames"] == 140
-    lowered = _run("train_graph_cart_stem_contact.py", "--resume", str(run_dir), "--extend-to", "100")
+    lowered = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "100")
     assert lowered.returncode != 0 and "would lower the run's cap of 140" in lowered.stderr
 
 
 def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     """A 100-step SAC run with the sb3 preset records batch 200 and 5 updates per step in its resolved config."""
-    result = _run("train_sac_cart_stem_contact.py", *TINY, "--preset", "sb3", "--logger.root", str(tmp_path))
+    result = _run("train_sac.py", *TINY, "--preset", "sb3", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
-    run_dir = _only_run_dir(tmp_path, "train_sac_cart_stem_contact")
+    run_dir = _only_run_dir(tmp_path, "train_sac")
     config = json.loads((run_dir / "config.json").read_text())
     assert config["buffer"]["batch_size"] == 200 and config["optim"]["updates_per_frame"] == 5.0
     assert config["optim"]["learning_starts"] == 500
@@ -80,12 +81,60 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     assert list(run_dir.glob("events.out.tfevents.*")) and (run_dir / "learning_curve.png").is_file()
 
 
+def _recipe(script: str):
+    """The recipe as a module, imported in this process (no interpreter start per case)."""
+    spec = importlib.util.spec_from_file_location(Path(script).stem, RECIPES / script)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("--task", "nope"), "unknown task 'nope'"),
+    (("--internal", "lqr"), "offers no internal agent 'lqr'"),
+    (("--selector", "oracle"), "offers no Selector 'oracle'"),
+    (("--env.options", "reset_mode=sideways"), "env option 'reset_mode' must be one of ['fixed', 'sofagym2022']"),
+    (("--env.options", "gravity=0"), "has no env option(s) ['gravity']"),
+    (("--env.options", "reset_mode"), "env options are key=value strings"),
+    (("--resume", "{tmp}/missing"), "cannot resume: no checkpoint at"),
+    (("--resume", "{tmp}/corrupt"), "is not a valid checkpoint"),
+    (("--extend-to", "10"), "--extend-to raises the cap of a resumed run"),
+])
+def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monkeypatch, args, message):
+    """An unknown task, agent or env option, a resume folder without a checkpoint and a corrupt checkpoint each
+    print one 'error: ...' line naming the problem and exit with status 2 (run_cli, as the command line does)."""
+    from cgraph_trl.config import run_cli
+
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "checkpoint.pt").write_text("garbage\n")
+    (corrupt / "config.json").write_text("{}")
+    recipe = _recipe("train_graph.py")
+    argv = [arg.format(tmp=tmp_path) for arg in args]
+    monkeypatch.setattr(sys, "argv", ["train_graph.py", *argv, "--logger.root", str(tmp_path / "runs")])
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(recipe.main, recipe.Config)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+
+
+def test_the_command_line_prints_the_error_without_a_traceback(tmp_path):
+    """The same through a real interpreter: one line on stderr, exit status 2, no traceback."""
+    result = _run("train_sac.py", "--task", "nope", "--logger.root", str(tmp_path))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "error: unknown task 'nope': choose from " + str(sorted(__import__("cgraph_envs").TASKS))
+        + " or give 'package.module:make_task'"]
+
+
 def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
     """With SAC internal agents the run ends with the QP swap evaluation: four configurations, learned at 0 %."""
-    result = _run("train_graph_cart_stem_contact.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8",
+    result = _run("train_graph.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8",
                   "--transfer-episodes", "12", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
-    summary = json.loads((_only_run_dir(tmp_path, "train_graph_cart_stem_contact") / "summary.json").read_text())
+    summary = json.loads((_only_run_dir(tmp_path, "train_graph") / "summary.json").read_text())
     transfer = summary["transfer"]
     assert set(transfer) == {"learned", "qp_node_1", "qp_nodes_0_2", "qp_all_nodes"}
     assert transfer["learned"]["return_change_percent"] == 0.0

@@ -12,11 +12,11 @@ import torch
 
 from cgraph_trl.data.selector_data import load_selector, load_selector_checkpoint
 
-SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "train_selector_cart_stem_contact.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "train_selector.py"
 
 
 def _recipe_module():
-    spec = importlib.util.spec_from_file_location("train_selector_cart_stem_contact", SCRIPT)
+    spec = importlib.util.spec_from_file_location("train_selector", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses resolve their module by name
     spec.loader.exec_module(module)
@@ -42,24 +42,24 @@ def test_tiny_run_writes_config_events_checkpoint_and_summary(tmp_path):
     result = _run("--num-states", "2000", "--num-envs", "64", "--epochs", "2", "--test-size", "150", "--val-size",
                   "150", "--torch-threads", "1", "--root", str(tmp_path), "--no-progress")
     assert result.returncode == 0, result.stderr[-3000:]
-    (run_dir,) = (tmp_path / "train_selector_cart_stem_contact").iterdir()
+    (run_dir,) = (tmp_path / "train_selector").iterdir()
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["num_states"] == 2000 and config["label"] == "rule"
+    assert config["num_states"] == 2000 and config["label"] == "config_rule"
     summary = json.loads((run_dir / "summary.json").read_text())
     assert '"test_accuracy"' in result.stdout  # the summary is printed
     assert summary["sizes"]["collected"] == 2000 and summary["sizes"]["distinct"] <= 2000
-    assert sum(summary["distinct_class_counts"]["rule"]) == summary["sizes"]["distinct"]
+    assert sum(summary["distinct_class_counts"]["config_rule"]) == summary["sizes"]["distinct"]
     assert summary["sizes"]["test"] == 150 and summary["sizes"]["val"] == 150
     assert sum(summary["test_class_counts"]) == 150 and min(summary["test_class_counts"]) >= 30  # roughly balanced
-    smallest = min(summary["distinct_class_counts"]["rule"])
+    smallest = min(summary["distinct_class_counts"]["config_rule"])
     assert sum(summary["sizes"][split] for split in ("train", "val", "test")) == 3 * smallest
     assert sum(map(sum, summary["test_confusion_matrix"])) == 150
     assert summary["exact_duplicate_states_train_test"] == 0
-    counts = torch.tensor(summary["rule_vs_contact_counts"])
+    counts = torch.tensor(summary["label_cross_counts"]["config_rule_vs_contact"])
     assert int(counts.sum()) == summary["sizes"]["distinct"]
-    assert summary["rule_contact_agreement"] == float(counts.diag().sum()) / int(counts.sum())
-    assert summary["selector_label_agreement_on_test"]["rule"] == summary["test_accuracy"]
+    assert summary["label_agreement"]["config_rule_vs_contact"] == float(counts.diag().sum()) / int(counts.sum())
+    assert summary["selector_label_agreement_on_test"]["config_rule"] == summary["test_accuracy"]
 
     checkpoint = load_selector_checkpoint(run_dir / "selector.pt")
     assert checkpoint["metadata"]["test_accuracy"] == summary["test_accuracy"]

@@ -1,21 +1,22 @@
-"""Train the attention Selector of CartStemContact on labelled states (algorithm.md 6, project decisions 1-2).
+"""Train a task's attention Selector on labelled states (docs/method.md#selector-training).
 
-States come from the reference exploration policy (per 30-step episode: a random +-1 action held for 9 actions,
-then uniform actions), run on many environments at once; each pre-action state is labelled with the paper's
-geometric rule (default) or the simulated contact label. Exact duplicate states are dropped (so no state is in two
-splits), the classes are balanced and cut into disjoint train / validation / test splits (test: 50,000 states), and
-the Selector (F = MLP 8 -> 256^3 -> 64, identifiers of dimension 64) is trained by cross-entropy on its attention
-logits. The run also reports how often the rule label agrees with the simulated contact label (the rule ignores the
-0.3 cm band where the stem touches before the cart passes the margin).
+States come from the task's exploration policy (CartStemContact: the reference data script's, per 30-step episode a
+random +-1 action held for 9 actions, then uniform actions), run on many environments at once; each pre-action
+state is labelled with one of the task's label entries (default: the task's ``selector_label_key``, CartStemContact's
+geometric rule). Exact duplicate states are dropped (so no state is in two splits), the classes are balanced and cut
+into disjoint train / validation / test splits (test: 50,000 states), and the Selector (F = MLP obs -> 256^3 -> 64,
+identifiers of dimension 64) is trained by cross-entropy on its attention logits. With two label entries the run
+also reports how often they agree (CartStemContact: the rule ignores the 0.3 cm band where the stem touches before
+the cart passes the margin).
 
 Run:
-    python recipes/train_selector_cart_stem_contact.py                      # 500k states, rule labels
-    python recipes/train_selector_cart_stem_contact.py --torch-threads 1    # the same on a small shared CPU
-    python recipes/train_selector_cart_stem_contact.py --label contact      # simulated contact labels
-    python recipes/train_selector_cart_stem_contact.py --num-states 2000 --num-envs 64 --epochs 2 \\
-        --test-size 200 --val-size 200                                       # smoke test
+    python recipes/train_selector.py                        # CartStemContact, 500k states, rule labels
+    python recipes/train_selector.py --torch-threads 1      # the same on a small shared CPU
+    python recipes/train_selector.py --label contact        # simulated contact labels
+    python recipes/train_selector.py --num-states 2000 --num-envs 64 --epochs 2 \\
+        --test-size 200 --val-size 200                      # smoke test
 
-Outputs in runs/train_selector_cart_stem_contact/<timestamp>/: config.json, TensorBoard events (tags selector/...),
+Outputs in runs/train_selector/<timestamp>/: config.json, TensorBoard events (tags selector/...),
 selector.pt (load with ``cgraph_trl.data.selector_data.load_selector``; format in that module), summary.json (also
 printed).
 """
@@ -32,37 +33,38 @@ from pathlib import Path
 from typing import Literal
 
 import torch
-import tyro
-from cgraph_envs import CartStemContactEnv
 
+from cgraph_trl.config import ConfigError, EnvConfig, run_cli
 from cgraph_trl.data.selector_data import collect_labelled_states, save_selector
+from cgraph_trl.experiment import load_task, make_env, repository_runs
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger, config_markdown, new_run_dir, save_config, write_summary
 from cgraph_trl.modules.selector import AttentionSelector
 from cgraph_trl.objectives.selector import train_selector
+from cgraph_trl.task import UniformExploration, env_sizes
 
 RECIPE = Path(__file__).stem
-NEIGHBOURS = [[0, 1], [0, 1, 2], [1, 2]]
-NODE_NAMES = ("left", "none", "right")
-LABEL_KEYS = {"rule": "config_rule", "contact": "contact"}
 
 
 @dataclasses.dataclass
 class Config:
-    """Supervised training of the CartStemContact attention Selector."""
+    """Supervised training of a task's attention Selector."""
 
+    task: str = "cart_stem_contact"
+    """the task (cgraph_envs.TASKS, or 'package.module:make_task')"""
     seed: int = 0
     """seed of the network initialisation, the env, the exploration policy and the splits"""
     num_states: int = 500_000
     """labelled states to collect over all environments (reference: 500,000 env steps)"""
     num_envs: int = 4096
     """environments simulated together during collection (N)"""
-    label: Literal["rule", "contact"] = "rule"
-    """training label: the paper's geometric rule, or the simulated contact label"""
-    policy: Literal["reference", "uniform"] = "reference"
-    """exploration policy: the reference's held +-1 then uniform actions, or uniform actions throughout"""
-    reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
-    """reset distribution (envs.md 1.8): the fixed clamp, or the reference's sign-flip clamp with goal lag"""
+    label: str | None = None
+    """training label: one of the task's label entries (cart_stem_contact: config_rule, contact; None: the task's
+    selector_label_key)"""
+    policy: Literal["task", "uniform"] = "task"
+    """exploration policy: the task's (cart_stem_contact: held +-1 then uniform actions), or uniform actions"""
+    options: tuple[str, ...] = ()
+    """task-specific environment options as key=value (see the task's page in docs/envs/)"""
     test_size: int = 50_000
     """held-out test states (class-balanced; paper: 50,000)"""
     val_size: int = 50_000
@@ -137,11 +139,16 @@ def machine() -> dict[str, str | int]:
 
 def main(config: Config) -> dict:
     if config.test_size < 1 or config.val_size < 1:
-        raise ValueError(f"test_size and val_size must be positive, got {config.test_size} and {config.val_size}")
+        raise ConfigError(f"test_size and val_size must be positive, got {config.test_size} and {config.val_size}")
     if config.torch_threads < 0:
-        raise ValueError(f"torch_threads must be >= 0 (0: torch's default), got {config.torch_threads}")
-    root = Path(config.root) if config.root else Path(__file__).resolve().parents[1] / "runs"
-    run_dir = new_run_dir(root, RECIPE)
+        raise ConfigError(f"torch_threads must be >= 0 (0: torch's default), got {config.torch_threads}")
+    task = load_task(config.task)
+    label_keys = list(dict.fromkeys(task.label_keys.values()))
+    label_key = config.label or task.selector_label_key
+    if label_key not in label_keys:
+        raise ConfigError(f"task {task.name!r} has no label entry {label_key!r}; choose from {label_keys}")
+    config = dataclasses.replace(config, label=label_key)
+    run_dir = new_run_dir(repository_runs(__file__, config.root), RECIPE)
     save_config(run_dir / "config.json", config)
     logger = TrainingLogger(run_dir)
     logger.text("selector/config", config_markdown(dataclasses.asdict(config)))
@@ -152,25 +159,28 @@ def main(config: Config) -> dict:
 
     # ---------------------------------------------------------------- labelled states
     start = time.perf_counter()
-    env = CartStemContactEnv(config.num_envs, device=config.device, reset_mode=config.reset_mode, seed=config.seed,
-                             on_nonfinite="reset")
-    data = collect_labelled_states(env, config.num_states, label_key=LABEL_KEYS[config.label], policy=config.policy,
-                                   record_keys=("config_rule", "contact"), generator=generator,
-                                   progress=config.progress).cpu()
+    env = make_env(task, EnvConfig(device=config.device, options=config.options), config.num_envs, seed=config.seed,
+                   features=("reset_nonfinite",))
+    exploration = task.exploration if config.policy == "task" else UniformExploration()
+    others = [key for key in label_keys if key != label_key]
+    data = collect_labelled_states(env, config.num_states, label_key=label_key, exploration=exploration,
+                                   record_keys=others, generator=generator, progress=config.progress).cpu()
+    data.set(label_key, data["label"])
     collect_seconds = time.perf_counter() - start
     num_collected = len(data)
     data = data[first_occurrences(data["observation"])]
-    num_nodes = len(NEIGHBOURS)
-    rule, contact = data["config_rule"], data["contact"]  # of the distinct states
-    rule_vs_contact = cross_table(rule, contact, num_nodes)
+    num_nodes = task.num_nodes
+    labels = {key: data[key] for key in label_keys}  # of the distinct states
+    first, second = label_key, (others or [label_key])[0]
+    label_cross_table = cross_table(labels[first], labels[second], num_nodes)
 
     # ---------------------------------------------------------------- balanced, disjoint splits; training
     rows = balanced_rows(data["label"], num_nodes, torch.Generator().manual_seed(config.seed))
     if config.test_size + config.val_size >= len(rows):
         raise ValueError(f"{len(rows)} balanced states cannot hold test {config.test_size} + validation "
                          f"{config.val_size} + some training states; collect more (--num-states).")
-    graph = ConfigurationGraph(NEIGHBOURS, identifier_dim=config.identifier_dim, names=NODE_NAMES)
-    selector = AttentionSelector(graph, data["observation"].shape[-1], num_cells=config.num_cells,
+    graph = ConfigurationGraph(task.neighbours, identifier_dim=config.identifier_dim, names=task.node_names)
+    selector = AttentionSelector(graph, env_sizes(env).obs_dim, num_cells=config.num_cells,
                                  depth=config.depth).to(config.device)
     start = time.perf_counter()
     report = train_selector(selector, data["observation"][rows], data["label"][rows], batch_size=config.batch_size,
@@ -181,15 +191,15 @@ def main(config: Config) -> dict:
     test_rows, train_rows = rows[report.test_index], rows[report.train_index]
     with torch.no_grad():
         predicted = selector.logits(data["observation"][test_rows].to(config.device)).argmax(-1).cpu()
-    selector_agreement = {name: float((predicted == data[key][test_rows]).double().mean())
-                          for name, key in LABEL_KEYS.items()}
+    selector_agreement = {key: float((predicted == data[key][test_rows]).double().mean()) for key in label_keys}
 
     # ---------------------------------------------------------------- outputs
-    per_class = dict(zip(NODE_NAMES, report.per_class_test_accuracy, strict=True))
+    per_class = dict(zip(task.node_names, report.per_class_test_accuracy, strict=True))
     summary = {
         "recipe": RECIPE,
+        "task": task.name,
         "run_dir": str(run_dir),
-        "label": config.label,
+        "label": label_key,
         "test_accuracy": report.test_accuracy,
         "val_accuracy": report.val_accuracy,
         "train_accuracy": report.train_accuracy,
@@ -197,13 +207,11 @@ def main(config: Config) -> dict:
         "test_confusion_matrix": report.confusion_matrix,
         "sizes": {"collected": num_collected, "distinct": len(data), **report.sizes},
         "test_class_counts": torch.bincount(data["label"][test_rows], minlength=num_nodes),
-        "distinct_class_counts": {
-            "rule": torch.bincount(rule, minlength=num_nodes), "contact": torch.bincount(contact, minlength=num_nodes)
-        },
+        "distinct_class_counts": {key: torch.bincount(value, minlength=num_nodes) for key, value in labels.items()},
         "exact_duplicate_states_train_test": duplicate_states(data["observation"][train_rows],
                                                               data["observation"][test_rows]),
-        "rule_contact_agreement": float((rule == contact).double().mean()),
-        "rule_vs_contact_counts": rule_vs_contact,
+        "label_agreement": {f"{first}_vs_{second}": float((labels[first] == labels[second]).double().mean())},
+        "label_cross_counts": {f"{first}_vs_{second}": label_cross_table},
         "selector_label_agreement_on_test": selector_agreement,
         "epochs": report.epochs,
         "best_epoch": report.best_epoch,
@@ -213,7 +221,7 @@ def main(config: Config) -> dict:
         "machine": machine(),
     }
     save_selector(run_dir / "selector.pt", selector, metadata={
-        "label_key": LABEL_KEYS[config.label], "test_accuracy": report.test_accuracy,
+        "label_key": label_key, "test_accuracy": report.test_accuracy,
         "per_class_test_accuracy": report.per_class_test_accuracy, "config": dataclasses.asdict(config),
     })
     step = report.epochs
@@ -222,7 +230,7 @@ def main(config: Config) -> dict:
         "selector/accuracy/val": report.val_accuracy,
         "selector/accuracy/test": report.test_accuracy,
         **{f"selector/accuracy/test_{name}": value for name, value in per_class.items()},
-        "selector/rule_contact_agreement": summary["rule_contact_agreement"],
+        **{f"selector/label_agreement/{name}": value for name, value in summary["label_agreement"].items()},
         **{f"selector/test_agreement_with_{name}": value for name, value in selector_agreement.items()},
         "selector/best_epoch": report.best_epoch,
         "selector/time/collect_s": collect_seconds,
@@ -237,4 +245,4 @@ def main(config: Config) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_cli(main, Config)

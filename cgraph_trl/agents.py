@@ -1,0 +1,123 @@
+"""Learned agent kinds: the stacked SAC agents of a graph (one per node) with their replay buffers and updater.
+
+A graph has up to three learned kinds (docs/method.md#networks): the internal agents (act inside a node), the
+external agents (goal-conditioned, move between nodes) and the Evaluators (stay or move). Each kind is K stacked
+agents, one per node, updated together by one :class:`~cgraph_trl.objectives.sac.StackedSACUpdater` from per-node
+replay buffers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import torch
+
+from cgraph_trl.data.buffers import NodeReplayBuffers
+from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
+
+__all__ = ["AGENT_KIND_NAMES", "AgentKind", "AgentKindName", "SACSettings", "make_sac_agent_kind"]
+
+AgentKindName = Literal["internal", "evaluator", "external"]
+AGENT_KIND_NAMES: tuple[str, ...] = ("internal", "evaluator", "external")
+"""The learned agent kinds, each filled by the router output of the same name."""
+
+
+@dataclasses.dataclass
+class AgentKind:
+    """One learned agent kind: its per-node replay buffers and the stacked SAC updater of its K agents.
+
+    Attributes:
+        name: "internal", "evaluator" or "external": the router output that fills the buffers, and the TensorBoard
+            group ``loss/<name>/node_<k>/...``.
+        buffers: The per-node replay buffers (``extend(td)`` routed by ``"node"``; ``sample() -> (batch [K, B],
+            ready [K])``).
+        updater: The stacked SAC updater (``update(batch, ready)`` -> per-agent metrics [K]; ``loss`` owns the
+            networks).
+    """
+
+    name: AgentKindName
+    buffers: NodeReplayBuffers
+    updater: StackedSACUpdater
+
+    def __post_init__(self) -> None:
+        if self.name not in AGENT_KIND_NAMES:
+            raise ValueError(f"AgentKind.name must be one of {AGENT_KIND_NAMES}, got {self.name!r}")
+
+
+@dataclasses.dataclass
+class SACSettings:
+    """Networks, optimisers and buffers of one stacked SAC agent kind (docs/method.md#decision-4-hyperparameters).
+
+    Attributes:
+        num_cells: Hidden width of actors and critics.
+        depth: Hidden layers.
+        actor_lr: Adam learning rate of the actors.
+        critic_lr: Adam learning rate of the critics.
+        alpha_lr: Adam learning rate of the temperatures (reference: 3e-4 for the Evaluators, 1e-4 otherwise).
+        gamma: Discount.
+        tau: Polyak coefficient of the target critics.
+        capacity: Replay capacity per node [transitions].
+        batch_size: Transitions per node per gradient step.
+    """
+
+    num_cells: int = 512
+    depth: int = 3
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    alpha_lr: float = 1e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    capacity: int = 1_000_000
+    batch_size: int = 128
+
+
+def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_dim: int, action_dim: int,
+                        settings: SACSettings | None = None,
+                        device: torch.device | str | None = None) -> tuple[AgentKind, torch.nn.Module]:
+    """Builds one learned agent kind of ``graph`` and its collection policy, networks, optimiser states and replay
+    buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
+    the Adam moments and the buffers behind.
+
+    ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (when the
+    graph has edges, docs/method.md#neighbour-bootstrapping);
+    ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (docs/method.md#her-relabelling);
+    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes.
+
+    Keyword Args:
+        obs_dim: Observation width (read it from the env, :func:`cgraph_trl.task.env_sizes`).
+        action_dim: Action width (idem).
+        settings: Network, optimiser and buffer sizes.
+        device: Where everything is built.
+
+    Returns:
+        The :class:`AgentKind` (buffers and updater) and the policy module to give the controller.
+    """
+    from cgraph_trl.modules.evaluator import EvaluatorPolicy, StackedEvaluatorActor, StackedEvaluatorCritic
+    from cgraph_trl.modules.sac import GoalConditionedSACPolicy, NodeSACPolicy, StackedTanhGaussianActor, StackedTwinQ
+
+    settings = SACSettings() if settings is None else settings
+    k, net = graph.num_nodes, {"num_cells": settings.num_cells, "depth": settings.depth}
+    if name == "internal":
+        actor = StackedTanhGaussianActor(k, obs_dim, action_dim, **net)
+        critic = StackedTwinQ(k, obs_dim, action_dim, **net)
+        policy = NodeSACPolicy(actor)
+    elif name == "external":
+        width = obs_dim + graph.goal_code_dim
+        actor = StackedTanhGaussianActor(k, width, action_dim, **net)
+        critic = StackedTwinQ(k, width, action_dim, **net)
+        policy = GoalConditionedSACPolicy(actor, graph)
+    elif name == "evaluator":
+        actor = StackedEvaluatorActor(graph, obs_dim, **net)
+        critic = StackedEvaluatorCritic(graph, obs_dim, **net)
+        policy = EvaluatorPolicy(actor)
+    else:
+        raise ValueError(f"unknown agent kind {name!r}: expected one of {AGENT_KIND_NAMES}")
+    # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.
+    bootstrap = name != "external" and graph.max_degree > 1
+    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap).to(device)
+    updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
+                                alpha_lr=settings.alpha_lr, tau=settings.tau)
+    buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)
+    return AgentKind(name, buffers, updater), policy

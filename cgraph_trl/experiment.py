@@ -1,0 +1,102 @@
+"""What every training recipe does the same way: load a task, make its environments, train with a progress bar,
+and record an episode. Recipes stay one readable file each; the steps they share live here once.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import tqdm
+from torchrl.envs import EnvBase
+
+from cgraph_trl.config import EnvConfig
+from cgraph_trl.errors import ConfigError
+from cgraph_trl.task import GraphTask, check_agent_choice, check_selector_choice, parse_env_options
+from cgraph_trl.trainer import GraphTrainer
+from cgraph_trl.views import episode_nodes_figure, write_episode
+
+__all__ = ["check_choices", "load_task", "make_env", "record_episode", "repository_runs", "train_with_progress"]
+
+
+def load_task(name: str) -> GraphTask:
+    """The registered task ``name`` (``cgraph_envs.TASKS``) or ``"package.module:make_task"``.
+
+    Raises:
+        ConfigError: An unknown task (the message lists the registered ones).
+    """
+    import cgraph_envs
+
+    try:
+        return cgraph_envs.make_task(name)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
+def check_choices(task: GraphTask, *, selector: str | None = None, internal: str | None = None,
+                  external: str | None = None) -> None:
+    """Raises ConfigError naming the choices when a Selector or agent name is not one the task offers."""
+    try:
+        if selector is not None:
+            check_selector_choice(task, selector)
+        if internal is not None:
+            check_agent_choice(task, "internal", internal)
+        if external is not None:
+            check_agent_choice(task, "external", external)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
+def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
+             features: frozenset[str] | tuple[str, ...] = frozenset()) -> EnvBase:
+    """One batched env of the task with the recipe's device and the task's options, and the env features the chosen
+    agents read. Recipes make the training env with seed 10 x run seed (the reference's) and the evaluation env with
+    seed 0 (the trainer reseeds it before every evaluation).
+
+    Raises:
+        ConfigError: A non-positive size, or an env option the task does not have or of the wrong type.
+    """
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ConfigError(f"the number of environments must be a positive integer, got {num_envs!r}")
+    try:
+        options = parse_env_options(task, env.options)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+    return task.make_env(num_envs, device=env.device, seed=seed, features=frozenset(features), **options)
+
+
+def repository_runs(recipe_file: str, root: str | None) -> Path:
+    """The folder of the run folders: ``root``, else the repository's ``runs/`` (beside ``recipes/``)."""
+    return Path(root) if root else Path(recipe_file).resolve().parents[1] / "runs"
+
+
+def train_with_progress(trainer: GraphTrainer, *, desc: str, progress: bool) -> tuple[dict[str, Any], float]:
+    """Runs ``trainer.train()`` under a tqdm bar over training env steps; returns its summary and the seconds."""
+    with tqdm.tqdm(total=trainer.config.total_frames, initial=trainer.frames, unit="step", disable=not progress,
+                   desc=desc) as bar:
+        started = time.perf_counter()
+        summary = trainer.train(progress=bar)
+    return summary, time.perf_counter() - started
+
+
+def record_episode(trainer: GraphTrainer, task: GraphTask, run_dir: Path, *, fps: float = 4.0) -> int | None:
+    """Writes one evaluation episode as ``episode.gif`` and its node timeline as ``episode_nodes.png``: the first
+    solved episode of the task's showcase goal classes (the hard ones), else the first episode. Returns its index
+    (None before any evaluation)."""
+    episodes = trainer.last_eval
+    if not episodes:
+        return None
+    index = task.showcase_episode(episodes)
+    write_episode(trainer.episode_frames(index), run_dir / "episode.gif", fps=fps)
+    length = int(episodes["length"][index])
+    observation = episodes["observation"][index, :length]
+    positions = task.episode_positions(observation) if task.episode_positions is not None else None
+    figure = episode_nodes_figure(episodes["node"][index, :length], in_option=episodes["in_option"][index, :length],
+                                  positions=positions, names=task.node_names, positions_label=task.positions_label)
+    figure.savefig(run_dir / "episode_nodes.png", dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)
+    return index
+

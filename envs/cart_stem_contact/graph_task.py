@@ -1,0 +1,112 @@
+"""CartStemContact described to the kit: its graph, Selectors, labels, exploration, QP agent and goal classes.
+
+Three nodes, one per contact configuration: touching the left obstacle, no contact, touching the right one, with
+neighbourhoods [[0, 1], [0, 1, 2], [1, 2]] (the paper's graph). The Selectors are the paper's geometric rule on the
+observation and the simulated contact label; the learned Selector is trained on the rule's labels of states visited
+by the reference data script's policy (a +-1 action held for 9 actions, then uniform). The task offers the ProxSuite
+QP internal agent, which reads the simulator's linearisation. See docs/envs/cart_stem_contact.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import torch
+
+from cgraph_trl.modules.selector import LabelSelector, RuleSelector
+from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration
+
+from .task import OBSTACLE_HALF_DIAGONAL, config_rule
+
+__all__ = ["CartStemContactOptions", "make_task"]
+
+NEIGHBOURS = ((0, 1), (0, 1, 2), (1, 2))
+NODE_NAMES = ("left", "free", "right")
+REFERENCE_HOLD_STEPS = 9
+"""Actions of the held +-1 phase of the reference data script's exploration policy (drawn at step 0)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CartStemContactOptions:
+    """Environment options of the CartStemContact task (``--env.options key=value``)."""
+
+    reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
+    """reset distribution: the fixed clamp, or the reference's sign-flip clamp with goal lag
+    (docs/envs/cart_stem_contact.md#reset-distribution)"""
+
+
+def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
+             features: frozenset[str] = frozenset(), reset_mode: str = "fixed"):
+    """A batched ``CartStemContactEnv``. Features: ``"linearisation"`` adds the tip sensitivity (QP agent);
+    ``"reset_nonfinite"`` resets a diverged environment inside the step instead of raising (long data runs)."""
+    from .env import CartStemContactEnv
+
+    unknown = set(features) - {"linearisation", "reset_nonfinite"}
+    if unknown:
+        raise ValueError(f"CartStemContact offers the env features 'linearisation' and 'reset_nonfinite', got "
+                         f"{sorted(unknown)}")
+    return CartStemContactEnv(num_envs, device=device, seed=seed, reset_mode=reset_mode,
+                              linearisation="linearisation" in features,
+                              on_nonfinite="reset" if "reset_nonfinite" in features else "raise")
+
+
+def rule_selector(env) -> RuleSelector:
+    """The paper's geometric rule with the env's own obstacle half-diagonal."""
+    half_diagonal = env.sim.params.obstacle_half_diagonal
+    return RuleSelector(functools.partial(config_rule, half_diagonal=half_diagonal), in_keys=["observation"],
+                        num_nodes=len(NEIGHBOURS))
+
+
+def contact_selector(env) -> LabelSelector:
+    """The simulated contact label (0 left, 1 none, 2 right) is the node."""
+    return LabelSelector("contact", num_nodes=len(NEIGHBOURS))
+
+
+def make_qp_agent(env):
+    """The QP internal agent with the env's speed limit and substeps."""
+    from .qp import CartStemContactQPAgent
+
+    return CartStemContactQPAgent.for_env(env)
+
+
+def goal_classes(observation: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Where the goal lies, from the observation at reset: behind the left obstacle (left of its inner corner,
+    reachable only by pushing on the right one), behind the right one, or in the free band between them."""
+    x_left, x_right, x_goal = observation[:, 2], observation[:, 3], observation[:, 7]
+    classes = {"behind_left": x_goal < x_left + OBSTACLE_HALF_DIAGONAL,
+               "behind_right": x_goal > x_right - OBSTACLE_HALF_DIAGONAL}
+    classes["free"] = ~(classes["behind_left"] | classes["behind_right"])
+    return classes
+
+
+def episode_positions(observation: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Cart, tip and goal x along an episode [cm]."""
+    return {"x_cart": observation[:, 0], "x_tip": observation[:, 1], "x_goal": observation[:, 7]}
+
+
+def make_task() -> GraphTask:
+    """The CartStemContact graph task."""
+    return GraphTask(
+        name="cart_stem_contact",
+        make_env=make_env,
+        neighbours=NEIGHBOURS,
+        node_names=NODE_NAMES,
+        selectors={"rule": rule_selector, "contact": contact_selector},
+        label_keys={"accuracy": "contact", "accuracy_rule": "config_rule"},
+        selector_label_key="config_rule",
+        exploration=HeldSignExploration(hold_steps=REFERENCE_HOLD_STEPS),
+        internal_agents={"qp": AgentOffer(make=make_qp_agent, env_features=("linearisation",),
+                                          description="ProxSuite QP on the simulator's tip sensitivity")},
+        goal_classes=goal_classes,
+        showcase_classes=("behind_left", "behind_right"),
+        episode_positions=episode_positions,
+        positions_label="x [cm]",
+        env_options=CartStemContactOptions,
+        defaults={"selector": "rule", "internal": "qp", "external": "sac", "total_frames": 60_000,
+                  "sac_total_frames": 250_000,
+                  "transfer_swaps": {"qp_node_1": (1,), "qp_nodes_0_2": (0, 2), "qp_all_nodes": (0, 1, 2)}},
+        gym_id="cgraph/CartStemContact-v0",
+        docs="docs/envs/cart_stem_contact.md",
+    )

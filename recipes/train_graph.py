@@ -1,0 +1,233 @@
+"""Train the configuration-graph agent (Ménager & Duriez, RoboSoft 2024) on a task, on CPU by default.
+
+The task (``--task``, default ``cart_stem_contact``) gives the graph, the Selectors and the agents it offers
+(``cgraph_envs.TASKS``; docs/architecture.md). The recipe composes: a Selector (one of the task's rule / collision
+Selectors, or the learned attention Selector trained first on labelled states), per-node Evaluators, internal agents
+(per-node SAC, or an agent the task offers such as CartStemContact's ProxSuite QP) and external agents
+(goal-conditioned SAC with the HER-like relabelling, or the task's expert trajectories, e.g. RodManipulator's).
+Every choice left unset takes the task's default.
+
+Run:
+    python recipes/train_graph.py                                  # CartStemContact: rule Selector, QP internal
+    python recipes/train_graph.py --internal sac                   # SAC internal agents
+    python recipes/train_graph.py --selector learned               # learned Selector (data collection first)
+    python recipes/train_graph.py --task rod_manipulator           # collision Selector, SAC internal, expert options
+    python recipes/train_graph.py --resume runs/train_graph/<timestamp>
+Outputs in runs/train_graph/<timestamp>/: config.json, TensorBoard events, checkpoint.pt, learning_curve.png,
+summary.json (also printed), episode.gif and episode_nodes.png (a solved evaluation episode of a hard goal class).
+Watch with ``tensorboard --logdir runs``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import torch
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+from cgraph_trl.agents import make_sac_agent_kind
+from cgraph_trl.config import (
+    BufferConfig,
+    CollectorConfig,
+    EnvConfig,
+    LoggerConfig,
+    NetworkConfig,
+    OptimConfig,
+    fill_defaults,
+    make_schedule,
+    run_cli,
+    sac_settings,
+)
+from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
+from cgraph_trl.evaluation import evaluate_controller
+from cgraph_trl.experiment import (
+    check_choices,
+    load_task,
+    make_env,
+    record_episode,
+    repository_runs,
+    train_with_progress,
+)
+from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
+from cgraph_trl.modules.controller import HierarchicalController
+from cgraph_trl.modules.selector import AttentionSelector
+from cgraph_trl.objectives.selector import train_selector
+from cgraph_trl.task import GraphTask, env_sizes
+from cgraph_trl.trainer import GraphTrainer, seed_everything
+
+RECIPE = Path(__file__).stem
+TRANSFER_SEED = 2_000_003  # fixed episodes of the transfer experiment, apart from the training and evaluation ones
+
+
+@dataclasses.dataclass
+class Config:
+    """Configuration-graph agent on a task."""
+
+    task: str = "cart_stem_contact"
+    """the task (cgraph_envs.TASKS: cart_stem_contact, rod_manipulator; or 'package.module:make_task')"""
+    seed: int = 0
+    """run seed (torch, numpy, python; the training env uses 10 * seed as the reference)"""
+    selector: str | None = None
+    """Selector: one the task offers (cart_stem_contact: rule, contact; rod_manipulator: contact) or 'learned'
+    (None: the task's default)"""
+    selector_states: int = 50_000
+    """labelled states collected for the learned Selector [states]"""
+    selector_checkpoint: str | None = None
+    """with --selector learned: a selector.pt of recipes/train_selector.py to load, not train"""
+    internal: str | None = None
+    """internal agents: 'sac' or one the task offers (cart_stem_contact: qp) (None: the task's default)"""
+    external: str | None = None
+    """external agents: 'sac' (goal-conditioned, HER) or one the task offers (rod_manipulator: expert)
+    (None: the task's default)"""
+    transfer_episodes: int = 1000
+    """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents and
+    with each agent the task offers swapped into some nodes (the paper's transfer experiment; 0 skips)"""
+    penalty: float = -1.0
+    """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
+    her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
+    """external relabelling rewards (step, success, failure)"""
+    resume: str | None = None
+    """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
+    extend_to: int | None = None
+    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
+
+
+def resolve(config: Config, task: GraphTask) -> Config:
+    """Fills every field left at None with the task's (or this recipe's) default and checks the choices; the
+    resolved config is what config.json records."""
+    config = dataclasses.replace(
+        config,
+        selector=config.selector or task.default("selector", next(iter(task.selectors))),
+        internal=config.internal or task.default("internal", "sac"),
+        external=config.external or task.default("external", "sac"),
+        collector=dataclasses.replace(config.collector, total_frames=config.collector.total_frames
+                                      or task.default("total_frames", 100_000)),
+    )
+    config = fill_defaults(config)
+    check_choices(task, selector=config.selector, internal=config.internal, external=config.external)
+    return config
+
+
+def make_selector(config: Config, task: GraphTask, graph: ConfigurationGraph, env, obs_dim: int,
+                  report: dict) -> torch.nn.Module:
+    """The Selector; the learned one is trained here on labelled states of the task's exploration policy."""
+    if config.selector != "learned":
+        return task.selectors[config.selector](env)
+    if config.selector_checkpoint is not None:
+        return load_selector(config.selector_checkpoint, graph=graph).to(config.env.device).requires_grad_(False)
+    selector = AttentionSelector(graph, obs_dim, num_cells=config.network.selector_num_cells).to(config.env.device)
+    if config.resume is None:  # a resumed run restores the trained Selector from its checkpoint
+        data_env = make_env(task, config.env, config.env.num_envs, seed=10 * config.seed + 7)
+        data = collect_labelled_states(data_env, config.selector_states, label_key=task.selector_label_key,
+                                       exploration=task.exploration)
+        result = train_selector(selector, data["observation"], data["label"], lr=config.optim.selector_lr,
+                                max_epochs=config.optim.selector_epochs, seed=config.seed)
+        report.update(selector_test_accuracy=result.test_accuracy, selector_sizes=result.sizes)
+    return selector.requires_grad_(False)
+
+
+def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGraph, selector, policies: dict,
+                        external: torch.nn.Module) -> dict:
+    """The trained agent with its internal agents swapped for each agent the task offers in some nodes (Selector,
+    Evaluators and external agents unchanged), on the same fixed episodes; the change of mean return against
+    all-learned."""
+    results = {}
+    for offer_name, offer in task.internal_agents.items():
+        swaps = task.default("transfer_swaps", {f"{offer_name}_all_nodes": tuple(range(graph.num_nodes))})
+        base = make_env(task, config.env, config.transfer_episodes, seed=0, features=offer.env_features)
+        agent = offer.make(base).to(config.env.device)
+        env = None
+        for name, nodes in {"learned": (), **swaps}.items():
+            controller = HierarchicalController(
+                graph, selector, policies["evaluator"],
+                [agent if node in nodes else policies["internal"] for node in range(graph.num_nodes)],
+                [external] * graph.num_nodes, action_spec=base.action_spec).to(config.env.device)
+            env = env or TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
+            results[name] = evaluate_controller(controller, env, seed=TRANSFER_SEED,
+                                                max_steps=base.max_episode_steps)[0]
+    learned = results.get("learned", {}).get("mean_return")
+    for result in results.values():
+        result["return_change_percent"] = 100.0 * (result["mean_return"] - learned) / abs(learned)
+    return results
+
+
+def main(config: Config) -> dict:
+    # ---------------------------------------------------------------- run folder, config, seeding
+    config = resolve(config, load_task(config.task))
+    run_dir, config, state = open_run(RECIPE, config, root=repository_runs(__file__, config.logger.root),
+                                      resume=config.resume, extend_to=config.extend_to)
+    task = load_task(config.task)
+    seed_everything(config.seed)
+    device = config.env.device
+
+    # ---------------------------------------------------------------- environments (sizes from their specs)
+    features = task.env_features(config.internal, config.external)
+    env = make_env(task, config.env, config.env.num_envs, seed=10 * config.seed, features=features)
+    eval_env = make_env(task, config.env, config.env.eval_episodes, seed=0, features=features)
+    sizes = env_sizes(env)
+
+    # ---------------------------------------------------------------- modules, losses, buffers
+    graph = ConfigurationGraph(task.neighbours, identifier_dim=config.network.identifier_dim, names=task.node_names)
+    report: dict = {}
+    selector = make_selector(config, task, graph, env, sizes.obs_dim, report)
+    settings = sac_settings(config.network, config.optim, config.buffer)
+    learned = [name for name in ("external", "internal", "evaluator") if getattr(config, name, "sac") == "sac"]
+    kinds, policies = {}, {}
+    for name in learned:  # in this order: the networks' initial draws follow it
+        kind_settings = dataclasses.replace(settings, alpha_lr=config.optim.evaluator_alpha_lr) \
+            if name == "evaluator" else settings
+        kinds[name], policies[name] = make_sac_agent_kind(name, graph, obs_dim=sizes.obs_dim,
+                                                          action_dim=sizes.action_dim, settings=kind_settings,
+                                                          device=device)
+    internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
+    external = policies.get("external") or task.external_agents[config.external].make(env)
+    controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,
+                                        [external] * graph.num_nodes, action_spec=env.action_spec)
+    controller.to(device)
+    router = TransitionRouter(graph, config.env.num_envs, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
+                              max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,
+                              her_rewards=config.her_rewards, gamma=config.optim.gamma, device=device)
+
+    # ---------------------------------------------------------------- trainer (collector, schedule, logging)
+    schedule = make_schedule(config.collector, config.logger, config.optim)
+    logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
+    if state is None:
+        logger.text("config", config_markdown(dataclasses.asdict(config)))
+        if "selector_test_accuracy" in report:
+            logger.scalar("selector/test_accuracy", report["selector_test_accuracy"], 0)
+    trainer = GraphTrainer(env, eval_env, controller, router, list(kinds.values()), config=schedule, logger=logger,
+                           checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
+                           positions_label=task.positions_label, label_keys=task.label_keys)
+    if state is not None:
+        trainer.load_state_dict(state)
+
+    # ---------------------------------------------------------------- training loop
+    summary, wall_clock = train_with_progress(trainer, desc=f"{RECIPE} {task.name}", progress=config.logger.progress)
+    logger.close()
+    summary = {"recipe": RECIPE, "task": task.name, "run_dir": str(run_dir), "seed": config.seed,
+               "selector": config.selector, "internal": config.internal, "external": config.external, **report,
+               **summary, "final_eval_success_by_goal": task.success_by_class(trainer.last_eval)}
+    summary["recorded_episode"] = record_episode(trainer, task, run_dir)
+    if config.internal == "sac" and task.internal_agents and config.transfer_episodes > 0:
+        summary["transfer"] = transfer_experiment(config, task, graph, selector, policies, external)
+    write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
+    print(json.dumps(summary, indent=2))
+    solved = summary["steps_to_solve"]
+    print(f"{'solved' if solved else 'not solved'} (rolling success >= {schedule.solve_threshold} over "
+          f"{schedule.solve_window} evaluations){f' at {solved:,} env steps' if solved else ''}; trained "
+          f"{summary['frames']:,} env steps in {wall_clock / 60:.1f} min (this process)")
+    return summary
+
+
+if __name__ == "__main__":
+    run_cli(main, Config)
