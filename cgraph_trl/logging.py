@@ -40,7 +40,7 @@ def rolling_mean(values: Sequence[float], window: int) -> list[float]:
     """Mean of each full window of ``window`` consecutive values, NaN before the first full window.
 
     This is pandas' ``rolling(window).mean()`` (default ``min_periods = window``), as the reference plots use
-    (algorithm.md §10): a curve point needs ``window`` evaluations.
+    (docs/method.md#evaluation-protocol): a curve point needs ``window`` evaluations.
     """
     if window < 1:
         raise ValueError(f"window must be a positive integer, got {window!r}")

@@ -1,4 +1,4 @@
-"""Transition routing: which collected transition goes into which per-node replay buffer (algorithm.md §3, §5.3, §5.4).
+"""Transition routing: which collected transition goes into which per-node replay buffer (docs/method.md#transition-routing).
 
 The :class:`TransitionRouter` is called once per collected environment step, for all N environments at once. It keeps,
 per environment, the states of the running option and of the current segment (every step since the episode start or
@@ -11,7 +11,7 @@ one per agent kind, each of variable length and built with masks and boolean ind
   an option ends, one transition for every state s_k the option visited, from s_k to the option's last state
   (reference steps 7, 8, 12);
 * external: when the node changes from i to j in N_i, the HER-like relabelling of the segment for every candidate goal
-  g in N_i \\ {i} (reference step 11 and §5.4).
+  g in N_i \\ {i} (reference step 11, docs/method.md#her-relabelling).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The hierarchical controller: Selector, Evaluator, options and per-node agents as one tensordict module.
 
 One call decides the action of N environments at once, each possibly in a different node and a different option
-(algorithm.md §3, steps 1-4):
+(docs/method.md#control-loop, steps 1-4):
 
 1. the Selector labels the state with a node ``i``;
 2. an active option ends when ``i`` differs from the option's start node, when a fixed-length option (an expert
@@ -81,7 +81,7 @@ class HierarchicalController(TensorDictModuleBase):
 
     Attributes:
         random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the Evaluator is replaced by
-            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform (algorithm.md §3).
+            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform (docs/method.md#control-loop).
         track_counters: whether calls update the logging counters (the trainer turns it off for evaluation).
 
     Example:

@@ -49,7 +49,7 @@ NONFINITE_POLICIES: tuple[str, ...] = ("raise", "reset")
 
 
 class CartStemContactEnv(EnvBase):
-    """Batched CartStemContact (``envs.md`` 1, project decisions 1-6) as a TorchRL environment.
+    """Batched CartStemContact (docs/envs/cart_stem_contact.md, #project-decisions-for-this-environment) as a TorchRL environment.
 
     One action per environment is a cart target divided by the episode's ``max_move`` M; it drives the simulator
     for 30 substeps of 0.01 s. Outputs per step (all ``[num_envs, ...]``): ``observation`` [8] (cm), ``reward`` [1],
@@ -67,7 +67,7 @@ class CartStemContactEnv(EnvBase):
     Keyword Args:
         device: Torch device of the tensors and of the Warp simulator ("cpu", "cuda:0").
         reset_mode: "fixed" (default: start clamped to [x_left + 3, x_right - 3], no goal lag) or "sofagym2022"
-            (the reference's sign-flip clamp and goal-lag bug, ``envs.md`` 1.8).
+            (the reference's sign-flip clamp and goal-lag bug, docs/envs/cart_stem_contact.md#reset-distribution).
         max_episode_steps: Actions per episode before ``truncated``.
         linearisation: Also output ``tip_sensitivity`` after every reset and step (for the QP internal agent).
         params: Simulator parameters (``CartStemContactParams``); the defaults are the paper's V2 scene.

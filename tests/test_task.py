@@ -1,0 +1,121 @@
+"""The task description: option parsing, env sizes from specs, exploration policies, offered-agent checks, and the
+CartStemContact task as a real instance (its Selectors agree with the env's own labels)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import pytest
+import torch
+from cgraph_envs import TASKS, make_task
+from tensordict import TensorDict
+
+from cgraph_trl.task import (
+    GraphTask,
+    HeldSignExploration,
+    UniformExploration,
+    check_agent_choice,
+    check_selector_choice,
+    env_sizes,
+    parse_env_options,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Options:
+    mode: Literal["a", "b"] = "a"
+    scale: float = 1.0
+    count: int = 2
+    flag: bool = False
+
+
+def _task(**overrides) -> GraphTask:
+    fields = dict(name="toy", make_env=lambda *a, **k: None, neighbours=((0, 1), (1,)), node_names=("x", "y"),
+                  selectors={"rule": lambda env: None}, label_keys={}, selector_label_key="label",
+                  exploration=UniformExploration(), env_options=_Options)
+    return GraphTask(**{**fields, **overrides})
+
+
+def test_env_options_are_typed_checked_and_named():
+    """key=value strings become the dataclass's types; an unknown key, a bad Literal or a bad number is named."""
+    task = _task()
+    assert parse_env_options(task, ["mode=b", "scale=0.5", "count=3", "flag=true"]) == \
+        {"mode": "b", "scale": 0.5, "count": 3, "flag": True}
+    assert parse_env_options(task, None) == {"mode": "a", "scale": 1.0, "count": 2, "flag": False}
+    for options, message in ((["mode=c"], r"'mode' must be one of \['a', 'b'\]"),
+                             (["scale=fast"], "'scale' must be a float"), (["count=2.5"], "'count' must be a int"),
+                             (["flag=maybe"], "'flag' must be a bool"), (["size=3"], r"no env option\(s\) \['size'\]"),
+                             (["mode"], "key=value")):
+        with pytest.raises(ValueError, match=message):
+            parse_env_options(task, options)
+    with pytest.raises(ValueError, match="takes no env options"):
+        parse_env_options(_task(env_options=None), ["mode=a"])
+
+
+def test_task_validation_and_choices():
+    """Mismatched names, no Selector, a reserved agent name and an unknown choice are refused with their names."""
+    with pytest.raises(ValueError, match="2 node names for 3 nodes"):
+        _task(neighbours=((0,), (1,), (2,)))
+    with pytest.raises(ValueError, match="offers no Selector"):
+        _task(selectors={})
+    with pytest.raises(ValueError, match="kit's own"):
+        _task(internal_agents={"sac": None})
+    task = _task()
+    check_selector_choice(task, "learned")
+    check_agent_choice(task, "internal", "sac")
+    with pytest.raises(ValueError, match=r"no internal agent 'qp'; choose from \['sac'\]"):
+        check_agent_choice(task, "internal", "qp")
+    with pytest.raises(ValueError, match=r"no Selector 'oracle'; choose from \['rule', 'learned'\]"):
+        check_selector_choice(task, "oracle")
+
+
+def test_held_sign_exploration_holds_then_draws_uniform():
+    """Episode step 0 draws +-1, later held steps repeat it, steps past the hold are uniform in (-1, 1)."""
+    policy, generator = HeldSignExploration(hold_steps=2), torch.Generator().manual_seed(0)
+    held = torch.zeros(64, 1)
+    first, held = policy(torch.zeros(64, dtype=torch.long), held, generator)
+    again, held = policy(torch.ones(64, dtype=torch.long), held, generator)
+    later, _ = policy(torch.full((64,), 2), held, generator)
+    assert set(first.flatten().tolist()) == {-1.0, 1.0} and torch.equal(first, again)
+    assert (later.abs() < 1).all()
+    uniform, same = UniformExploration()(torch.zeros(64, dtype=torch.long), held, generator)
+    assert (uniform.abs() < 1).all() and same is held
+
+
+def test_the_registry_and_env_sizes_from_specs():
+    """Every registered task loads; the CartStemContact env's sizes come from its specs; a bad name is named."""
+    assert "cart_stem_contact" in TASKS
+    task = make_task("cart_stem_contact")
+    env = task.make_env(3, seed=0)
+    assert env_sizes(env) == (8, 1, 30)
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        make_task("nope")
+    with pytest.raises(ValueError, match="cannot load"):
+        make_task("cgraph_envs.cart_stem_contact.graph_task:no_such_function")
+    with pytest.raises(ValueError, match="offers the env features"):
+        task.make_env(1, seed=0, features=frozenset({"teleport"}))
+
+
+def test_cart_stem_contact_task_selectors_agree_with_the_env_labels():
+    """Along random episodes the task's rule Selector equals the env's config_rule and its contact Selector equals
+    the simulated contact; the QP offer builds on an env with the linearisation it asks for; goal classes
+    partition the episodes."""
+    task = make_task("cart_stem_contact")
+    env = task.make_env(16, seed=3, features=task.env_features("qp"))
+    rule, contact = task.selectors["rule"](env), task.selectors["contact"](env)
+    td = env.reset()
+    generator = torch.Generator().manual_seed(0)
+    seen = set()
+    for _ in range(30):
+        for selector, key in ((rule, "config_rule"), (contact, "contact")):
+            out = selector(TensorDict({k: td[k] for k in selector.in_keys}, batch_size=[16]))
+            assert torch.equal(out["node"], td[key])
+        seen |= set(td["contact"].tolist())
+        td["action"] = torch.rand(16, 1, generator=generator) * 2 - 1
+        td = env.step_and_maybe_reset(td)[1]
+    assert seen == {0, 1, 2}
+    assert task.internal_agents["qp"].make(env).max_step == pytest.approx(0.6)
+    classes = task.goal_classes(env.reset()["observation"])
+    total = sum(mask.long() for mask in classes.values())
+    assert torch.equal(total, torch.ones(16, dtype=torch.long))
