@@ -1,4 +1,5 @@
-"""Transition routing: which collected transition goes into which per-node replay buffer (docs/method.md#transition-routing).
+"""Transition routing: which collected transition goes into which per-node replay buffer
+(docs/method.md#transition-routing).
 
 The :class:`TransitionRouter` is called once per collected environment step, for all N environments at once. It keeps,
 per environment, the states of the running option and of the current segment (every step since the episode start or

@@ -81,7 +81,8 @@ class HierarchicalController(TensorDictModuleBase):
 
     Attributes:
         random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the Evaluator is replaced by
-            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform (docs/method.md#control-loop).
+            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform
+            (docs/method.md#control-loop).
         track_counters: whether calls update the logging counters (the trainer turns it off for evaluation).
 
     Example:

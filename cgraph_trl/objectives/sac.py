@@ -35,8 +35,9 @@ class StackedSACLoss(nn.Module):
 
     Critic target for a sample of agent i with next node j:
     y = r + gamma (1 - done) (min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a' | s')), a' ~ pi_j(s'),
-    where j = ("next", "node") with ``neighbour_bootstrap=True`` (docs/method.md#neighbour-bootstrapping: a boundary transition is bootstrapped
-    from node j's actor and target critics, node i's temperature multiplies node j's log-prob) and j = i otherwise.
+    where j = ("next", "node") with ``neighbour_bootstrap=True`` (docs/method.md#neighbour-bootstrapping: a boundary
+    transition is bootstrapped from node j's actor and target critics, node i's temperature multiplies node j's
+    log-prob) and j = i otherwise.
     ``bootstrap`` picks how (:data:`BOOTSTRAP_PATHS`, no per-sample loop either way): "dense" evaluates every agent's
     actor and target critics on all K B next states and gathers each sample's j; "sparse" evaluates each agent on
     its own B next states plus the boundary samples (j != i, a few % of a buffer) that bootstrap from it. Both give

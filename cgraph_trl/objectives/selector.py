@@ -1,8 +1,8 @@
 """Supervised training of the attention Selector on labelled states.
 
-Fixes two reference bugs (docs/method.md#decision-2-known-bugs-are-fixed): the cross-entropy is taken on the logits (the reference applied it to
-softmax outputs, a double softmax), and the data is shuffled once and cut into disjoint train / validation / test
-splits (the reference reshuffled train and validation independently, so they overlapped).
+Fixes two reference bugs (docs/method.md#decision-2-known-bugs-are-fixed): the cross-entropy is taken on the logits
+(the reference applied it to softmax outputs, a double softmax), and the data is shuffled once and cut into disjoint
+train / validation / test splits (the reference reshuffled train and validation independently, so they overlapped).
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ NONFINITE_POLICIES: tuple[str, ...] = ("raise", "reset")
 
 
 class CartStemContactEnv(EnvBase):
-    """Batched CartStemContact (docs/envs/cart_stem_contact.md, #project-decisions-for-this-environment) as a TorchRL environment.
+    """Batched CartStemContact as a TorchRL environment (docs/envs/cart_stem_contact.md).
 
     One action per environment is a cart target divided by the episode's ``max_move`` M; it drives the simulator
     for 30 substeps of 0.01 s. Outputs per step (all ``[num_envs, ...]``): ``observation`` [8] (cm), ``reward`` [1],

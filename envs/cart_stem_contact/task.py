@@ -1,10 +1,11 @@
 """CartStemContact task logic shared by the TorchRL and Gymnasium faces: pure torch, batched over environments.
 
 The simulator knows only the beam and the obstacles. Everything that makes it a task lives here: the SofaGym reset
-distribution (docs/envs/cart_stem_contact.md#reset-distribution, with the project's "fixed" default and the faithful "sofagym2022" mode), the action
-scaling by ``max_move`` (1.5), the 8-float observation (1.6), the reward and the success test (1.7) and the paper's
-geometric contact-configuration label (1.9). Every function takes and returns tensors with a leading ``[num_envs]``
-dimension and never leaves the device, so the faces stay thin and agree by construction.
+distribution (with the project's "fixed" default and the faithful "sofagym2022" mode), the action scaling by
+``max_move``, the 8-float observation, the reward and the success test and the paper's geometric
+contact-configuration label, each described in docs/envs/cart_stem_contact.md. Every function takes and returns
+tensors with a leading ``[num_envs]`` dimension and never leaves the device, so the faces stay thin and agree by
+construction.
 
 Example:
     >>> import torch
@@ -131,7 +132,8 @@ def sample_reset(
     lagged_goal_x: torch.Tensor,
     pins: dict[str, torch.Tensor] | None = None,
 ) -> ResetSample:
-    """Draw the SofaGym reset for every environment (docs/envs/cart_stem_contact.md#reset-distribution), honouring pinned values.
+    """Draw the SofaGym reset for every environment, honouring pinned values
+    (docs/envs/cart_stem_contact.md#reset-distribution).
 
     The draws are ``U1..U5 ~ U[0, 1)`` per environment, taken from ``generator`` for all ``num_envs`` at once so
     that which environments are reset never changes the stream. ``x_left = -6 + 2 U1``, ``x_right = 6 - 2 U2``,
@@ -188,7 +190,8 @@ def sample_reset(
 
 
 def action_to_command(action: torch.Tensor, max_move: torch.Tensor) -> torch.Tensor:
-    """Cart target (cm) of an action: the action clipped to [-1, 1] times the episode's M (docs/envs/cart_stem_contact.md#action).
+    """Cart target (cm) of an action: the action clipped to [-1, 1] times the episode's M
+    (docs/envs/cart_stem_contact.md#action).
 
     Args:
         action: Actions, shape [num_envs, 1] (or [num_envs]).
@@ -217,7 +220,8 @@ def _cube_size(device: torch.device) -> torch.Tensor:
 def make_observation(
     x_cart: torch.Tensor, x_tip: torch.Tensor, obstacle_x: torch.Tensor, x_goal: torch.Tensor
 ) -> torch.Tensor:
-    """The 8 raw floats ``[x_cart, x_tip, x_left, x_right, 2, 1, 2, x_goal]`` (cm, docs/envs/cart_stem_contact.md#observation-reward-and-termination).
+    """The 8 raw floats ``[x_cart, x_tip, x_left, x_right, 2, 1, 2, x_goal]`` in cm
+    (docs/envs/cart_stem_contact.md#observation-reward-and-termination).
 
     Args:
         x_cart: Beam node-0 x [cm], shape [num_envs].
@@ -234,7 +238,8 @@ def make_observation(
 
 
 def compute_reward(x_tip: torch.Tensor, x_goal: torch.Tensor, max_move: torch.Tensor) -> torch.Tensor:
-    """Reward ``max(-M, -|x_tip - x_goal|) / M`` in [-1, 0] (docs/envs/cart_stem_contact.md#observation-reward-and-termination); all arguments in cm, same shape."""
+    """Reward ``max(-M, -|x_tip - x_goal|) / M`` in [-1, 0]; all arguments in cm, same shape
+    (docs/envs/cart_stem_contact.md#observation-reward-and-termination)."""
     return torch.maximum(-max_move, -(x_tip - x_goal).abs()) / max_move
 
 

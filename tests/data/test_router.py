@@ -328,7 +328,8 @@ def test_bad_input_is_rejected():
 
 # ---------------------------------------------------------------------- batched vs a per-env loop reference
 class LoopReference:
-    """A per-environment Python transcription of docs/method.md#control-loop steps 7-12 (and the router's late option close)."""
+    """A per-environment Python transcription of docs/method.md#control-loop steps 7-12 (and the router's late option
+    close)."""
 
     def __init__(self, graph, num_envs, penalty=-1.0, her=(-1.0, 20.0, -2.0)):
         self.graph, self.penalty, self.her = graph, penalty, her

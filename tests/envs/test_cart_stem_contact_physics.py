@@ -1,7 +1,8 @@
 """Physics checks of the CartStemContact Warp simulator (beam theory, elastica, the V2 reference state and lever table).
 
-Known answers come from docs/envs/cart_stem_contact.md#reference-values (SOFA snapshot and derived quasi-static tables) and from beam theory
-solved in the test (Euler-Bernoulli tip deflection, the planar elastica by scipy's ``solve_bvp``).
+Known answers come from docs/envs/cart_stem_contact.md#reference-values (SOFA snapshot and derived quasi-static
+tables) and from beam theory solved in the test (Euler-Bernoulli tip deflection, the planar elastica by scipy's
+``solve_bvp``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ CORNER_OFFSET = PARAMS.obstacle_half_diagonal  # inner corner = x_left + 2.828 =
 FAR_OBSTACLES = (-1000.0, 1000.0)
 SETTLE_SUBSTEPS = 400  # 0.909^400 ~ 3e-17: the relaxation has converged to float32 precision
 
-# docs/envs/cart_stem_contact.md#reference-values (b): d (target past the corner), base - target, tip - corner, tip z, tilt [deg].
+# docs/envs/cart_stem_contact.md#reference-values (b): d (target past the corner), base - target, tip - corner,
+# tip z, tilt [deg].
 LEVER_TABLE = np.array(
     [
         [-0.2, 0.008, 0.51, 30.00, 0.7],
@@ -160,7 +162,8 @@ def test_full_speed_motion_is_rate_limited_with_steady_lag():
     assert np.max(moves) <= 0.6 + 1e-5
     assert np.all(np.abs(np.array(moves[-1]) - 0.6) < 1e-3)  # steady full speed
     assert lag == pytest.approx(increment * (1.0 - PARAMS.relaxation) / PARAMS.relaxation, rel=1e-3)
-    # The spring sees target_new - base_old = increment / c = 0.22 cm at the start of each substep (docs/envs/cart_stem_contact.md#reference-values).
+    # The spring sees target_new - base_old = increment / c = 0.22 cm at the start of each substep
+    # (docs/envs/cart_stem_contact.md#reference-values).
     assert lag + increment == pytest.approx(0.22, rel=0.05)
     assert np.all(sim.tip.numpy()[:, 0] == sim.base_x.numpy())
 
@@ -196,7 +199,8 @@ def test_reference_sofa_state():
 
 
 def test_lever_table_on_both_obstacles():
-    """Base shift, tip - corner and tip z match docs/envs/cart_stem_contact.md#reference-values (b) within 5 % (0.02 cm floor), mirrored on the right."""
+    """Base shift, tip - corner and tip z match docs/envs/cart_stem_contact.md#reference-values (b) within 5 % (0.02 cm
+    floor), mirrored on the right."""
     d = LEVER_TABLE[:, 0]
     m = len(d)
     left, right = -6.0 + CORNER_OFFSET, 6.0 - CORNER_OFFSET

@@ -91,7 +91,8 @@ def _batch(nodes, goals, *, active, start, option_goal, steps, is_init=None):
 
 
 def test_mixed_batch_routes_each_env_to_the_right_agent_and_option_rule():
-    """Staying, starting, continuing, goal-reaching and episode-start envs in one batch follow docs/method.md#control-loop."""
+    """Staying, starting, continuing, goal-reaching and episode-start envs in one batch follow
+    docs/method.md#control-loop."""
     controller = _controller()
     # env0 stays in 0; env1 starts 1->2; env2 continues 1->0; env3 reached goal 2 and stays; env4 new episode, stays.
     td = _batch([0, 1, 1, 2, 1], [0, 2, 1, 2, 1], active=[False, False, True, True, True], start=[0, 1, 1, 1, 1],
