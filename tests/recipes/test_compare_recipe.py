@@ -1,46 +1,82 @@
-"""The comparison runner: a tiny run of two methods, then its report section in a results page."""
+"""The comparison runner (recipes/compare.py): tiny runs on the local backend and on a Ray instance of its own,
+the report's section per task, the method checks, and the strongest-SAC rule of the ratios."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import math
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "compare_cart_stem_contact.py"
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPT = REPO / "recipes" / "compare.py"
+TINY = ["--num-cells", "16", "--depth", "1", "--eval-episodes", "10"]
 
 
-def _run(*args: str) -> subprocess.CompletedProcess:
+def _run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=600,
-                          check=False)
+                          check=False, env=env)
 
 
-def test_run_then_report_writes_the_comparison_section(tmp_path):
-    """Two methods for one seed each, 720 env steps, then the report: both rows, the plot, the page kept around it."""
+def _compare():
+    spec = importlib.util.spec_from_file_location("compare_recipe", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
+    """Two methods for one seed each, 720 env steps, local backend, then the report: both rows, the plot, the page
+    kept around the section, another task's section untouched, and a second report replaces its own section."""
     runs = tmp_path / "runs"
-    result = _run("run", "--methods", "graph-qp", "sac", "--seeds", "0", "--jobs", "2", "--root", str(runs),
-                  "--frames.graph-qp", "720", "--frames.sac", "720", "--num-cells", "16", "--depth", "1")
+    result = _run("run", "--backend", "local", "--methods", "graph-qp", "sac", "--seeds", "0", "--jobs", "2",
+                  "--root", str(runs), "--frames", "graph-qp=720", "sac=720", *TINY)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "finished graph-qp/0 (exit 0)" in result.stdout and "finished sac/0 (exit 0)" in result.stdout
+    assert "finished graph-qp/seed_0 (exit 0" in result.stdout and "finished sac/seed_0 (exit 0" in result.stdout
+    assert sorted(path.name for path in (runs / "sac" / "seed_0").iterdir()) == ["attempts.json", "log.txt",
+                                                                                 "train_sac"]
     page = tmp_path / "docs" / "results.md"
     page.parent.mkdir()
-    page.write_text("# Results\n\nkept above\n")
+    other = "<!-- comparison:other_task:start -->\n## OtherTask: method comparison\nkept\n" \
+            "<!-- comparison:other_task:end -->"
+    page.write_text(f"# Results\n\nkept above\n\n{other}\n")
     for _ in range(2):  # a second report replaces its section instead of appending another
         report = _run("report", "--runs", str(runs), "--output", str(page))
         assert report.returncode == 0, report.stderr[-3000:]
     text = page.read_text()
-    assert text.startswith("# Results\n\nkept above\n") and text.count("<!-- comparison:start -->") == 1
-    assert "| SAC | 1 |" in text and "| graph + QP | 1 |" in text
+    assert text.startswith(f"# Results\n\nkept above\n\n{other}\n") and other in text
+    assert text.count("<!-- comparison:cart_stem_contact:start -->") == 1
+    assert "## CartStemContact: method comparison" in text
+    assert "| SAC | 1 |" in text and "| graph + QP | 1 |" in text and "ratio to SAC |" in text
     assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
 
 
-def test_stacked_sac_seeds_are_reported_as_seeds(tmp_path):
-    """Two SAC seeds stacked in one process (--stack 2) come back as two seeds '0.0' and '0.1' of the SAC row."""
+def test_stacked_sac_seeds_on_a_ray_instance_of_its_own(tmp_path):
+    """Two SAC seeds stacked in one process (--stack 2) on the default backend: the runner starts a local Ray
+    instance, stops it, and leaves no process; the report counts the stack as seeds '0.0' and '0.1'."""
     runs = tmp_path / "runs"
-    result = _run("run", "--methods", "sac", "--seeds", "0", "1", "--stack", "2", "--root", str(runs),
-                  "--frames.sac", "720", "--num-cells", "16", "--depth", "1")
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "finished sac/0x2 (exit 0)" in result.stdout and (runs / "sac" / "stack_0x2").is_dir()
+    ray_tmp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # short: Ray's socket paths live under it
+    try:
+        result = _run("run", "--methods", "sac", "--seeds", "0", "1", "--stack", "2", "--root", str(runs),
+                      "--frames", "sac=720", *TINY, env={**os.environ, "RAY_TMPDIR": ray_tmp})
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "finished sac/stack_0x2 (exit 0" in result.stdout and (runs / "sac" / "stack_0x2").is_dir()
+        assert any(Path(ray_tmp).glob("ray/session_*")), "the run did not go through a Ray instance"
+        deadline = time.monotonic() + 20
+        while _commands_with(ray_tmp) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert not _commands_with(ray_tmp), f"Ray processes left: {_commands_with(ray_tmp)}"
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
     page = tmp_path / "results.md"
     report = _run("report", "--runs", str(runs), "--output", str(page))
     assert report.returncode == 0, report.stderr[-3000:]
@@ -48,3 +84,80 @@ def test_stacked_sac_seeds_are_reported_as_seeds(tmp_path):
     curves = json.loads((tmp_path / "figures" / "cart_stem_contact_comparison.json").read_text())
     assert [run["seed"] for run in curves["sac"]] == ["0.0", "0.1"]
     assert curves["sac"][0]["steps"] == [720] and curves["sac"][0]["device"] == "cpu"
+
+
+def _commands_with(text: str) -> list[str]:
+    """Running (not zombie) processes whose command line holds ``text``."""
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            state = next(line for line in Path(f"/proc/{entry}/status").read_text().splitlines()
+                         if line.startswith("State:"))
+            command = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, StopIteration):
+            continue
+        if text in command and "\tZ" not in state:
+            found.append(command[:150])
+    return found
+
+
+def test_methods_the_task_does_not_offer_are_refused_in_one_line(tmp_path):
+    """graph-expert on CartStemContact (no expert agent): exit 2 and one line naming the reason and the choices;
+    a bad --frames item too; --dry-run prints each run's command (the SB3 recipe gets its own network flag)."""
+    refused = _run("run", "--methods", "graph-expert", "--root", str(tmp_path))
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "offers no external agent 'expert'" in refused.stderr and "Available: ['sac'" in refused.stderr
+    frames = _run("run", "--frames", "graph=ten", "--root", str(tmp_path))
+    assert frames.returncode == 2 and "--frames takes method=N" in frames.stderr
+    dry = _run("run", "--dry-run", "--methods", "sac-sb3-terminal", "sb3", "--seeds", "3", "--root", str(tmp_path),
+               "--num-cells", "64", "--depth", "3")
+    assert dry.returncode == 0, dry.stderr
+    assert "train_sac.py --preset sb3 --timeouts-terminal --task cart_stem_contact --seed 3" in dry.stdout
+    assert "--collector.total-frames 250000" in dry.stdout  # the task's sac_total_frames
+    assert "train_sb3_sac.py --task cart_stem_contact --seed 3" in dry.stdout
+    assert "--sac.net-arch 64 64 64" in dry.stdout
+    assert not any(tmp_path.iterdir())
+
+
+def test_ratios_are_to_the_strongest_sac_row():
+    """The smallest median steps to solve; none solving: the smallest median at the lower bar; none reaching it:
+    the highest final rolling success."""
+    compare = _compare()
+    inf = math.inf
+    rows = {"sac": {"median": 90_000.0, "lower_median": 30_000.0, "cap": 150_000, "final": 0.9},
+            "sac-sb3": {"median": 60_000.0, "lower_median": 40_000.0, "cap": 150_000, "final": 0.95},
+            "sb3": {"median": inf, "lower_median": 20_000.0, "cap": 150_000, "final": 0.6}}
+    assert compare.strongest(rows, "median")[0] == "sac-sb3"
+    assert compare.strongest(rows, "lower_median")[0] == "sb3"
+    unsolved = {name: row | {"median": inf} for name, row in rows.items()}
+    best, why = compare.strongest(unsolved, "median")
+    assert best == "sb3" and "lower bar" in why
+    hopeless = {name: row | {"median": inf, "lower_median": inf} for name, row in rows.items()}
+    assert compare.strongest(hopeless, "median")[0] == "sac-sb3"
+    assert compare.strongest({}, "median") is None
+    assert compare.ratio_text(30_000.0, (60_000.0, 150_000)) == "0.50"
+    assert compare.ratio_text(30_000.0, (inf, 150_000)) == "< 0.20"
+    assert compare.ratio_text(inf, (60_000.0, 150_000)) == "–"
+
+
+def test_method_availability_follows_the_task_offers():
+    """A task without "qp" but with "expert": graph-qp is refused, graph-expert offered (and a default method)."""
+    compare = _compare()
+
+    class Task:
+        name = "fake"
+        internal_agents: dict = {}
+        external_agents = {"expert": None}
+        gym_id = None
+
+        @staticmethod
+        def default(key, fallback):
+            return {"total_frames": 1_000}.get(key, fallback)
+
+    why = compare.available_methods(Task)
+    assert why["graph-qp"] and why["graph-expert"] is None and why["sb3"]
+    assert compare.default_methods(Task) == ["sac", "graph", "graph-expert"]
+    caps = compare.default_frames(Task)
+    assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000
+    with pytest.raises(compare.ConfigError, match="graph-qp"):
+        compare.check_methods(Task, ["sac", "graph-qp"])

@@ -1,0 +1,183 @@
+"""The Ray runner (cgraph_trl/runner.py) on a local Ray instance of 2 CPUs that this module starts and stops.
+
+The fault test kills, after its first checkpoint, (a) the Ray worker of one run and (b) the recipe process of another:
+both are retried, resume from their checkpoint and end with the evaluation curve of the same run uninterrupted, to the
+last bit (CPU determinism). The teardown checks that no process of the Ray instance or of the runs remains.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from cgraph_trl import runner
+
+ray = pytest.importorskip("ray")
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {"frames": ["sac=2400"], "eval_episodes": 10, "checkpoint_interval": 600, "num_cells": 16, "depth": 1}
+"""2,400 env steps, 10 evaluation episodes every 600 env steps, a checkpoint every 600, 1x16 networks."""
+
+
+def _compare():
+    spec = importlib.util.spec_from_file_location("compare_recipe", REPO / "recipes" / "compare.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _processes() -> dict[int, tuple[int, str, str]]:
+    """pid -> (parent pid, state, command line) of every process (Linux /proc)."""
+    table = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            status = Path(f"/proc/{entry}/status").read_text().splitlines()
+            command = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        fields = dict(line.split(":\t", 1) for line in status if ":\t" in line)
+        table[int(entry)] = (int(fields.get("PPid", "0")), fields.get("State", "?")[:1], command)
+    return table
+
+
+def _descendants(root: int) -> set[int]:
+    table = _processes()
+    found, frontier = set(), {root}
+    while frontier:
+        children = {pid for pid, (parent, _, _) in table.items() if parent in frontier} - found
+        found |= children
+        frontier = children
+    return found
+
+
+def _alive(pids: set[int], marker: str = "") -> list[str]:
+    """The processes of ``pids`` (or whose command line holds ``marker``) still running (zombies excluded: a killed
+    process waits there for its reaper, it runs nothing)."""
+    return [f"{pid}: {command[:120]}" for pid, (_, state, command) in _processes().items()
+            if state != "Z" and pid != os.getpid() and (pid in pids or (marker and marker in command))]
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray instance for the module (2 CPUs); at the end, no process of it may remain."""
+    context = ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+                       logging_level="WARNING")
+    session = context.address_info["session_dir"]
+    yield context
+    started = _descendants(os.getpid())
+    ray.shutdown()
+    deadline = time.monotonic() + 30
+    while _alive(started, session) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not _alive(started, session), f"processes left behind: {_alive(started, session)}"
+
+
+def _wait_for(condition, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _kill_after_first_checkpoint(folder: Path, key: str) -> int:
+    """Waits for the run's first checkpoint, then SIGKILLs the process of its running attempt named by ``key``
+    (``"worker_pid"``: the Ray worker; ``"pid"``: the recipe process). Returns the checkpoint's run folder."""
+
+    def running_attempt():
+        record = runner.read_attempts(folder)
+        attempt = record["attempts"][-1] if record["attempts"] else None
+        if attempt is None or "pid" not in attempt or "returncode" in attempt:
+            return None
+        run_dir = runner.latest_run(folder, "train_sac", checkpointed=True)
+        return (attempt, run_dir) if run_dir is not None else None
+
+    attempt, run_dir = _wait_for(running_attempt, 300, f"the first checkpoint in {folder}")
+    os.kill(attempt[key], signal.SIGKILL)
+    return run_dir
+
+
+def _curve(run_dir: Path) -> dict:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return {key: summary[key] for key in ("frames", "eval_steps", "eval_success_rate", "eval_mean_return")}
+
+
+def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(ray_instance, tmp_path):
+    """Three copies of one tiny SAC run: uninterrupted; its Ray worker killed; its recipe process killed. The two
+    victims are retried, resume from their first checkpoint (the same run folder, not a new one) and finish with the
+    uninterrupted run's evaluations exactly; the report marks them."""
+    compare = _compare()
+    roots = {name: tmp_path / name for name in ("reference", "worker", "recipe")}
+    specs = []
+    for name, root in roots.items():
+        config = compare.Run(methods=["sac"], seeds=[0], root=str(root), **TINY)
+        (spec,) = compare.make_specs(config)
+        specs.append(dataclasses.replace(spec, name=f"{name}/{spec.name}"))
+    results = {}
+    thread = threading.Thread(target=lambda: results.update(
+        zip(roots, runner.run_all(specs, backend="ray", max_retries=2, report=lambda line: None), strict=True)))
+    killed = {}
+    killers = [threading.Thread(target=lambda name=name, spec=spec, key=key: killed.update(
+        {name: _kill_after_first_checkpoint(Path(spec.folder), key)}))
+        for name, spec, key in (("worker", specs[1], "worker_pid"), ("recipe", specs[2], "pid"))]
+    for watcher in [thread, *killers]:
+        watcher.start()
+    for watcher in [*killers, thread]:
+        watcher.join(timeout=600)
+    assert not thread.is_alive() and set(killed) == {"worker", "recipe"}
+    reference = _curve(Path(results["reference"].run_dir))
+    assert reference["frames"] == 2400 and reference["eval_steps"][-1] == 2400
+    for name, lost_status in (("worker", "lost"), ("recipe", "killed")):
+        result = results[name]
+        assert result.status == "finished" and result.attempts == 2, result
+        assert Path(result.run_dir) == killed[name]  # resumed in place: one run folder
+        attempts = runner.read_attempts(result.folder)["attempts"]
+        assert [attempt["status"] for attempt in attempts] == [lost_status, "finished"]
+        assert attempts[0]["resumed_from"] is None and attempts[1]["resumed_from"] == str(killed[name])
+        assert runner.resume_marks(result.folder) == {"lost_worker": 1, "later_invocation": 0}
+        assert _curve(Path(result.run_dir)) == reference
+    assert runner.resume_marks(results["reference"].folder) == {"lost_worker": 0, "later_invocation": 0}
+
+    page = tmp_path / "results.md"
+    report = subprocess.run([sys.executable, str(REPO / "recipes" / "compare.py"), "report", "--runs",
+                             str(roots["worker"]), "--output", str(page)], capture_output=True, text=True,
+                            timeout=300, check=False)
+    assert report.returncode == 0, report.stderr[-3000:]
+    assert "| SAC | 1 | –† |" in page.read_text() and "† resumed after a lost worker" in page.read_text()
+
+
+def test_the_command_line_joins_a_running_cluster_and_reports(ray_instance, tmp_path):
+    """`compare.py run --address <cluster>` runs two methods on the running Ray instance, then `report` writes the
+    section; a second run of the same command skips the finished runs."""
+    root = tmp_path / "runs"
+    command = [sys.executable, str(REPO / "recipes" / "compare.py"), "run", "--methods", "sac", "graph-qp",
+               "--seeds", "0", "--root", str(root), "--frames", "sac=720", "graph-qp=720", "--num-cells", "16",
+               "--depth", "1", "--eval-episodes", "10", "--address", ray_instance.address_info["address"]]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    assert "finished sac/seed_0 (exit 0" in result.stdout and "finished graph-qp/seed_0 (exit 0" in result.stdout
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert again.returncode == 0 and again.stdout.count("skipped") == 2, again.stdout
+    page = tmp_path / "docs" / "results.md"
+    page.parent.mkdir()
+    report = subprocess.run([sys.executable, str(REPO / "recipes" / "compare.py"), "report", "--runs", str(root),
+                             "--output", str(page)], capture_output=True, text=True, timeout=300, check=False)
+    assert report.returncode == 0, report.stderr[-3000:]
+    text = page.read_text()
+    assert "<!-- comparison:cart_stem_contact:start -->" in text and "| graph + QP | 1 |" in text
+    assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
