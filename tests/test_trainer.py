@@ -164,8 +164,8 @@ def _stacked_sac_trainer(tmp_path, *, runs: int, config: TrainerConfig, device: 
     torch.manual_seed(0)
     graph = ConfigurationGraph([[node] for node in range(runs)], identifier_dim=1)
     kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=TINY, device=device)
-    one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long), in_keys=["observation"],
-                            num_nodes=1)
+    one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long, device=obs.device),
+                            in_keys=["observation"], num_nodes=1)
     env = CartStemContactEnv(2 * runs, seed=1, device=device)
     controller = HierarchicalController(graph, BlockSelector(one_node, groups=runs), None, [policy] * runs,
                                         [None] * runs, action_spec=env.action_spec).to(device)
@@ -202,8 +202,8 @@ def test_groups_must_divide_the_env_batches(tmp_path):
     """Five training envs cannot hold two runs: the error names the env and the group count."""
     graph = ConfigurationGraph([[0], [1]], identifier_dim=1)
     kind, policy = make_sac_agent_kind("internal", graph, obs_dim=8, action_dim=1, settings=TINY)
-    one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long), in_keys=["observation"],
-                            num_nodes=1)
+    one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long, device=obs.device),
+                            in_keys=["observation"], num_nodes=1)
     env = CartStemContactEnv(5, seed=1)
     controller = HierarchicalController(graph, BlockSelector(one_node, groups=2), None, [policy] * 2, [None] * 2,
                                         action_spec=env.action_spec)

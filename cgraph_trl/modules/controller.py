@@ -152,7 +152,6 @@ class HierarchicalController(TensorDictModuleBase):
         self.in_keys = sorted({"observation", "is_init", *OPTION_KEYS, *self._carried, *agent_in_keys} - produced,
                               key=str)
         self.out_keys = sorted(self._own_out_keys(), key=str)
-        self.spec = self._output_spec()
 
     # ------------------------------------------------------------------ keys and specs
     def _carried_option_specs(self) -> dict:
@@ -182,7 +181,15 @@ class HierarchicalController(TensorDictModuleBase):
             ("option", "probs"): Unbounded(shape=(self.max_degree,), device=device),
         }
 
-    def _output_spec(self) -> Composite:
+    @property
+    def spec(self) -> Composite:
+        """The specs of the controller's outputs, on the controller's device.
+
+        A torchrl collector preallocates its rollout from them (``spec.zero()``), so they must follow the controller
+        when it moves: specs made once at construction would stay on the CPU, and a CUDA rollout stacked into that
+        buffer fails.
+        """
+        device = self.neighbour_index.device
         specs = {
             "node": Unbounded(shape=(), dtype=torch.long),
             "node_probs": Unbounded(shape=(self.num_nodes,)),
@@ -195,7 +202,7 @@ class HierarchicalController(TensorDictModuleBase):
         for key, spec in self._option_specs().items():
             specs[key] = spec
             specs[("next", *key)] = spec.clone()
-        return Composite(specs)
+        return Composite(specs).to(device)
 
     def make_primer(self, device: torch.device | str | None = None) -> TensorDictPrimer:
         """A ``TensorDictPrimer`` declaring the option keys in the env's specs (zeros = no option) at reset.

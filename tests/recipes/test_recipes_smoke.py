@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 TINY = [
@@ -140,3 +141,22 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
     assert transfer["learned"]["return_change_percent"] == 0.0
     for entry in transfer.values():
         assert -30.0 <= entry["mean_return"] <= 0.0 and 0.0 <= entry["success_rate"] <= 1.0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("internal", ["qp", "sac"])
+def test_graph_recipe_trains_and_evaluates_on_cuda(tmp_path, internal):
+    """The graph recipe on a CUDA env: a short real training (collector, router, CUDA-graph updates of every learned
+    kind), evaluations, the recorded episode and a resume from the checkpoint."""
+    result = _run("train_graph.py", *TINY, "--internal", internal, "--buffer.batch-size", "8", "--env.device",
+                  "cuda:0", "--transfer-episodes", "8", "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-5000:]
+    run_dir = _only_run_dir(tmp_path, "train_graph")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]
+    assert all(-30.0 <= value <= 0.0 for value in summary["eval_mean_return"])
+    assert (run_dir / "episode.gif").is_file()
+    resumed = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "140")
+    assert resumed.returncode == 0, resumed.stderr[-5000:]
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] == 140
