@@ -19,7 +19,15 @@ import torch
 
 from cgraph_trl.errors import CheckpointError
 
-__all__ = ["CheckpointError", "collector_carrier", "host_copy", "load_checkpoint", "restore_like", "save_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "collector_carrier",
+    "host_copy",
+    "load_checkpoint",
+    "restore_carrier",
+    "restore_like",
+    "save_checkpoint",
+]
 
 
 def save_checkpoint(state: Mapping[str, Any], path: str | Path) -> Path:
@@ -47,7 +55,9 @@ def load_checkpoint(path: str | Path, *, required: tuple[str, ...] = ()) -> dict
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint file there")
     try:
-        state = torch.load(path, weights_only=False, map_location="cpu")
+        # Tensors come back on the device they were saved from (the live objects copy them where they belong); on a
+        # machine without CUDA a CUDA checkpoint loads onto the CPU.
+        state = torch.load(path, weights_only=False, map_location=None if torch.cuda.is_available() else "cpu")
     except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, ValueError, AttributeError) as error:
         reason = str(error).splitlines()[0] if str(error) else type(error).__name__
         raise CheckpointError(f"{path} is not a valid checkpoint (torch.load failed: {reason}); it may be "
@@ -108,3 +118,17 @@ def collector_carrier(collector: Any) -> Any:
     if carrier is None:
         raise TypeError(f"{type(collector).__name__} has no '_carrier': checkpoint/resume needs torchrl 0.15")
     return carrier
+
+
+def restore_carrier(collector: Any, saved: Any) -> None:
+    """Puts a saved carrier (:func:`collector_carrier`) back, each entry on the device of the live entry it replaces.
+
+    The collector keeps some of its own entries on another device than the env's (``("collector", "traj_ids")``
+    stays on the CPU while a CUDA env's entries are on the GPU), and stacks every step into a rollout buffer laid out
+    the same way; moving the whole saved carrier to the env's device would break that stack.
+    """
+    live = collector_carrier(collector)
+    keys = set(live.keys(include_nested=True, leaves_only=True))
+    for key, value in saved.items(include_nested=True, leaves_only=True):
+        device = live.get(key).device if key in keys else live.device
+        live.set(key, value.to(device) if device is not None else value)

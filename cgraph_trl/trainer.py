@@ -37,7 +37,14 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from cgraph_trl.agents import AgentKind
-from cgraph_trl.checkpoint import collector_carrier, host_copy, load_checkpoint, restore_like, save_checkpoint
+from cgraph_trl.checkpoint import (
+    collector_carrier,
+    host_copy,
+    load_checkpoint,
+    restore_carrier,
+    restore_like,
+    save_checkpoint,
+)
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.evaluation import EvaluationRecord, rollout
 from cgraph_trl.logging import TrainingLogger, controller_scalars
@@ -513,7 +520,7 @@ class GraphTrainer:
             kind.buffers.load_state_dict(saved["buffers"])
         self.router.load_state_dict(state["router"])
         self.base_env.load_state_dict(restore_like(self.base_env.state_dict(), state["env"]))
-        collector_carrier(self.collector).update(state["carrier"].to(self.base_env.device))
+        restore_carrier(self.collector, state["carrier"])
         torch.set_rng_state(state["rng"]["torch"])
         if state["rng"].get("cuda") is not None and self._cuda_rng_state() is not None:
             torch.cuda.set_rng_state(state["rng"]["cuda"], torch.device(self.base_env.device))

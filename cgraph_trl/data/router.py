@@ -17,6 +17,7 @@ one per agent kind, each of variable length and built with masks and boolean ind
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -60,6 +61,12 @@ class RoutedTransitions(NamedTuple):
     internal: TensorDictBase
     evaluator: TensorDictBase
     external: TensorDictBase
+
+
+def _graph_goal_code(graph, start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """The graph's goal code, computed where the graph lives (a graph left on the CPU serves a CUDA router)."""
+    device = graph.identifiers.device
+    return graph.goal_code(goal.to(device), start.to(device))
 
 
 class TransitionRouter:
@@ -164,7 +171,7 @@ class TransitionRouter:
         self.her_rewards = tuple(float(r) for r in her_rewards)
         self.flush_segment_at_episode_end = bool(flush_segment_at_episode_end)
         self.timeouts_terminal = bool(timeouts_terminal)
-        self._goal_code = goal_code if goal_code is not None else (lambda start, goal: graph.goal_code(goal, start))
+        self._goal_code = goal_code if goal_code is not None else functools.partial(_graph_goal_code, graph)
 
         self.neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long).to(self.device)
         self.neighbour_mask = torch.as_tensor(graph.neighbour_mask, dtype=torch.bool).to(self.device)
