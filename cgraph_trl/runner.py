@@ -146,8 +146,14 @@ class RunInterrupted(RuntimeError):
 
 # ---------------------------------------------------------------------------------------------- run folders
 def kit_checkout() -> Path:
-    """The repository root of the installed kit (an editable install: ``pip install -e .``)."""
-    return Path(__file__).resolve().parents[1]
+    """The repository root of the installed kit (an editable install: ``pip install -e .``), found without
+    importing it (on a Ray worker this module arrives by value)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("cgraph_trl")
+    if spec is None or spec.origin is None:
+        raise FileNotFoundError("the kit is not installed here: pip install -e . from a checkout")
+    return Path(spec.origin).resolve().parents[1]
 
 
 def latest_run(folder: str | Path, recipe: str, *, checkpointed: bool = False) -> Path | None:
@@ -434,6 +440,10 @@ def run_all(specs: Sequence[RunSpec], *, backend: str = "ray", jobs: int = 2, ad
             else:
                 ray.init(address=address, log_to_driver=False, logging_level="WARNING")
         try:
+            # The workers get this module by value: they need no import of the kit (cgraph_trl's package import
+            # loads torch and torchrl, seconds per worker), only the standard library and, for a stop rule,
+            # tensorboard.
+            ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
             task = ray.remote(execute)
             pending = {}
             for spec in todo:
