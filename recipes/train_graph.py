@@ -196,7 +196,8 @@ def main(config: Config) -> dict:
     controller.to(device)
     router = TransitionRouter(graph, config.env.num_envs, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,
-                              her_rewards=config.her_rewards, gamma=config.optim.gamma, device=device)
+                              her_rewards=config.her_rewards, gamma=config.optim.gamma,
+                              option_lengths=controller.option_lengths.tolist(), device=device)
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
     schedule = make_schedule(config.collector, config.logger, config.optim)

@@ -18,7 +18,7 @@ one per agent kind, each of variable length and built with masks and boolean ind
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import torch
@@ -85,8 +85,9 @@ class TransitionRouter:
     * ``store_evaluator`` [N] or [N, 1] bool: whether Evaluator transitions may be stored at this step (False during
       the reference's 500-step warm-up, reference step 8).
 
-    An option ends when its first node change happens (j differs from the option's start node), when the episode
-    ends, or when the controller has stopped it without a node change (a fixed-length expert option): the router
+    An option ends when its first node change happens (j differs from the option's start node; for a fixed-length
+    option, see ``option_lengths``, when j is its goal node), when the episode ends, or when the controller has
+    stopped it without such a change (a fixed-length expert option that ran its length): the router
     sees that one step later, as an inactive step or a new option (``("option", "steps")`` = 0) where its record is
     not empty, and then closes the record with s_{t+1} = the current state and j = the current node (not terminal,
     since an episode end would have closed it already). Its transitions are (s_k, p_opt, R_k, s_end, terminated,
@@ -115,6 +116,9 @@ class TransitionRouter:
             of the goal's slot), which the external policies also use.
         flush_segment_at_episode_end: The reference's ``-ft``: at an episode end without a node change, the segment
             is still stored for every candidate goal, every step with R_step and no terminal flag.
+        option_lengths: The controller's fixed option length per start node (``HierarchicalController.option_lengths``;
+            0: none). A fixed-length option is committed: it is not closed at a node change but when it reaches its
+            goal node, when the episode ends, or when the controller stops it at its length.
         timeouts_terminal: Treat every episode end as terminal, time-outs included (the reference's SB3 baseline did;
             docs/method.md#sac-baseline). Off by default: a time-out is not a terminal state.
         device: Device of the records and of the returned transitions.
@@ -143,6 +147,7 @@ class TransitionRouter:
         goal_code: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
         flush_segment_at_episode_end: bool = False,
         timeouts_terminal: bool = False,
+        option_lengths: Sequence[int] | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         for name, value in (("num_envs", num_envs), ("obs_dim", obs_dim), ("action_dim", action_dim),
@@ -171,6 +176,10 @@ class TransitionRouter:
         self.her_rewards = tuple(float(r) for r in her_rewards)
         self.flush_segment_at_episode_end = bool(flush_segment_at_episode_end)
         self.timeouts_terminal = bool(timeouts_terminal)
+        lengths = [0] * graph.num_nodes if option_lengths is None else [int(n) for n in option_lengths]
+        if len(lengths) != graph.num_nodes or min(lengths) < 0:
+            raise ValueError(f"option_lengths needs {graph.num_nodes} non-negative lengths, got {option_lengths!r}.")
+        self.option_lengths = torch.tensor(lengths, dtype=torch.long, device=self.device)
         self._goal_code = goal_code if goal_code is not None else functools.partial(_graph_goal_code, graph)
 
         self.neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long).to(self.device)
@@ -292,7 +301,9 @@ class TransitionRouter:
             next_observation=step["next_observation"][stay], terminal=step["terminated"][stay], node=node[stay],
             next_node=next_node[stay], discount_exponent=torch.ones_like(reward[stay]))
         self._count("evaluator_transitions", node[stay])
-        ended = active & ((next_node != s["option_start_node"]) | done)
+        committed = self.option_lengths[s["option_start_node"]] > 0
+        crossed_out = torch.where(committed, next_node == s["option_goal"], next_node != s["option_start_node"])
+        ended = active & (crossed_out | done)
         closed = self._close_options(ended, store, next_observation=step["next_observation"], next_node=next_node,
                                      terminated=step["terminated"])
         evaluator = torch.cat([one_step, late, closed], dim=0)

@@ -4,8 +4,9 @@ One call decides the action of N environments at once, each possibly in a differ
 (docs/method.md#control-loop, steps 1-4):
 
 1. the Selector labels the state with a node ``i``;
-2. an active option ends when ``i`` differs from the option's start node, when a fixed-length option (an expert
-   trajectory) has run its length, or at an episode start (``is_init`` from torchrl's ``InitTracker``);
+2. an active option ends when ``i`` differs from the option's start node, or, for a fixed-length option (an expert
+   trajectory, which may cross other nodes on its way), when it has run its length or reached its goal node; every
+   option ends at an episode start (``is_init`` from torchrl's ``InitTracker``);
 3. the environments that are not in an option query the Evaluator; the chosen slot gives a goal node, and a goal
    other than ``i`` starts an option;
 4. the action comes from node ``i``'s internal agent where the environment stays, and from node ``i``'s external agent
@@ -271,7 +272,8 @@ class HierarchicalController(TensorDictModuleBase):
 
     def _act(self, groups, masks, td: TensorDictBase, node: torch.Tensor, action: torch.Tensor,
              where: torch.Tensor) -> torch.Tensor:
-        """Runs each distinct agent module on the whole batch and keeps its action where the env's node is its own.
+        """Runs each distinct agent module on the whole batch and keeps its action where ``node`` (the env's node, or
+        its option's start node) is one of the module's.
 
         Option keys the agent carries itself (:meth:`_carried_option_specs`) are merged into ``td`` the same way.
         """
@@ -311,11 +313,14 @@ class HierarchicalController(TensorDictModuleBase):
         probs = td.get(("option", "probs"), torch.zeros(*batch, self.max_degree, device=device))
         is_init = td.get("is_init", torch.zeros(*batch, 1, dtype=torch.bool, device=device)).reshape(batch).bool()
 
-        # (2) option termination: node changed, fixed length reached, or a new episode.
+        # (2) option termination, or a new episode. An option without a length ends at the first node change; a
+        # fixed-length one (an expert trajectory) is committed: it crosses the nodes on its way (a re-grasp lifts the
+        # fingers through "no contact") and ends at its length, or earlier on reaching its goal node.
         length = self.option_lengths[start]
-        timed_out = (length > 0) & (steps >= length)
+        committed = length > 0
+        timed_out = committed & (steps >= length)
         left = node != start
-        ended = prior_active & (is_init | left | timed_out)
+        ended = prior_active & (is_init | timed_out | torch.where(committed, node == goal, left))
         active = prior_active & ~ended
 
         # (3) the Evaluator, for the envs not in an option.
@@ -356,7 +361,9 @@ class HierarchicalController(TensorDictModuleBase):
             internal_masks = [getattr(self, f"_internal_mask_{i}") for i in range(len(self._internal_groups))]
             external_masks = [getattr(self, f"_external_mask_{i}") for i in range(len(self._external_groups))]
             action = self._act(self._internal_groups, internal_masks, td, node, action, where=~in_option)
-            action = self._act(self._external_groups, external_masks, td, node, action, where=in_option)
+            # an option is played by its start node's external agent (the current node, except while a committed
+            # fixed-length option crosses other nodes)
+            action = self._act(self._external_groups, external_masks, td, new_start, action, where=in_option)
         td.set("action", action)
         option["steps"] = torch.where(in_option, new_steps + 1, 0)
         for name, value in option.items():

@@ -181,6 +181,25 @@ def test_option_stopped_by_controller_is_closed_next_step():
     assert counters["options_ended"].tolist() == [1, 1, 0] and counters["options_succeeded"].tolist() == [0, 0, 0]
 
 
+def test_fixed_length_option_is_closed_at_its_goal_not_at_a_node_change():
+    """With option_lengths, an option of node 1 (1 -> 2) that passes through node 0 stays open; it closes, with all
+    its k, when it reaches node 2. Without option_lengths the same steps close it at the first change (into 0)."""
+    p = [[0.0, 0.0, 1.0]]
+    steps = [dict(s=[1], a=[0.1], i=[1], j=[0], r=[-1.0], steps=[0]),
+             dict(s=[2], a=[0.2], i=[0], j=[0], r=[-2.0], steps=[1]),
+             dict(s=[3], a=[0.3], i=[0], j=[2], r=[-3.0], steps=[2])]
+
+    def closed(router):
+        return [router(make_step(**step, p=p, active=[True], goal=[2], start=[1])).evaluator.shape[0]
+                for step in steps]
+
+    committed = TransitionRouter(make_graph(), 1, obs_dim=OBS_DIM, action_dim=1, option_lengths=[0, 4, 0])
+    assert closed(committed) == [0, 0, 3]  # one transition per k = 0, 1, 2 at the goal
+    assert closed(TransitionRouter(make_graph(), 1, obs_dim=OBS_DIM, action_dim=1))[0] == 1
+    with pytest.raises(ValueError, match="option_lengths needs 3"):
+        TransitionRouter(make_graph(), 1, obs_dim=OBS_DIM, action_dim=1, option_lengths=[4])
+
+
 def test_store_evaluator_false_stores_no_evaluator_transition():
     """During the warm-up (store_evaluator False) no Evaluator transition is stored, options still end and clear."""
     router = TransitionRouter(make_graph(), 1, obs_dim=OBS_DIM, action_dim=1)

@@ -139,6 +139,20 @@ def test_fixed_length_option_ends_after_its_length():
     assert controller.counters()["options_timed_out"] == 1
 
 
+def test_fixed_length_option_crosses_other_nodes_and_ends_at_its_goal():
+    """A fixed-length option 1 -> 2 is committed: passing through node 0 on its way does not end it (a re-grasp lifts
+    the fingers through "no contact"), reaching its goal node 2 before its length does, and so does its length."""
+    controller = _controller(option_lengths=[0, 4, 0])
+    td = _batch([0, 2, 0], [0, 2, 0], active=[True, True, True], start=[1, 1, 1], option_goal=[2, 2, 2],
+                steps=[1, 2, 4])
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = controller(td)
+    assert out["option", "active"].tolist() == [True, False, False]
+    assert out["action"][0].item() == pytest.approx(0.7)  # still node 1's external agent, towards goal 2
+    counters = controller.counters()
+    assert counters["options_reached_goal"] == 1 and counters["options_left_elsewhere"] == 1
+
+
 def test_expert_option_length_and_carried_direction():
     """An expert external agent sets its node's option length and its direction is carried under ("next", "option")."""
     from cgraph_trl.modules.expert import ExpertTrajectoryAgent
