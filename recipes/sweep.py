@@ -72,6 +72,8 @@ class Run:
     """fraction of the cap at which a trial is judged"""
     stop_below: float | None = 0.2
     """stop a trial whose mean success over its last 8 evaluations is below this at --stop-at (None: no stop)"""
+    stop_poll_s: float = 10.0
+    """seconds between two reads of a trial's events for the stop rule"""
     eval_episodes: int | None = None
     """evaluation episodes (None: the recipe's 100)"""
     checkpoint_interval: int | None = None
@@ -130,7 +132,8 @@ def make_specs(config: Run) -> tuple[Path, list[RunSpec], int]:
             raise ConfigError(f"{name} must be distinct and non-empty, got {values}")
     cap = config.frames or default_frames(task)[config.method]
     root = Path(config.root).resolve() if config.root else REPO / "runs" / f"sweep_{task.name}_{config.method}"
-    stop = StopRule(at_frames=int(config.stop_at * cap), below=config.stop_below, window=WINDOW) \
+    stop = StopRule(at_frames=int(config.stop_at * cap), below=config.stop_below, window=WINDOW,
+                    poll_s=config.stop_poll_s) \
         if config.stop_below is not None else None
     specs = []
     for seed in config.seeds:
