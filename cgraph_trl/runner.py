@@ -8,12 +8,12 @@ summary.json), so ``tensorboard --logdir <root>`` shows every run of a sweep. Th
 runner changes nothing in it and only adds ``--resume <its folder>`` when that folder already holds a checkpoint.
 
 :func:`execute` is what runs on a worker (a Ray task, or a thread of the local pool). It records every attempt in
-``<folder>/attempts.json`` (host, worker and recipe process ids, resumed-from folder, exit status) and appends the
-recipe's output to ``<folder>/log.txt``. A retried attempt (the Ray worker died: Ray's ``max_retries``; or the
-recipe process was killed by a signal that the runner did not send: ``retry_exceptions=[RunInterrupted]``) finds
-the latest checkpointed run folder and resumes it, so the run continues its curve instead of starting again. The
-recipe process is started with ``PR_SET_PDEATHSIG`` (Linux): it dies with the worker that launched it, so a retry
-never races an orphan in the same folder.
+``<folder>/attempts.json`` (host, Ray node, worker and recipe process ids, resumed-from folder, exit status) and
+appends the recipe's output to ``<folder>/log.txt``. A retried attempt (the Ray worker died: Ray's
+``max_retries``; or the recipe process was killed by a signal that the runner did not send:
+``retry_exceptions=[RunInterrupted]``) finds the latest checkpointed run folder and resumes it, so the run
+continues its curve instead of starting again. The recipe process is started with ``PR_SET_PDEATHSIG`` (Linux): it
+dies with the worker that launched it, so a retry never races an orphan in the same folder.
 
 :func:`run_all` submits every spec to one backend and returns one :class:`RunResult` each:
 - ``"ray"``: one Ray task per run, with ``num_cpus`` / ``num_gpus`` from the spec (fractional GPUs share a card
@@ -265,8 +265,8 @@ def _stop_decision(run_dir: Path | None, rule: StopRule) -> tuple[bool, str] | N
     return mean < rule.below, why
 
 
-def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = None,
-            poll_s: float = 1.0) -> RunResult:
+def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = None, poll_s: float = 1.0,
+            on_ray: bool = False) -> RunResult:
     """Runs (or resumes) one run to its end; the function a Ray task or a local thread runs.
 
     Args:
@@ -277,6 +277,7 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
         deadline: Unix time after which the recipe is stopped (SIGINT, then SIGKILL) and the run reported as
             ``"time-limit"``; None: no limit.
         poll_s: Seconds between two checks of the deadline.
+        on_ray: Running as a Ray task (the attempt records the Ray node's id).
 
     Raises:
         RunInterrupted: The recipe was killed by a signal the runner did not send (retry: it resumes).
@@ -300,6 +301,10 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
     attempt = {"attempt": len(attempts) + 1, "invocation": invocation, "host": socket.gethostname(),
                "worker_pid": os.getpid(), "started": _now(), "resumed_from": str(resumed) if resumed else None,
                "command": command}
+    if on_ray:
+        import ray
+
+        attempt["ray_node"] = ray.get_runtime_context().get_node_id()
     attempts.append(attempt)
     record.update(name=spec.name, attempts=attempts)
     threads = str(max(1, int(spec.cpus)))
@@ -449,7 +454,7 @@ def run_all(specs: Sequence[RunSpec], *, backend: str = "ray", jobs: int = 2, ad
             for spec in todo:
                 ref = task.options(num_cpus=spec.cpus, num_gpus=spec.gpus, max_retries=max_retries,
                                    retry_exceptions=[RunInterrupted], name=spec.name).remote(
-                    spec, invocation=invocation, deadline=deadline)
+                    spec, invocation=invocation, deadline=deadline, on_ray=True)
                 pending[ref] = spec
                 report(f"submitted {spec.name}")
             while pending:

@@ -337,8 +337,11 @@ def read_runs(folder: Path, recipe: str) -> list[dict]:
     if run_dir is None:
         others = sorted(path.name for path in folder.iterdir() if path.is_dir())
         if others:
-            print(f"warning: {folder} holds no {recipe} run (it has {others}): skipped; a run of another recipe "
-                  "belongs to that recipe's method folder", file=sys.stderr)
+            owners = sorted({name for name, method in METHODS.items() if method.recipe in others})
+            print(f"warning: {folder} holds no {recipe} run (it has {others}): skipped; "
+                  + (f"runs of {others} belong to method(s) {owners}: move them to "
+                     f"{folder.parent.parent}/<method>/{folder.name}" if owners else "not a run of this runner"),
+                  file=sys.stderr)
         return []
     config = json.loads((run_dir / "config.json").read_text())
     device = config.get("env", {}).get("device", "?")

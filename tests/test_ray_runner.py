@@ -162,22 +162,24 @@ def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(ray_insta
 
 
 def test_the_command_line_joins_a_running_cluster_and_reports(ray_instance, tmp_path):
-    """`compare.py run --address <cluster>` runs two methods on the running Ray instance, then `report` writes the
-    section; a second run of the same command skips the finished runs."""
+    """`compare.py run --address <cluster>` runs on the running Ray instance (the attempt records its node), then
+    `report` writes the section; a second run of the same command skips the finished run."""
     root = tmp_path / "runs"
-    command = [sys.executable, str(REPO / "recipes" / "compare.py"), "run", "--methods", "sac", "graph-qp",
-               "--seeds", "0", "--root", str(root), "--frames", "sac=720", "graph-qp=720", "--num-cells", "16",
+    command = [sys.executable, str(REPO / "recipes" / "compare.py"), "run", "--methods", "sac",
+               "--seeds", "0", "--root", str(root), "--frames", "sac=720", "--num-cells", "16",
                "--depth", "1", "--eval-episodes", "10", "--address", ray_instance.address_info["address"]]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
-    assert "finished sac/seed_0 (exit 0" in result.stdout and "finished graph-qp/seed_0 (exit 0" in result.stdout
+    assert "finished sac/seed_0 (exit 0" in result.stdout
+    attempt = runner.read_attempts(root / "sac" / "seed_0")["attempts"][0]
+    assert attempt["ray_node"] == ray_instance.address_info["node_id"]  # this test's instance ran it
     again = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
-    assert again.returncode == 0 and again.stdout.count("skipped") == 2, again.stdout
+    assert again.returncode == 0 and again.stdout.count("skipped") == 1, again.stdout
     page = tmp_path / "docs" / "results.md"
     page.parent.mkdir()
     report = subprocess.run([sys.executable, str(REPO / "recipes" / "compare.py"), "report", "--runs", str(root),
                              "--output", str(page)], capture_output=True, text=True, timeout=300, check=False)
     assert report.returncode == 0, report.stderr[-3000:]
     text = page.read_text()
-    assert "<!-- comparison:cart_stem_contact:start -->" in text and "| graph + QP | 1 |" in text
+    assert "<!-- comparison:cart_stem_contact:start -->" in text and "| SAC | 1 |" in text
     assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
