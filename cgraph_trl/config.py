@@ -42,8 +42,8 @@ class EnvConfig:
     device: str = "cpu"
     """torch/Warp device of the simulators and networks"""
     options: tuple[str, ...] = ()
-    """task-specific environment options as key=value (e.g. reset_mode=sofagym2022 for cart_stem_contact; each
-    task's page in docs/envs/ lists its options)"""
+    """task-specific environment options as key=value (e.g. reset_mode=sofagym2022; each task's page in docs/envs/
+    lists its options)"""
 
 
 @dataclasses.dataclass

@@ -9,7 +9,7 @@ agents it offers (a QP adapter, an expert table), and the goal classes for per-c
 
 Example:
     >>> import cgraph_envs
-    >>> task = cgraph_envs.make_task("cart_stem_contact")  # doctest: +SKIP
+    >>> task = cgraph_envs.make_task(name)  # a registered environment  # doctest: +SKIP
     >>> env = task.make_env(8, device="cpu", seed=0)  # doctest: +SKIP
     >>> env_sizes(env)  # doctest: +SKIP
     EnvSizes(obs_dim=8, action_dim=1, max_episode_steps=30)

@@ -23,13 +23,11 @@ key                   content
 ====================  ==========================================================================================
 
 Example:
-    >>> from cgraph_envs import CartStemContactEnv
-    >>> from cgraph_trl.task import UniformExploration
-    >>> env = CartStemContactEnv(4, seed=0)
-    >>> data = collect_labelled_states(env, 60, label_key="contact", exploration=UniformExploration(),
-    ...                                generator=torch.Generator().manual_seed(0))
-    >>> data["observation"].shape, data["label"].shape
-    (torch.Size([60, 8]), torch.Size([60]))
+    >>> env = task.make_env(4, seed=0)  # task = cgraph_envs.make_task(name)  # doctest: +SKIP
+    >>> data = collect_labelled_states(env, 60, label_key=task.selector_label_key, exploration=task.exploration,
+    ...                                generator=torch.Generator().manual_seed(0))  # doctest: +SKIP
+    >>> data["observation"].shape, data["label"].shape  # doctest: +SKIP
+    (torch.Size([60, obs_dim]), torch.Size([60]))
 """
 
 from __future__ import annotations
@@ -81,7 +79,7 @@ def collect_labelled_states(
 
     Args:
         env: A batched environment with batch size [N], an ``"observation"`` entry, actions in [-1, 1] and the
-            entries ``label_key`` and ``record_keys`` in its reset and step outputs (CartStemContactEnv).
+            entries ``label_key`` and ``record_keys`` in its reset and step outputs.
         num_steps: Labelled states to return in total, over all N environments (ceil(num_steps / N) env steps).
 
     Keyword Args:
