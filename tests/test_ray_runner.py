@@ -183,3 +183,15 @@ def test_the_command_line_joins_a_running_cluster_and_reports(ray_instance, tmp_
     text = page.read_text()
     assert "<!-- comparison:cart_stem_contact:start -->" in text and "| SAC | 1 |" in text
     assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
+
+
+def test_a_run_killed_at_every_attempt_is_lost_after_its_retries(ray_instance, tmp_path):
+    """A stand-in recipe that kills itself every time: Ray retries it max_retries times, then the runner reports it
+    lost (not failed), with every attempt in attempts.json."""
+    script = tmp_path / "always_dies.py"
+    script.write_text("import os, signal\nos.kill(os.getpid(), signal.SIGKILL)\n")
+    spec = runner.RunSpec(name="dies/seed_0", folder=str(tmp_path / "dies" / "seed_0"), script=str(script), args=())
+    (result,) = runner.run_all([spec], backend="ray", max_retries=1, report=lambda line: None)
+    assert result.status == "lost" and "no retry left" in result.detail and "RunInterrupted" in result.detail
+    attempts = runner.read_attempts(spec.folder)["attempts"]
+    assert [attempt["status"] for attempt in attempts] == ["killed", "killed"]
