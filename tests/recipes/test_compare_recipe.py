@@ -161,3 +161,22 @@ def test_method_availability_follows_the_task_offers():
     assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000
     with pytest.raises(compare.ConfigError, match="graph-qp"):
         compare.check_methods(Task, ["sac", "graph-qp"])
+
+
+def test_the_transfer_table_is_labelled_from_the_task(tmp_path):
+    """The transfer rows come from a graph run's summary.json, labelled by the task's transfer_swaps and node
+    names."""
+    compare = _compare()
+    run = tmp_path / "graph" / "seed_0" / "train_graph" / "20261216-000000"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"transfer_episodes": 1000}))
+    transfer = {"learned": {"mean_return": -6.8, "return_change_percent": 0.0},
+                "qp_node_1": {"return_change_percent": 0.11}, "qp_nodes_0_2": {"return_change_percent": 6.2},
+                "qp_all_nodes": {"return_change_percent": -6.31}}
+    (run / "summary.json").write_text(json.dumps({"seed": 0, "frames": 100_080, "final_success_rate": 0.41,
+                                                  "transfer": transfer}))
+    lines = compare.transfer_lines(tmp_path, compare.load_task("cart_stem_contact"))
+    assert "| qp in node 1 (free) | +0.11 % | +0.11 % | 0.11 % |" in lines
+    assert "| qp in nodes 0 (left), 2 (right) | +6.20 % | +6.20 % | 6.20 % |" in lines
+    assert "| qp in every node | -6.31 % | -6.31 % | 6.31 % |" in lines
+    assert "| (trained env steps; own success rate) | 100,080; 0.41 | | |" in lines
