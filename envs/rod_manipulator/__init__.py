@@ -1,0 +1,30 @@
+"""RodManipulator: two soft fingers turning a square bar by friction (the authors' BarManipulator), on NVIDIA Newton.
+
+Modules: ``kernels`` (Warp kernels of the drivers, markers, contact label and angle), ``sim``
+(``RodManipulatorSim``, the Newton scene, Warp arrays only), ``task`` (action mapping, reward, success, goal sampling;
+pure torch), ``env`` (``RodManipulatorEnv``, TorchRL), ``gym`` (``RodManipulatorGymEnv``, Gymnasium), ``render`` (RGB
+frames, GIFs), ``experts`` (the reference's expert trajectories), ``stiffness`` (the rod finger's closed-form
+compliance and its calibration fit), ``calibration`` (the tet-FEM reference) and ``graph_task`` (the task as the kit
+sees it). Classes load on first use so that importing the package pulls in neither TorchRL, Warp nor Newton.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .env import RodManipulatorEnv
+    from .gym import RodManipulatorGymEnv
+
+__all__ = ["RodManipulatorEnv", "RodManipulatorGymEnv"]
+
+_LAZY = {"RodManipulatorEnv": ".env", "RodManipulatorGymEnv": ".gym"}
+
+
+def __getattr__(name: str) -> Any:
+    """Import ``env`` or ``gym`` only when their class is asked for."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,355 @@
+"""RodManipulatorEnv: the batched TorchRL face of the RodManipulator Newton simulator.
+
+The simulator state stays in Warp arrays on the env's device; this class reads them through zero-copy
+``wp.to_torch`` views and writes the action targets through ``wp.from_torch``, so a step moves no data between host and
+device. The task (action mapping, reward, success, goal sampling) is :mod:`cgraph_envs.rod_manipulator.task`; the
+episode bookkeeping (goal, action counter) is held here as ``[num_envs]`` tensors and updated with masks, never with
+Python loops over environments.
+
+Example:
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> env = RodManipulatorEnv(2, seed=0)
+    >>> check_env_specs(env)
+    >>> env.reset()["observation"].shape
+    torch.Size([2, 23])
+"""
+
+from __future__ import annotations
+
+import contextlib
+import secrets
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .task import (
+    ACTION_DIM,
+    OBSERVATION_DIM,
+    XY_SCALE,
+    Z_SCALE,
+    action_to_target,
+    compute_reward,
+    compute_success,
+    sample_goal,
+)
+
+__all__ = ["DIVERGED_POLICIES", "NUM_NODES", "PIN_GOAL_KEY", "RodManipulatorEnv"]
+
+NUM_NODES = 5
+"""Contact-configuration nodes: 0 none / other, 1-4 the two-finger grasps (docs/envs/rod_manipulator.md)."""
+PIN_GOAL_KEY = "pinned_goal"
+"""Reset entry that pins the goal [deg] of the environments being reset (NaN = sample)."""
+DIVERGED_POLICIES: tuple[str, ...] = ("reset", "raise")
+"""What a step does when the simulation of some environments diverges."""
+
+
+class RodManipulatorEnv(EnvBase):
+    """Batched RodManipulator (the authors' BarManipulator) as a TorchRL environment.
+
+    Two soft fingers above a 80 x 20 x 20 mm bar on the floor; the goal is a cumulative bar rotation about z. One action
+    per environment sets the targets of the four imposed frame orientations and of the shared base height; the
+    simulator reaches them linearly over 10 substeps of 0.01 s. Outputs per step (all ``[num_envs, ...]``):
+    ``observation`` [23] (effector points and bar centre scaled, tot_ang and goal in degrees), ``reward`` [1],
+    ``done``/``terminated``/``truncated`` [1] (terminated on success, truncated after ``max_episode_steps`` actions or
+    on a diverged, reset world), ``success`` [1], ``contact`` (the contact-configuration node 0-4 from the simulated
+    finger-bar contacts), ``bar_angle`` [1] (tot_ang [deg]), ``goal`` [1] [deg] and ``diverged`` [1].
+
+    ``reset`` honours a ``"_reset"`` mask [num_envs, 1] (the other environments are left bitwise untouched) and an
+    optional ``"pinned_goal"`` entry [num_envs] (or [num_envs, 1]) in degrees, NaN meaning "sample" (not ``"goal"``:
+    a collector passes the last step's outputs, ``"goal"`` among them, to the reset of a finished episode). Every episode starts
+    from the same settled physical state; only the goal varies (integers in [1, 359] by default).
+
+    Args:
+        num_envs: Number of environments simulated together (the batch size).
+
+    Keyword Args:
+        device: Torch device of the tensors and of the simulator ("cpu", "cuda:0").
+        max_episode_steps: Actions per episode before ``truncated``.
+        params: Simulator parameters (``RodManipulatorParams``); the defaults are the reference scene.
+        seed: Seed of the env's own generator; ``None`` draws one from the OS.
+        on_diverged: "reset" (default): an environment whose simulation diverges (non-finite or runaway state) is
+            reset inside the step and returned, reset, with ``truncated`` and ``diverged`` set, so no NaN reaches the
+            outputs (this draws goals every step, so its random stream differs from "raise"); "raise": the step raises
+            ``RuntimeError`` naming the environments (reset them to go on).
+        capture: Replay each action's substeps as a CUDA graph (``None``: on CUDA devices; never on the CPU).
+
+    Raises:
+        ValueError: A bad argument (non-positive sizes, unknown policy).
+
+    Host syncs: a step reads one flag to reject NaN/inf actions (the contract's ``ValueError``) and, with
+    ``on_diverged="raise"``, one flag for the divergence check; nothing else leaves the device.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        device: str | torch.device = "cpu",
+        max_episode_steps: int = 30,
+        params: Any = None,
+        seed: int | None = None,
+        on_diverged: Literal["reset", "raise"] = "reset",
+        capture: bool | None = None,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+        if on_diverged not in DIVERGED_POLICIES:
+            raise ValueError(f"on_diverged must be one of {DIVERGED_POLICIES}, got {on_diverged!r}")
+        device = torch.device(device)
+        if device.type == "cuda" and device.index is None:
+            device = torch.device("cuda", torch.cuda.current_device())
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.max_episode_steps = max_episode_steps
+        self.on_diverged = on_diverged
+
+        import warp as wp  # imported here so that `import cgraph_envs` stays cheap
+
+        wp.config.quiet = True  # before the simulator module initialises Warp: no banner in every script
+        from .sim import RodManipulatorSim
+
+        self._wp = wp
+        with self._warp_stream():
+            self.sim = RodManipulatorSim(num_envs, device=str(device), params=params, capture=capture)
+        self._views: dict[str, tuple[Any, torch.Tensor]] = {}
+        self._generator = torch.Generator(device=device)
+        self._goal = torch.ones(num_envs, device=device)
+        self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
+        self._make_specs()
+        self._set_seed(seed)
+        self.reset_tensors()
+
+    # ----------------------------------------------------------------------------------------------- specs, seeding
+    def _make_specs(self) -> None:
+        n, device = self.num_envs, self.device
+        flag = Categorical(2, (n, 1), dtype=torch.bool, device=device)
+        self.observation_spec = Composite(
+            observation=Unbounded((n, OBSERVATION_DIM), dtype=torch.float32, device=device),
+            contact=Categorical(NUM_NODES, (n,), dtype=torch.int64, device=device),
+            bar_angle=Unbounded((n, 1), dtype=torch.float32, device=device),
+            goal=Unbounded((n, 1), dtype=torch.float32, device=device),
+            success=flag.clone(),
+            diverged=flag.clone(),
+            shape=(n,), device=device,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (n, ACTION_DIM), dtype=torch.float32, device=device)
+        self.reward_spec = Unbounded((n, 1), dtype=torch.float32, device=device)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,),
+                                   device=device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Reseed the env's generator, so a seed fixes the whole sequence of goals."""
+        self._generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
+
+    # ------------------------------------------------------------------------------------------ Warp <-> torch glue
+    def _view(self, name: str) -> torch.Tensor:
+        """Zero-copy torch view of the simulator array ``name`` (its arrays are never rebound)."""
+        cached = self._views.get(name)
+        if cached is None:
+            array = getattr(self.sim, name)
+            cached = (array, self._wp.to_torch(array, requires_grad=False))
+            self._views[name] = cached
+        return cached[1]
+
+    def _mask_to_warp(self, mask: torch.Tensor) -> Any:
+        return self._wp.from_torch(mask.to(torch.int32).contiguous(), dtype=self._wp.int32)
+
+    def _warp_stream(self) -> contextlib.AbstractContextManager:
+        """Launch Warp work on torch's current stream, so tensors freed by torch are not reused too early."""
+        if self.device.type != "cuda":
+            return contextlib.nullcontext()
+        return self._wp.ScopedStream(self._wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+
+    # -------------------------------------------------------------------------------------------- tensor interface
+    def reset_tensors(self, mask: torch.Tensor | None = None, *,
+                      goal: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Reset the masked environments and return the outputs of all of them, without a TensorDict.
+
+        This is what :meth:`reset` does; the single-env Gymnasium face and the benchmark call it directly.
+
+        Args:
+            mask: Which environments to reset, bool [num_envs] (or [num_envs, 1]); ``None`` resets all.
+
+        Keyword Args:
+            goal: Optional goals [deg], [num_envs] (or [num_envs, 1], or one value), NaN = sample.
+
+        Returns:
+            The output entries (``observation``, ``contact``, ... and the done flags, all False).
+
+        Raises:
+            ValueError: A goal of the wrong size, infinite, or 0 (reward_ang divides by the goal).
+        """
+        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+        if goal is not None:
+            goal = self._check_goal(goal)
+        self._reset_masked(mask, goal)
+        return self._outputs(diverged=torch.zeros(self.num_envs, dtype=torch.bool, device=self.device),
+                             after_step=False)
+
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Advance every environment by one action and return the outputs, without a TensorDict.
+
+        This is what :meth:`step` does. A wrongly shaped or a NaN/inf action raises before anything changes.
+
+        Args:
+            action: Actions in [-1, 1] (clipped), shape [num_envs, 9].
+
+        Returns:
+            The output entries, including ``reward`` and the done flags.
+
+        Raises:
+            ValueError: The action's shape is not [num_envs, 9], or some entry is NaN or infinite (the message names
+                the environments); the state is unchanged.
+            RuntimeError: With ``on_diverged="raise"``, the simulation of some environments diverged.
+        """
+        target = action_to_target(action.to(self.device), num_envs=self.num_envs).contiguous()
+        with self._warp_stream():
+            self.sim.step(self._wp.from_torch(target, dtype=self._wp.float32))
+        self._steps += 1
+        diverged = (self._view("diverged") != 0).clone()
+        if self.on_diverged == "raise":
+            if bool(diverged.any()):
+                bad = torch.nonzero(diverged).flatten().tolist()
+                raise RuntimeError(f"the simulation of environment(s) {bad} diverged (non-finite or runaway state); "
+                                   "reset them (\"_reset\" mask) to go on")
+        else:
+            # a masked reset (a no-op where nothing diverged) instead of a host read of the flags
+            self._reset_masked(diverged, None)
+        return self._outputs(diverged=diverged, after_step=True)
+
+    # ---------------------------------------------------------------------------------------------- TorchRL hooks
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask, goal = None, None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", None)
+            goal = tensordict.get(PIN_GOAL_KEY, None)
+        return TensorDict(self.reset_tensors(mask, goal=goal), batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return TensorDict(self.step_tensors(tensordict.get("action")), batch_size=self.batch_size, device=self.device)
+
+    # ------------------------------------------------------------------------------------------------- internals
+    def _full_mask(self) -> torch.Tensor:
+        return torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+
+    def _check_goal(self, goal: torch.Tensor) -> torch.Tensor:
+        goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(-1)
+        if goal.numel() not in (1, self.num_envs):
+            raise ValueError(f"goal has {goal.numel()} values, expected 1 or num_envs={self.num_envs}")
+        goal = goal.expand(self.num_envs)
+        pinned = ~torch.isnan(goal)
+        if bool((pinned & (torch.isinf(goal) | (goal == 0.0))).any()):
+            raise ValueError(f"goal must be finite and non-zero degrees (NaN means 'sample'), got {goal.tolist()}")
+        return goal
+
+    def _reset_masked(self, mask: torch.Tensor, goal: torch.Tensor | None) -> None:
+        """Restore the settled state where ``mask`` is True, with a fresh goal; the other envs keep every bit."""
+        sampled = sample_goal(self._generator, self.num_envs)
+        if goal is not None:
+            sampled = torch.where(torch.isnan(goal), sampled, goal)
+        with self._warp_stream():
+            self.sim.reset(self._mask_to_warp(mask))
+        self._goal = torch.where(mask, sampled, self._goal)
+        self._steps = torch.where(mask, 0, self._steps)
+
+    def _observation(self) -> torch.Tensor:
+        observation = torch.empty(self.num_envs, OBSERVATION_DIM, dtype=torch.float32, device=self.device)
+        with self._warp_stream():
+            self.sim.write_observation(self._wp.from_torch(self._goal.contiguous(), dtype=self._wp.float32),
+                                       self._wp.from_torch(observation, dtype=self._wp.float32),
+                                       xy_scale=XY_SCALE, z_scale=Z_SCALE)
+        return observation
+
+    def _outputs(self, *, diverged: torch.Tensor, after_step: bool) -> dict[str, torch.Tensor]:
+        """Assemble the output entries from the simulator views; every entry is a fresh tensor, not a view.
+
+        After a step: ``terminated`` on success, ``truncated`` once ``max_episode_steps`` actions are done (both may
+        hold at once) or where a diverged simulation is reset, and the ``reward``. After a reset the done flags are
+        all False, as TorchRL requires.
+        """
+        bar_angle = self._view("bar_angle").to(torch.float32)
+        diverged = diverged.reshape(self.num_envs, 1)
+        success = compute_success(bar_angle, self._goal).unsqueeze(-1) & ~diverged
+        out = {
+            "observation": self._observation(),
+            "contact": self._view("contact").to(torch.int64),
+            "bar_angle": bar_angle.unsqueeze(-1),
+            "goal": self._goal.unsqueeze(-1).clone(),
+            "success": success,
+            "diverged": diverged.clone(),
+        }
+        if after_step:
+            reward = compute_reward(bar_angle, self._goal, self._view("sensor_distance").reshape(self.num_envs, 2))
+            out["reward"] = reward.unsqueeze(-1)
+            out["terminated"] = success.clone()
+            out["truncated"] = (self._steps >= self.max_episode_steps).unsqueeze(-1) | diverged
+        else:
+            out["terminated"] = out["truncated"] = torch.zeros_like(diverged)
+        out["done"] = out["terminated"] | out["truncated"]
+        return out
+
+    # ------------------------------------------------------------------------------------------ state and render
+    def save_state(self) -> dict[str, Any]:
+        """Snapshot of every environment: the simulator state plus the episode bookkeeping (goal, counter).
+
+        Returns:
+            ``{"sim": sim.save_state(), "goal", "steps"}`` (tensors are copies).
+        """
+        with self._warp_stream():
+            sim_state = self.sim.save_state()
+        return {"sim": sim_state, "goal": self._goal.clone(), "steps": self._steps.clone()}
+
+    def restore_state(self, state: dict[str, Any], *, mask: torch.Tensor | None = None) -> None:
+        """Bring back a :meth:`save_state` snapshot for the masked environments (all if ``mask`` is None).
+
+        Args:
+            state: A snapshot of this env (same ``num_envs`` and device).
+
+        Keyword Args:
+            mask: Which environments to restore, bool [num_envs]; the others keep every bit.
+        """
+        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+        with self._warp_stream():
+            self.sim.restore_state(state["sim"], self._mask_to_warp(mask))
+        self._goal = torch.where(mask, state["goal"].to(self.device), self._goal)
+        self._steps = torch.where(mask, state["steps"].to(self.device), self._steps)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a checkpoint needs to continue bit for bit: :meth:`save_state` plus the goal generator."""
+        return {"episodes": self.save_state(), "generator": self._generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Bring back a :meth:`state_dict` (the episodes in progress and the goal generator)."""
+        self.restore_state(state["episodes"])
+        self._generator.set_state(state["generator"])
+
+    def render(self, env_index: int = 0, *, width: int = 480, height: int = 360) -> np.ndarray:
+        """RGB picture of one environment (see :func:`~cgraph_envs.rod_manipulator.render.render_frame`).
+
+        Args:
+            env_index: Which environment to draw.
+
+        Keyword Args:
+            width: Image width [px].
+            height: Image height [px].
+
+        Returns:
+            uint8 array [height, width, 3].
+        """
+        from .render import render_frame
+
+        if not 0 <= env_index < self.num_envs:
+            raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
+        centroids = self.sim.contact_centroid.numpy()[env_index]
+        touching = bool(self._view("contact")[env_index] > 0)
+        return render_frame(self.sim.body_poses()[env_index], self.sim.scene_geometry(),
+                            goal=float(self._goal[env_index]), contacts=centroids if touching else None, width=width,
+                            height=height)

@@ -1,0 +1,738 @@
+"""Batched Newton simulator of RodManipulator (the authors' BarManipulator): two soft fingers turning a square bar.
+
+Model (see ``docs/envs/rod_manipulator.md``): each finger is a Newton rod, a chain of rigid capsule bodies joined by
+rod joints (stretch, shear, bend, twist), laid out on the reference finger's revolved radius profile. Three of its
+bodies are the reference's rigidified zones: the base (moved kinematically in z), the mid zone around the neck and
+the tip zone, whose orientations are imposed by kinematic driver bodies through D6 joints with locked rotation and a
+weak translational spring (the reference's 1 mN/mm), so that their positions float. The bar is a rigid box, the floor
+a plane; Coulomb friction acts on every pair. ``SolverVBD`` integrates all worlds of one Newton model, the
+``CollisionPipeline`` finds their contacts, and the kernels of :mod:`.kernels` drive the fingers and measure what the
+task reads. Newton runs in SI units; every array this class publishes is in millimetres and degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import warp as wp
+
+from . import kernels
+
+wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+wp.init()
+
+__all__ = [
+    "CAPSULES",
+    "EFFECTOR_Z",
+    "FINGER_X",
+    "MID_FRAME_Z",
+    "MID_ZONE",
+    "RodManipulatorParams",
+    "RodManipulatorSim",
+    "SENSOR_RADIUS",
+    "SENSOR_Z",
+    "SimState",
+    "TIP_FRAME_Z",
+    "TIP_ZONE",
+    "finger_radius",
+]
+
+MM = 1.0e-3
+"""Metres per millimetre."""
+
+FINGER_X: tuple[float, float] = (20.0, -20.0)
+"""Axis x of finger 0 and finger 1 [mm] (both at y = 0, hanging from z = 0 to z = -120)."""
+FINGER_LENGTH = 120.0
+BASE_ZONE = (0.0, -3.0)
+"""The base flange [mm]: clamped to the base driver."""
+MID_ZONE = (-51.0, -61.0)
+"""The reference's rigid mid group around the neck [mm], one rigid body whose orientation is imposed."""
+TIP_ZONE = (-111.0, -120.0)
+"""The reference's rigid tip group [mm], one rigid body whose orientation is imposed."""
+MID_FRAME_Z = -55.0
+TIP_FRAME_Z = -115.0
+"""Heights of the imposed mid and tip frames [mm]; their drivers stay at (finger x, 0, these z)."""
+EFFECTOR_Z: tuple[float, float, float] = (-120.0, -120.0 * 12.0 / 13.0, -120.0 * 11.0 / 13.0)
+"""The three observed axis points of each finger [mm]: -120 (1 - i / 13) for i = 0, 1, 2."""
+SENSOR_Z = -114.0
+SENSOR_RADIUS = 10.0
+"""The four reward sensors of each finger: on its surface (radius 10) at z = -114, at 0, 90, 180 and 270 degrees."""
+
+_PROFILE_Z = (-120.0, -116.0, -64.0, -60.0, -56.0, -3.0)
+_PROFILE_R = (6.0, 10.0, 10.0, 6.0, 10.0, 10.0)
+FLANGE_RADIUS = 13.0
+
+CAPSULES: tuple[tuple[float, float, float], ...] = ((-3.0, -51.0, 10.0), (-56.0, -64.0, 6.0), (-68.0, -110.0, 10.0))
+"""Collision capsules along a straight finger as (axis top z, axis bottom z, radius) [mm]. Their union follows the
+radius profile: radius 10, the spherical caps closing to the neck (radius 6 at z = -60, matching the 45-degree tapers
+at 8 and 6 mm) and a rounded tip that ends at z = -120 (radius 6 at z = -118). Each body carries the part of these
+axes that lies in its own segment. The flange (radius 13 on z in [-3, 0]) has none: nothing can reach it."""
+
+
+def finger_radius(z: np.ndarray | float) -> np.ndarray:
+    """The reference finger's radius [mm] at height z [mm]: the flange (13) above z = -3, then radius 10 with a
+    45-degree taper to the neck (6 at z = -60) and back, and a taper to the flat tip face (6 at z = -120)."""
+    z = np.asarray(z, dtype=float)
+    return np.where(z > BASE_ZONE[1], FLANGE_RADIUS, np.interp(z, _PROFILE_Z, _PROFILE_R))
+
+
+def _integral(function, top: float, bottom: float, samples: int = 2001) -> float:
+    """Integral of function(z) dz over [bottom, top] [mm] by the trapezoid rule (the profile is piecewise linear)."""
+    z = np.linspace(bottom, top, samples)
+    return float(np.trapezoid(function(z), z))
+
+
+_SIGNED = ("bar_start_z", "floor_z")
+_MAY_BE_ZERO = ("rayleigh_stiffness", "tip_load_stiffness", "contact_gap", "friction", "poissons_ratio")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RodManipulatorParams:
+    """Physical and numerical parameters of the scene. Lengths in mm at the interface, SI inside Newton.
+
+    Attributes:
+        upper_segments: Rod segments of the soft part between the base and the mid zone (z in [-3, -51]).
+        lower_segments: Rod segments of the soft part between the mid and the tip zone (z in [-61, -111]).
+        youngs_modulus: Young's modulus of the fingers [Pa].
+        poissons_ratio: Poisson's ratio of the fingers.
+        bending_scale_upper: Factor on the Euler-Bernoulli bending stiffness of the upper joints (calibration against
+            the tet-FEM finger, ``docs/envs/rod_manipulator.md#calibration``).
+        bending_scale_lower: The same for the lower joints.
+        shear_scale: Factor on the Timoshenko shear stiffness of every joint (calibration).
+        rayleigh_stiffness: Damping of the bend and twist joint modes as a fraction of their stiffness [s] (a
+            Rayleigh stiffness coefficient; the reference's is 0.1, this one is larger because with the few VBD
+            iterations per substep a lower value lets the fingers overshoot, docs "Solver settings"). The stiff
+            stretch and shear modes are left undamped: damping them stiffens their rows in VBD's local solves and,
+            measured, slows the iterations' convergence so much that the fingers lag and swing.
+        finger_mass: Mass of each finger [kg], spread over its volume.
+        finger_weight: Whether the fingers' weight acts (False: it is compensated, see the docs page: with the
+            iteration counts this simulator can afford, gravity's explicit predictor term sags the finger chain
+            by millimetres instead of the reference's 0.06 mm).
+        frame_spring: Stiffness of the springs that hold the mid and tip frames near their drivers [N/m]
+            (1 N/m = the reference's 1 mN/mm).
+        drive_mid_frames: Whether the mid frames' orientations are imposed (False only for calibration tests).
+        drive_tip_frames: Whether the tip frames' orientations are imposed (False only for calibration tests).
+        tip_load_stiffness: If > 0, a spring of this stiffness [N/m] ties each finger's tip point (z = -120) to a
+            kinematic anchor that :meth:`RodManipulatorSim.move_tip_anchors` places: an implicit, exactly static
+            load for the calibration tests. 0 (default) adds nothing.
+        bar_size: Bar edge lengths (x, y, z) [mm].
+        bar_mass: Bar mass [kg].
+        bar_start_z: Initial height of the bar centre [mm] (it settles onto the floor at reset).
+        floor_z: Height of the floor's top face [mm].
+        friction: Coulomb friction coefficient of every contact pair.
+        contact_distance: Surface distance kept between touching shapes [mm] (each shape's margin is half of it).
+        contact_stiffness: Penalty stiffness of the contacts [N/m].
+        contact_gap: Extra distance at which Newton starts reporting contacts, ahead of touching [mm].
+        finger1_floor_contact: Whether finger 1 collides with the floor (False: the reference's collision groups).
+        dt: Substep [s].
+        substeps: Substeps per action.
+        iterations: VBD iterations per substep.
+        settle_substeps: Substeps run once at construction to let the bar settle; resets restore that state.
+        contact_tolerance: Gap below which a finger-bar contact counts for the contact label [mm].
+        max_distance: A world whose bodies leave |x| <= max_distance [mm] is flagged as diverged.
+        max_speed: A world whose bodies move faster than this [mm/s] is flagged as diverged.
+        gravity: Gravitational acceleration [m/s^2].
+    """
+
+    upper_segments: int = 3
+    lower_segments: int = 3
+    youngs_modulus: float = 3.0e6
+    poissons_ratio: float = 0.3
+    bending_scale_upper: float = 0.8435
+    bending_scale_lower: float = 0.7541
+    shear_scale: float = 3.4749
+    rayleigh_stiffness: float = 0.3
+    finger_mass: float = 0.1
+    finger_weight: bool = False
+    frame_spring: float = 1.0
+    drive_mid_frames: bool = True
+    drive_tip_frames: bool = True
+    tip_load_stiffness: float = 0.0
+    bar_size: tuple[float, float, float] = (80.0, 20.0, 20.0)
+    bar_mass: float = 0.2
+    bar_start_z: float = -140.0
+    floor_z: float = -154.0
+    friction: float = 0.7
+    contact_distance: float = 1.5
+    contact_stiffness: float = 1.0e5
+    contact_gap: float = 5.0
+    finger1_floor_contact: bool = True
+    dt: float = 0.01
+    substeps: int = 10
+    iterations: int = 5
+    settle_substeps: int = 30
+    contact_tolerance: float = 0.5
+    max_distance: float = 1000.0
+    max_speed: float = 20000.0
+    gravity: float = 9.81
+
+    def __post_init__(self) -> None:
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if field.type == "bool":
+                if not isinstance(value, bool):
+                    raise ValueError(f"RodManipulatorParams.{field.name} must be a bool, got {value!r}")
+            elif field.type == "int":
+                if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                    raise ValueError(f"RodManipulatorParams.{field.name} must be a positive int, got {value!r}")
+            elif field.type == "float":
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ValueError(f"RodManipulatorParams.{field.name} must be a finite number, got {value!r}")
+                if field.name in _SIGNED:
+                    continue
+                if value < 0.0 or (value == 0.0 and field.name not in _MAY_BE_ZERO):
+                    raise ValueError(f"RodManipulatorParams.{field.name} must be > 0, got {value!r}")
+        if len(self.bar_size) != 3 or not all(math.isfinite(v) and v > 0 for v in self.bar_size):
+            raise ValueError(f"RodManipulatorParams.bar_size must be three positive lengths, got {self.bar_size!r}")
+        if not 0.0 <= self.poissons_ratio < 0.5:
+            raise ValueError(f"RodManipulatorParams.poissons_ratio must lie in [0, 0.5), got {self.poissons_ratio}")
+
+    @property
+    def shear_modulus(self) -> float:
+        """G = E / (2 (1 + nu)) [Pa]."""
+        return self.youngs_modulus / (2.0 * (1.0 + self.poissons_ratio))
+
+    @property
+    def shear_coefficient(self) -> float:
+        """Cowper's Timoshenko coefficient of a solid circle, 6 (1 + nu) / (7 + 6 nu)."""
+        return 6.0 * (1.0 + self.poissons_ratio) / (7.0 + 6.0 * self.poissons_ratio)
+
+    def segments(self) -> list[tuple[float, float]]:
+        """Every body of one finger as (top z, bottom z) [mm], from the base to the tip."""
+        upper = np.linspace(BASE_ZONE[1], MID_ZONE[0], self.upper_segments + 1)
+        lower = np.linspace(MID_ZONE[1], TIP_ZONE[0], self.lower_segments + 1)
+        edges = [BASE_ZONE[0], *upper, *lower, TIP_ZONE[1]]
+        return [(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+    @property
+    def mid_segment(self) -> int:
+        """Index of the mid-zone body in :meth:`segments`."""
+        return 1 + self.upper_segments
+
+    @property
+    def tip_segment(self) -> int:
+        """Index of the tip-zone body in :meth:`segments` (the last)."""
+        return 2 + self.upper_segments + self.lower_segments
+
+    def joint_stiffness(self) -> list[dict[str, float]]:
+        """Stiffness of every rod joint of a finger, base to tip: ``stretch``, ``shear`` [N/m], ``bend``, ``twist``
+        [N m/rad].
+
+        Joint j (between bodies j and j + 1) lumps the compliance of the soft material between the two bodies'
+        centres: bend 1 / int dz / (s_b E I(z)), shear 1 / int dz / (s_s kappa G A(z)), stretch 1 / int dz / (E A(z)),
+        twist 1 / int dz / (G J(z)), with I = pi r^4 / 4, J = 2 I, A = pi r^2 along the radius profile. The three rigid
+        zones contribute nothing, so each soft part bends between its imposed end frames as in the reference.
+        """
+        rigid = (BASE_ZONE, MID_ZONE, TIP_ZONE)
+
+        def soft(z: np.ndarray) -> np.ndarray:
+            inside = np.zeros_like(z, dtype=bool)
+            for top, bottom in rigid:
+                inside |= (z <= top) & (z >= bottom)
+            return ~inside
+
+        radius = lambda z: finger_radius(z) * MM  # noqa: E731
+        e, g = self.youngs_modulus, self.shear_modulus
+        joints = []
+        segments = self.segments()
+        for j in range(len(segments) - 1):
+            top = 0.5 * sum(segments[j])
+            bottom = 0.5 * sum(segments[j + 1])
+            scale = self.bending_scale_upper if j < self.mid_segment else self.bending_scale_lower
+
+            def compliance(section, top=top, bottom=bottom):
+                return _integral(lambda z: soft(z) / section(radius(z)), top, bottom) * MM
+
+            joints.append({
+                "bend": 1.0 / compliance(lambda r: scale * e * math.pi * r**4 / 4.0),
+                "twist": 1.0 / compliance(lambda r: g * math.pi * r**4 / 2.0),
+                "stretch": 1.0 / compliance(lambda r: e * math.pi * r**2),
+                "shear": 1.0 / compliance(lambda r: self.shear_scale * self.shear_coefficient * g * math.pi * r**2),
+            })
+        return joints
+
+
+@dataclass(frozen=True)
+class SimState:
+    """Copies of every per-world array of a :class:`RodManipulatorSim`: Newton's body state, the solver's persistent
+    multipliers and histories, the commands and the derived measurements (``arrays``: name -> Warp array)."""
+
+    arrays: dict[str, wp.array]
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where one world's bodies and joints sit in Newton's flat arrays (indices local to a world)."""
+
+    bodies_per_world: int
+    base_body: tuple[int, int]
+    mid_driver: tuple[int, int]
+    tip_driver: tuple[int, int]
+    tip_anchor: tuple[int, int]
+    mid_body: tuple[int, int]
+    tip_body: tuple[int, int]
+    bar_body: int
+    finger_bodies: tuple[tuple[int, ...], tuple[int, ...]]
+
+
+class RodManipulatorSim:
+    """N RodManipulator worlds in one Newton model, stepped together (one action = ``substeps`` VBD substeps).
+
+    Public arrays (on ``device``; millimetres and degrees):
+        command: float32 [N, 9], the commanded frame angles [deg] (finger f: tip roll, tip pitch, mid roll, mid
+            pitch at 4 f + 0..3) and the shared base height [mm] at index 8, as ramped so far.
+        target: float32 [N, 9], the current action's targets (copied in by :meth:`step`).
+        effectors: vec3 [N, 6], the three axis points of finger 0, then of finger 1.
+        sensors: vec3 [N, 8], the four surface sensors of finger 0, then of finger 1.
+        bar_markers: vec3 [N, 3], the bar's end A (local -x), its centre and its end B (local +x).
+        sensor_distance: float32 [N, 2], per finger the smallest sensor-to-bar-axis distance.
+        bar_angle: float64 [N], the cumulative in-plane bar rotation [deg] (positive clockwise seen from above).
+        contact: int32 [N], the contact-configuration node (0-4) from the finger-bar contacts.
+        contact_centroid: vec3 [N, 2], the mean finger-bar contact point of each finger (zero without contact).
+        frame_error: float32 [N, 4], angle between each imposed frame and its command [deg] (mid 0, tip 0, mid 1,
+            tip 1).
+        diverged: int32 [N], 1 once a world's state became non-finite or left the scene (until it is reset).
+        bar_force: vec3 [N], an external force on the bar centre [N] (zero unless a test sets it).
+    Every array keeps its identity (zero-copy views stay valid): write into it, never rebind it.
+
+    Args:
+        num_envs: Number of worlds N.
+
+    Keyword Args:
+        device: Warp device ("cpu", "cuda:0", ...).
+        params: Scene parameters; defaults to the reference scene.
+        capture: Replay each action as a CUDA graph (``None``: on CUDA devices; ignored on the CPU).
+
+    Example:
+        >>> sim = RodManipulatorSim(1)
+        >>> round(float(sim.bar_markers.numpy()[0, 1, 2]), 1)
+        -142.5
+    """
+
+    def __init__(self, num_envs: int, *, device: str = "cpu", params: RodManipulatorParams | None = None,
+                 capture: bool | None = None) -> None:
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if params is None:
+            params = RodManipulatorParams()
+        if not isinstance(params, RodManipulatorParams):
+            raise TypeError(f"params must be a RodManipulatorParams, got {type(params).__name__}")
+        import newton  # here, so that importing the package (and its task module) does not load Newton
+
+        self._newton = newton
+        self.num_envs = num_envs
+        self.params = params
+        self.device = wp.get_device(device)
+        with wp.ScopedDevice(self.device):
+            self._build(newton)
+            self._allocate()
+            self._settle()
+        self._graph = None
+        self._geometry = None
+        if (self.device.is_cuda if capture is None else capture) and self.device.is_cuda:
+            with wp.ScopedDevice(self.device), wp.ScopedCapture() as graph:
+                self._simulate_action()
+            self._graph = graph.graph
+
+    # -- construction -------------------------------------------------------------------------------------------------
+
+    def _build(self, newton) -> None:
+        """One world (two fingers with their drivers, the bar) replicated N times, then the global floor."""
+        p = self.params
+        gravity = (0.0, 0.0, -p.gravity)
+        world = newton.ModelBuilder(gravity=gravity)
+        margin = 0.5 * p.contact_distance * MM
+
+        def shape_config(group: int, density: float = 0.0):
+            return newton.ModelBuilder.ShapeConfig(density=density, ke=p.contact_stiffness, kd=0.0, mu=p.friction,
+                                                   margin=margin, gap=p.contact_gap * MM, collision_group=group)
+
+        rest = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)  # body +z along the finger, downward
+        self._rest_rotation = rest
+        segments = p.segments()
+        volumes = np.array([_integral(lambda z: math.pi * finger_radius(z) ** 2, top, bottom) for top, bottom in segments])
+        masses = p.finger_mass * volumes / volumes.sum()
+        stiffness = p.joint_stiffness()
+        finger_bodies, finger_shapes, base, mid_drv, tip_drv, anchors = [], [], [], [], [], []
+        for finger, x_mm in enumerate(FINGER_X):
+            group = -(finger + 1)  # negative: no contact inside a finger, contact with everything else
+            bodies, shapes = [], []
+            for k, (top, bottom) in enumerate(segments):
+                centre = 0.5 * (top + bottom)
+                length = (top - bottom) * MM
+                radius = math.sqrt(volumes[k] / (math.pi * (top - bottom))) * MM
+                mass = float(masses[k])
+                axial = mass * (3.0 * radius**2 + length**2) / 12.0
+                body = world.add_link(
+                    xform=wp.transform(wp.vec3(x_mm * MM, 0.0, centre * MM), rest), mass=mass,
+                    inertia=wp.mat33(axial, 0.0, 0.0, 0.0, axial, 0.0, 0.0, 0.0, 0.5 * mass * radius**2),
+                    lock_inertia=True, is_kinematic=k == 0, label=f"finger{finger}_segment{k}")
+                for axis_top, axis_bottom, capsule_radius in CAPSULES:
+                    high, low = min(top, axis_top), max(bottom, axis_bottom)
+                    if high - low > 1e-9:
+                        # body frame: origin at the segment centre, local z = -(world z - centre)
+                        world.add_shape_capsule(
+                            body, xform=wp.transform(wp.vec3(0.0, 0.0, (centre - 0.5 * (high + low)) * MM),
+                                                     wp.quat_identity()),
+                            radius=capsule_radius * MM, half_height=0.5 * (high - low) * MM, cfg=shape_config(group))
+                        shapes.append(world.shape_count - 1)
+                bodies.append(body)
+            for j, joint in enumerate(stiffness):
+                upper, lower = segments[j], segments[j + 1]
+                upper_centre, lower_centre = 0.5 * sum(upper), 0.5 * sum(lower)
+                world.add_joint_rod(
+                    bodies[j], bodies[j + 1],
+                    parent_xform=wp.transform(wp.vec3(0.0, 0.0, (upper_centre - upper[1]) * MM), wp.quat_identity()),
+                    child_xform=wp.transform(wp.vec3(0.0, 0.0, (lower_centre - lower[0]) * MM), wp.quat_identity()),
+                    stretch_stiffness=joint["stretch"], shear_stiffness=joint["shear"],
+                    bend_stiffness=joint["bend"], twist_stiffness=joint["twist"], stretch_damping=0.0,
+                    shear_damping=0.0, bend_damping=p.rayleigh_stiffness * joint["bend"],
+                    twist_damping=p.rayleigh_stiffness * joint["twist"], label=f"finger{finger}_rod{j}")
+            drivers = []
+            for enabled, segment, frame_z, name in ((p.drive_mid_frames, p.mid_segment, MID_FRAME_Z, "mid"),
+                                                    (p.drive_tip_frames, p.tip_segment, TIP_FRAME_Z, "tip")):
+                if not enabled:
+                    drivers.append(-1)
+                    continue
+                driver = world.add_link(xform=wp.transform(wp.vec3(x_mm * MM, 0.0, frame_z * MM), wp.quat_identity()),
+                                        mass=0.0, is_kinematic=True, label=f"finger{finger}_{name}_driver")
+                centre = 0.5 * sum(segments[segment])
+                springs = [newton.ModelBuilder.JointDofConfig(axis=axis, target_ke=p.frame_spring)
+                           for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+                # no angular axes: the child's rotation is locked to the driver's, its position held by the springs
+                world.add_joint_d6(driver, bodies[segment], linear_axes=springs, angular_axes=[],
+                                   child_xform=wp.transform(wp.vec3(0.0, 0.0, (centre - frame_z) * MM),
+                                                            wp.quat_inverse(rest)), label=f"finger{finger}_{name}_frame")
+                drivers.append(driver)
+            anchor = -1
+            if p.tip_load_stiffness > 0.0:
+                anchor = world.add_link(xform=wp.transform(wp.vec3(x_mm * MM, 0.0, TIP_ZONE[1] * MM), wp.quat_identity()),
+                                        mass=0.0, is_kinematic=True, label=f"finger{finger}_tip_anchor")
+                centre = 0.5 * sum(segments[p.tip_segment])
+                springs = [newton.ModelBuilder.JointDofConfig(axis=axis, target_ke=p.tip_load_stiffness)
+                           for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+                free = [newton.ModelBuilder.JointDofConfig(axis=axis)
+                        for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+                world.add_joint_d6(anchor, bodies[p.tip_segment], linear_axes=springs, angular_axes=free,
+                                   child_xform=wp.transform(wp.vec3(0.0, 0.0, (centre - TIP_ZONE[1]) * MM),
+                                                            wp.quat_inverse(rest)), label=f"finger{finger}_tip_load")
+            finger_bodies.append(tuple(bodies))
+            finger_shapes.append(shapes)
+            base.append(bodies[0])
+            mid_drv.append(drivers[0])
+            tip_drv.append(drivers[1])
+            anchors.append(anchor)
+        half = [0.5 * size * MM for size in p.bar_size]
+        bar = world.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, p.bar_start_z * MM), wp.quat_identity()),
+                             label="bar")
+        bar_volume = 8.0 * half[0] * half[1] * half[2]
+        world.add_shape_box(bar, hx=half[0], hy=half[1], hz=half[2], cfg=shape_config(1, p.bar_mass / bar_volume))
+        self._bar_shape_local = world.shape_count - 1
+        self._finger_shapes_local = finger_shapes
+        self._shapes_per_world = world.shape_count
+        self.layout = _Layout(
+            bodies_per_world=world.body_count, base_body=tuple(base), mid_driver=tuple(mid_drv),
+            tip_driver=tuple(tip_drv), tip_anchor=tuple(anchors),
+            mid_body=tuple(b[p.mid_segment] for b in finger_bodies),
+            tip_body=tuple(b[p.tip_segment] for b in finger_bodies), bar_body=bar,
+            finger_bodies=tuple(finger_bodies))
+
+        scene = newton.ModelBuilder(gravity=gravity)
+        scene.replicate(world, copy_count=self.num_envs)
+        floor = scene.add_ground_plane(height=p.floor_z * MM, cfg=shape_config(1))
+        if not p.finger1_floor_contact:
+            for w in range(self.num_envs):
+                for shape in finger_shapes[1]:
+                    scene.add_shape_collision_filter_pair(floor, w * self._shapes_per_world + shape)
+        scene.color()
+        self.model = scene.finalize(skip_validation_joints=True)
+        self._check_layout()
+        self.pipeline = newton.CollisionPipeline(self.model)
+        self.contacts = self.pipeline.contacts()
+        self.solver = newton.solvers.SolverVBD(self.model, iterations=p.iterations)
+        self.state = self.model.state()
+        self._scratch = self.model.state()
+        self.control = self.model.control()
+
+    def _check_layout(self) -> None:
+        """Every world's bodies, joints and solver slots must form equal contiguous blocks (the slot copies and the
+        per-world kernels index them as ``world * block + local``)."""
+        n = self.num_envs
+        for name in ("body_world", "joint_world"):
+            worlds = getattr(self.model, name).numpy()
+            if len(worlds) % n or not np.array_equal(worlds, np.repeat(np.arange(n), len(worlds) // n)):
+                raise RuntimeError(f"Newton laid out {name} in an unexpected order; the world blocks would be wrong")
+
+    def _allocate(self) -> None:
+        """The environment-side arrays and the constant tables of the kernels."""
+        n, p, layout = self.num_envs, self.params, self.layout
+
+        def zeros(shape, dtype=float):
+            return wp.zeros(shape, dtype=dtype)
+
+        self.command = zeros((n, 9))
+        self.target = zeros((n, 9))
+        self.increment = zeros((n, 9))
+        self.effectors = zeros((n, 6), wp.vec3)
+        self.sensors = zeros((n, 8), wp.vec3)
+        self.bar_markers = zeros((n, 3), wp.vec3)
+        self.sensor_distance = zeros((n, 2))
+        self.bar_angle = zeros(n, wp.float64)
+        self._bar_normal = zeros(n, wp.vec3d)
+        self.contact = zeros(n, wp.int32)
+        self.contact_centroid = zeros((n, 2), wp.vec3)
+        self._contact_sum = zeros((n, 2), wp.vec3)
+        self._contact_count = zeros((n, 2), wp.int32)
+        self.frame_error = zeros((n, 4))
+        self.diverged = zeros(n, wp.int32)
+        self.bar_force = zeros(n, wp.vec3)
+        self._all_worlds = wp.ones(n, dtype=wp.int32)
+
+        segments = p.segments()
+        rest = self._rest_rotation
+
+        def body_point(finger: int, z: float, radial: tuple[float, float] = (0.0, 0.0)) -> tuple[int, wp.vec3]:
+            """(local body, body-frame offset [m]) of the rest point (finger x + radial, z) [mm]."""
+            k = next(k for k, (top, bottom) in enumerate(segments) if top >= z >= bottom)
+            centre = 0.5 * sum(segments[k])
+            # world (dx, dy, dz) -> body frame (dx, -dy, -dz): the rest rotation is a half turn about x
+            return layout.finger_bodies[finger][k], wp.vec3(radial[0] * MM, -radial[1] * MM, (centre - z) * MM)
+
+        effectors = [body_point(f, z) for f in (0, 1) for z in EFFECTOR_Z]
+        sensors = [body_point(f, SENSOR_Z, (SENSOR_RADIUS * math.cos(a), SENSOR_RADIUS * math.sin(a)))
+                   for f in (0, 1) for a in (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)]
+        self._effector_body = wp.array([b for b, _ in effectors], dtype=int)
+        self._effector_offset = wp.array([o for _, o in effectors], dtype=wp.vec3)
+        self._sensor_body = wp.array([b for b, _ in sensors], dtype=int)
+        self._sensor_offset = wp.array([o for _, o in sensors], dtype=wp.vec3)
+        self._frame_body = wp.array([layout.mid_body[0], layout.tip_body[0], layout.mid_body[1], layout.tip_body[1]],
+                                    dtype=int)
+        self._frame_driver = wp.array([layout.mid_driver[0], layout.tip_driver[0], layout.mid_driver[1],
+                                       layout.tip_driver[1]], dtype=int)
+        compensation = np.zeros(layout.bodies_per_world, dtype=np.float32)
+        if not p.finger_weight:
+            for bodies in layout.finger_bodies:
+                compensation[list(bodies[1:])] = 1.0
+        self._weight_compensation = wp.array(compensation, dtype=float)
+        self._finger_x = wp.array([x * MM for x in FINGER_X], dtype=float)
+        self._base_body = wp.array(layout.base_body, dtype=int)
+        self._mid_driver = wp.array(layout.mid_driver, dtype=int)
+        self._tip_driver = wp.array(layout.tip_driver, dtype=int)
+        roles = np.full(self.model.shape_count, -1, dtype=np.int32)
+        for w in range(self.num_envs):
+            start = w * self._shapes_per_world
+            for finger in (0, 1):
+                roles[[start + s for s in self._finger_shapes_local[finger]]] = finger
+            roles[start + self._bar_shape_local] = 2
+        self._shape_role = wp.array(roles, dtype=wp.int32)
+
+        model = self.model
+        blocks = {"body": model.body_count, "joint": model.joint_count,
+                  "constraint": self.solver.joint_penalty_k.shape[0],
+                  "dof": model.joint_dof_count}
+        for kind, total in blocks.items():
+            if total % n:
+                raise RuntimeError(f"{kind} arrays of {total} entries do not split into {n} worlds")
+        solver_arrays = {
+            "body_q_prev": "body",
+            "joint_lambda_lin": "joint", "joint_lambda_ang": "joint", "joint_C0_lin": "joint", "joint_C0_ang": "joint",
+            "joint_sigma_prev": "joint", "joint_kappa_prev": "joint", "joint_dkappa_prev": "joint",
+            "joint_penalty_k": "constraint", "joint_rho": "constraint",
+            "joint_drive_lambda": "dof", "joint_limit_lambda": "dof", "joint_angle_prev": "dof",
+            "joint_drive_limit_support": "dof",
+        }
+        # (name, array, per-world block): everything a world's future depends on, for snapshots and resets
+        self._slots: list[tuple[str, wp.array, int]] = []
+        for label, state in (("state", self.state), ("scratch", self._scratch)):
+            for name in ("body_q", "body_qd"):
+                self._slots.append((f"{label}.{name}", getattr(state, name), blocks["body"] // n))
+        for name, kind in solver_arrays.items():
+            array = getattr(self.solver, name)
+            if array.shape[0] != blocks[kind]:
+                raise RuntimeError(f"SolverVBD.{name} has {array.shape[0]} entries, expected {blocks[kind]}")
+            self._slots.append((f"solver.{name}", array, blocks[kind] // n))
+        for name in ("command", "target", "increment", "effectors", "sensors", "bar_markers", "sensor_distance",
+                     "bar_angle", "_bar_normal", "contact", "contact_centroid", "frame_error", "diverged", "bar_force"):
+            array = getattr(self, name)
+            self._slots.append((name, array, array.size // n))
+
+    def _settle(self) -> None:
+        """Let the bar drop onto the floor with the fingers at rest, then keep that state for every reset."""
+        self.relax(self.params.settle_substeps)
+        wp.launch(kernels.accumulate_bar_angle, dim=self.num_envs, inputs=[self.bar_markers, 1],
+                  outputs=[self._bar_normal, self.bar_angle])
+        self.bar_angle.zero_()
+        self._initial = self.save_state()
+
+    # -- public API ---------------------------------------------------------------------------------------------------
+
+    def step(self, target: wp.array) -> None:
+        """One action for every world: ``substeps`` substeps ramping the commands linearly to ``target``.
+
+        Args:
+            target: float32 [N, 9], the frame angles [deg] (each within +-45) and the base height [mm] (within
+                [-40, 0]) to reach by the end of the action.
+        """
+        self._check_array("target", target, wp.float32, (self.num_envs, 9))
+        with wp.ScopedDevice(self.device):
+            wp.copy(self.target, target)
+            if self._graph is not None:
+                wp.capture_launch(self._graph)
+            else:
+                self._simulate_action()
+
+    def relax(self, num_substeps: int) -> None:
+        """Runs ``num_substeps`` substeps with the commands held (settling, tests), then measures."""
+        if not isinstance(num_substeps, int) or isinstance(num_substeps, bool) or num_substeps < 0:
+            raise ValueError(f"num_substeps must be a non-negative int, got {num_substeps!r}")
+        with wp.ScopedDevice(self.device):
+            self.increment.zero_()
+            for _ in range(num_substeps):
+                self._substep()
+            self._finish()
+
+    def reset(self, mask: wp.array | None = None) -> None:
+        """Brings the masked worlds (all when ``mask`` is None) back to the settled initial state, bit for bit.
+
+        Args:
+            mask: int32 [N], nonzero = reset this world.
+        """
+        self.restore_state(self._initial, mask)
+
+    def save_state(self) -> SimState:
+        """Copies of every per-world array (Newton state, solver history, commands, measurements)."""
+        return SimState(arrays={name: wp.clone(array) for name, array, _ in self._slots})
+
+    def restore_state(self, state: SimState, mask: wp.array | None = None) -> None:
+        """Copies ``state`` back into the masked worlds (all when ``mask`` is None), bit for bit.
+
+        Args:
+            state: A state saved from a simulator of the same size and parameters.
+            mask: int32 [N], nonzero = restore this world.
+        """
+        if not isinstance(state, SimState):
+            raise TypeError(f"state must be a SimState, got {type(state).__name__}")
+        if mask is None:
+            mask = self._all_worlds
+        self._check_array("mask", mask, wp.int32, (self.num_envs,))
+        for name, live, block in self._slots:
+            saved = state.arrays.get(name)
+            if saved is None:
+                raise ValueError(f"state has no array {name!r}: it was not saved by this simulator")
+            self._check_array(f"state.{name}", saved, live.dtype, live.shape)
+            wp.launch(kernels.copy_world_blocks, dim=(self.num_envs, block),
+                      inputs=[saved.flatten(), live.flatten(), mask, block], device=self.device)
+
+    def write_observation(self, goal: wp.array, out: wp.array, *, xy_scale: float = 100.0,
+                          z_scale: float = 150.0) -> None:
+        """Writes the task's 23 observation floats of every world into ``out``: the six effector points and the
+        bar centre as (x / xy_scale, y / xy_scale, z / z_scale) [mm], then tot_ang and the goal [deg].
+
+        Args:
+            goal: float32 [N], each world's goal angle [deg].
+            out: float32 [N, 23], written in place.
+        """
+        self._check_array("goal", goal, wp.float32, (self.num_envs,))
+        self._check_array("out", out, wp.float32, (self.num_envs, 23))
+        wp.launch(kernels.write_observation, dim=self.num_envs,
+                  inputs=[self.effectors, self.bar_markers, self.bar_angle, goal, xy_scale, z_scale], outputs=[out],
+                  device=self.device)
+
+    def move_tip_anchors(self, offset_mm: np.ndarray) -> None:
+        """Places the calibration anchors (``params.tip_load_stiffness > 0``) at the tip rest points plus
+        ``offset_mm`` [N, 2, 3] [mm]; each spring then pulls its tip with tip_load_stiffness times the stretch."""
+        if self.params.tip_load_stiffness <= 0.0:
+            raise RuntimeError("move_tip_anchors needs params.tip_load_stiffness > 0 (the anchors exist only then)")
+        offset = np.asarray(offset_mm, dtype=np.float32).reshape(self.num_envs, 2, 3) * MM
+        poses = self.state.body_q.numpy()
+        for finger, x_mm in enumerate(FINGER_X):
+            bodies = np.arange(self.num_envs) * self.layout.bodies_per_world + self.layout.tip_anchor[finger]
+            poses[bodies, :3] = np.array([x_mm * MM, 0.0, TIP_ZONE[1] * MM]) + offset[:, finger]
+            poses[bodies, 3:] = (0.0, 0.0, 0.0, 1.0)
+        self.state.body_q.assign(poses)
+        self._scratch.body_q.assign(poses)
+
+    def body_poses(self) -> np.ndarray:
+        """Every body's pose per world as [N, bodies_per_world, 7] (position [mm], quaternion x, y, z, w): a copy
+        for the renderer and the tests."""
+        poses = self.state.body_q.numpy().reshape(self.num_envs, self.layout.bodies_per_world, 7).copy()
+        poses[..., :3] /= MM
+        return poses
+
+    def scene_geometry(self):
+        """The finger capsules (body frames), the bar's size and the floor height [mm], for the renderer."""
+        from .render import SceneGeometry
+
+        if self._geometry is None:
+            shapes = [s for finger in (0, 1) for s in self._finger_shapes_local[finger]]
+            transforms = self.model.shape_transform.numpy()[shapes]
+            scales = self.model.shape_scale.numpy()[shapes]
+            axes = np.array([wp.quat_rotate(wp.quat(*t[3:]), wp.vec3(0.0, 0.0, 1.0)) for t in transforms])
+            self._geometry = SceneGeometry(
+                capsule_body=self.model.shape_body.numpy()[shapes].astype(int), capsule_centre=transforms[:, :3] / MM,
+                capsule_axis=axes, capsule_half_height=scales[:, 1] / MM, capsule_radius=scales[:, 0] / MM,
+                capsule_finger=np.repeat([0, 1], [len(self._finger_shapes_local[0]), len(self._finger_shapes_local[1])]),
+                base_body=self.layout.base_body, bar_body=self.layout.bar_body,
+                bar_half_extents=tuple(0.5 * v for v in self.params.bar_size), floor_z=self.params.floor_z)
+        return self._geometry
+
+    # -- internals ----------------------------------------------------------------------------------------------------
+
+    def _simulate_action(self) -> None:
+        """One action: the increments, the substeps, the measurements (the sequence a CUDA graph replays)."""
+        p = self.params
+        wp.launch(kernels.begin_action, dim=(self.num_envs, 9),
+                  inputs=[self.target, self.command, p.substeps, 45.0, 40.0], outputs=[self.increment])
+        for _ in range(p.substeps):
+            self._substep()
+        self._finish()
+
+    def _substep(self) -> None:
+        """Drivers and external forces, Newton's contacts and one VBD solve; ``state`` holds the result."""
+        p, layout = self.params, self.layout
+        wp.launch(kernels.drive_fingers, dim=self.num_envs, inputs=[
+            self.increment, 45.0, -40.0, 0.0, self._finger_x, 0.5 * sum(BASE_ZONE) * MM, MID_FRAME_Z * MM,
+            TIP_FRAME_Z * MM, self._rest_rotation, layout.bodies_per_world, self._base_body, self._mid_driver,
+            self._tip_driver, layout.bar_body, self.model.body_mass,
+            self._weight_compensation, p.gravity, self.bar_force],
+            outputs=[self.command, self.state.body_q, self._scratch.body_q, self.state.body_f])
+        self.pipeline.collide(self.state, self.contacts)
+        self.solver.step(self.state, self._scratch, self.control, self.contacts, p.dt)
+
+    def _finish(self) -> None:
+        """Measurements of the state after a call: markers, contact label, bar angle, divergence flag."""
+        p, layout = self.params, self.layout
+        self.pipeline.collide(self.state, self.contacts)
+        wp.launch(kernels.measure_markers, dim=self.num_envs, inputs=[
+            self.state.body_q, layout.bodies_per_world, self._effector_body, self._effector_offset,
+            self._sensor_body, self._sensor_offset, layout.bar_body, 0.5 * p.bar_size[0] * MM, self._frame_body,
+            self._frame_driver, self._rest_rotation],
+            outputs=[self.effectors, self.sensors, self.bar_markers, self.sensor_distance, self.frame_error])
+        contacts = self.contacts
+        wp.launch(kernels.accumulate_finger_contacts, dim=contacts.rigid_contact_max, inputs=[
+            contacts.rigid_contact_count, contacts.rigid_contact_shape0, contacts.rigid_contact_shape1,
+            contacts.rigid_contact_point0, contacts.rigid_contact_point1, contacts.rigid_contact_normal,
+            contacts.rigid_contact_margin0, contacts.rigid_contact_margin1, self.model.shape_body,
+            self.model.shape_world, self._shape_role, 0.5 * p.contact_distance * MM, p.contact_tolerance * MM,
+            self.state.body_q], outputs=[self._contact_sum, self._contact_count])
+        wp.launch(kernels.label_contact_configuration, dim=self.num_envs,
+                  inputs=[self._contact_sum, self._contact_count, self.bar_markers, 6.0, 16.0, 11.0],
+                  outputs=[self.contact_centroid, self.contact])
+        wp.launch(kernels.accumulate_bar_angle, dim=self.num_envs, inputs=[self.bar_markers, 0],
+                  outputs=[self._bar_normal, self.bar_angle])
+        wp.launch(kernels.check_divergence, dim=self.num_envs, inputs=[
+            self.state.body_q, self.state.body_qd, layout.bodies_per_world, p.max_distance * MM, p.max_speed * MM],
+            outputs=[self.diverged])
+
+    def _check_array(self, name: str, array: object, dtype: type, shape: tuple[int, ...]) -> None:
+        if not isinstance(array, wp.array):
+            raise TypeError(f"{name} must be a wp.array, got {type(array).__name__}")
+        if array.dtype != dtype:
+            raise TypeError(f"{name} must have dtype {wp.types.type_repr(dtype)}, got {wp.types.type_repr(array.dtype)}")
+        if tuple(array.shape) != tuple(shape):
+            raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(array.shape)}")
+        if array.device != self.device:
+            raise ValueError(f"{name} is on {array.device}, the simulator on {self.device}")
+
