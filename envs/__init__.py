@@ -5,6 +5,7 @@ environment class is first used, so ``import cgraph_envs`` is cheap.
 
 - :class:`CartStemContactEnv` (TorchRL ``EnvBase``, ``batch_size=[num_envs]``) and the Gymnasium id
   ``cgraph/CartStemContact-v0`` (single environment, numpy).
+- :class:`RodManipulatorEnv` and ``cgraph/RodManipulator-v0``: two soft fingers turning a bar (NVIDIA Newton).
 - :func:`make_task` describes an environment to the kit (:class:`cgraph_trl.task.GraphTask`): the recipes'
   ``--task <name>`` looks its name up in :data:`TASKS`.
 
@@ -26,8 +27,10 @@ import gymnasium as gym
 
 if TYPE_CHECKING:
     from .cart_stem_contact import CartStemContactEnv
+    from .rod_manipulator import RodManipulatorEnv
 
-__all__ = ["CART_STEM_CONTACT_ID", "TASKS", "CartStemContactEnv", "make_task"]
+__all__ = ["CART_STEM_CONTACT_ID", "ROD_MANIPULATOR_ID", "TASKS", "CartStemContactEnv", "RodManipulatorEnv",
+           "make_task"]
 
 CART_STEM_CONTACT_ID = "cgraph/CartStemContact-v0"
 """Gymnasium id of the single-environment CartStemContact."""
@@ -35,6 +38,12 @@ CART_STEM_CONTACT_ID = "cgraph/CartStemContact-v0"
 if CART_STEM_CONTACT_ID not in gym.registry:
     # The env truncates after 30 actions itself (max_episode_steps is its own argument), so no TimeLimit wrapper.
     gym.register(id=CART_STEM_CONTACT_ID, entry_point="cgraph_envs.cart_stem_contact.gym:CartStemContactGymEnv")
+
+ROD_MANIPULATOR_ID = "cgraph/RodManipulator-v0"
+"""Gymnasium id of the single-environment RodManipulator."""
+
+if ROD_MANIPULATOR_ID not in gym.registry:
+    gym.register(id=ROD_MANIPULATOR_ID, entry_point="cgraph_envs.rod_manipulator.gym:RodManipulatorGymEnv")
 
 
 TASKS: dict[str, str] = {
@@ -69,4 +78,8 @@ def __getattr__(name: str) -> Any:
         from .cart_stem_contact.env import CartStemContactEnv
 
         return CartStemContactEnv
+    if name == "RodManipulatorEnv":
+        from .rod_manipulator.env import RodManipulatorEnv
+
+        return RodManipulatorEnv
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
