@@ -65,7 +65,8 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
 
     Returns:
         ``scores``: ``mean_return``, ``success_rate`` and ``mean_length`` [actions]; ``episodes``: the trace of
-        every episode, ``node``, ``in_option``, ``observation`` [episodes, steps, ...], ``length``, ``success`` and
+        every episode, ``node``, ``in_option``, ``observation`` [episodes, steps, ...] (before each action),
+        ``final_observation`` [episodes, obs_dim] (after the last action), ``length``, ``success`` and
         ``episode_return`` [episodes]; ``frames``: the pictures (empty without ``render_index``).
     """
     base = getattr(env, "base_env", env)
@@ -77,6 +78,7 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
         alive = torch.ones(n, dtype=torch.bool)
         returns, success, length = torch.zeros(n), torch.zeros(n, dtype=torch.bool), torch.zeros(n)
         trace: dict[str, list[torch.Tensor]] = {"node": [], "in_option": [], "observation": []}
+        final = None
         if render_index is not None:
             frames.append(base.render(render_index))
         for _ in range(max_steps):
@@ -85,6 +87,8 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
             trace["in_option"].append(td.get(("option", "active")).cpu())
             trace["observation"].append(td.get("observation").cpu())
             td = env.step(td)
+            next_observation = td.get(("next", "observation")).cpu()
+            final = next_observation.clone() if final is None else torch.where(alive[:, None], next_observation, final)
             if render_index is not None and bool(alive[render_index]):
                 frames.append(base.render(render_index))
             reward = td.get(("next", "reward")).reshape(n).cpu()
@@ -96,7 +100,7 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
                 break
             td = step_mdp(td)
     episodes = {name: torch.stack(values, dim=1) for name, values in trace.items()}
-    episodes.update(length=length, success=success, episode_return=returns)
+    episodes.update(length=length, success=success, episode_return=returns, final_observation=final)
     scores = {"mean_return": float(returns.mean()), "success_rate": float(success.float().mean()),
               "mean_length": float(length.mean())}
     return scores, episodes, frames

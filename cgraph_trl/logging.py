@@ -87,6 +87,38 @@ class TrainingLogger:
         for tag, value in values.items():
             self.scalar(tag, value, step)
 
+    def layout(self, *, node_names: Sequence[str], goal_classes: Sequence[str] = (),
+               metrics: Sequence[str] = ()) -> None:
+        """Writes TensorBoard's custom-scalars layout, so that its first screen shows what a user looks at first:
+        success (overall, rolling, by goal class), node occupancy and Evaluator choices, options, then the task's
+        quantities and the losses (the CUSTOM SCALARS tab; every tag stays in SCALARS too).
+
+        Keyword Args:
+            node_names: The graph's node names (the ``node/<name>/...`` and ``evaluator/choice_...`` tags).
+            goal_classes: The task's goal classes (``eval/success_by_goal/<class>``).
+            metrics: The task's evaluation quantities (``eval/<name>``).
+        """
+        success = ["eval/success_rate", "eval/rolling_success_rate", *(f"eval/success_by_goal/{name}"
+                                                                         for name in goal_classes)]
+        layout = {
+            "1 success": {"success rate (overall, rolling 8, by goal class)": ["Multiline", success],
+                          "return": ["Multiline", ["eval/mean_return", "eval/rolling_mean_return"]]},
+            "2 nodes and Evaluator": {
+                "node occupancy": ["Multiline", [f"node/{name}/occupancy" for name in node_names]],
+                **{f"Evaluator choices in {name}": ["Multiline", [f"evaluator/choice_{name}_to_.*"]]
+                   for name in node_names}},
+            "3 options": {"options started per start node": ["Multiline", ["option/from_.*/started"]],
+                          "option success per start node": ["Multiline", ["option/from_.*/success_rate",
+                                                                          "option/success_rate"]],
+                          "option length": ["Multiline", ["option/length"]]},
+        }
+        if metrics:
+            layout["4 task"] = {name: ["Multiline", [f"eval/{name}"]] for name in metrics}
+        layout["5 training"] = {"critic losses": ["Multiline", ["loss/.*/loss_qvalue"]],
+                                "selector agreement": ["Multiline", ["selector/.*"]],
+                                "env steps per second": ["Multiline", ["time/env_steps_per_s"]]}
+        self.writer.add_custom_scalars(layout)
+
     def text(self, tag: str, text: str, step: int = 0) -> None:
         """Writes a markdown text (e.g. the resolved config as a table)."""
         self.writer.add_text(tag, text, global_step=step)
@@ -139,8 +171,10 @@ def controller_scalars(counters: Mapping[str, torch.Tensor], *, names: Sequence[
 
     Returns ``node/<k>/occupancy`` (fraction of steps the Selector put in node k), ``evaluator/choice_<i>_to_<j>``
     (fraction of node i's Evaluator queries choosing node j; j = i is "stay"), ``option/started``,
-    ``option/length`` (mean actions per ended option) and ``option/success_rate`` (ended in the goal node, among
-    options that ended by a node change, a fixed length or an episode end). Rates without data are left out.
+    ``option/length`` (mean actions per ended option), ``option/success_rate`` (ended in the goal node, among
+    options that ended by a node change, a fixed length or an episode end) and, per start node i (whose external
+    agent, e.g. an expert trajectory, plays the option), ``option/from_<i>/started`` and
+    ``option/from_<i>/success_rate``. Rates without data are left out.
     """
     node_steps = counters["node_steps"].double()
     num_nodes = node_steps.numel()
@@ -159,6 +193,12 @@ def controller_scalars(counters: Mapping[str, torch.Tensor], *, names: Sequence[
             if choices[i, j] > 0 or i == j:
                 out[f"evaluator/choice_{names[i]}_to_{names[j]}"] = float(choices[i, j] / queries)
     out["option/started"] = float(counters["options_started"].sum())
+    for i in range(num_nodes):
+        started, ended = float(counters["options_started"][i].sum()), float(counters["options_ended_from"][i])
+        if started > 0:
+            out[f"option/from_{names[i]}/started"] = started
+        if ended > 0:
+            out[f"option/from_{names[i]}/success_rate"] = float(counters["options_reached_from"][i]) / ended
     ended = sum(float(counters[name]) for name in ("options_reached_goal", "options_left_elsewhere",
                                                   "options_timed_out", "options_interrupted"))
     if ended > 0:

@@ -143,6 +143,10 @@ class GraphTask:
             mask [E]}`` (success is reported per class).
         showcase_classes: Goal classes whose solved episodes are worth recording (the hard ones); the recipes
             record the first solved episode of these classes, else the first episode.
+        episode_metrics: Task quantities of an evaluation, logged as ``eval/<name>`` after each one:
+            ``episodes -> {name: float}`` from the rollout trace (``observation`` [E, T, obs_dim],
+            ``final_observation`` [E, obs_dim], ``success``, ``length``), e.g. the final error by goal class.
+        metric_names: The names ``episode_metrics`` returns (TensorBoard's first screen charts them).
         episode_positions: For the node-timeline view: ``observations [T, obs_dim] -> {label: values [T]}``.
         positions_label: The y-axis label of those positions (with its unit).
         env_options: A dataclass of the task-specific environment options (passed to ``make_env`` as keywords),
@@ -165,6 +169,8 @@ class GraphTask:
     external_agents: Mapping[str, AgentOffer] = dataclasses.field(default_factory=dict)
     goal_classes: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None
     showcase_classes: tuple[str, ...] = ()
+    episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None
+    metric_names: tuple[str, ...] = ()
     episode_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None
     positions_label: str = "position"
     env_options: type | None = None
@@ -200,6 +206,12 @@ class GraphTask:
         """The env features the named internal / external agents read (unknown and "sac" names read none)."""
         offers = [self.internal_agents.get(name) or self.external_agents.get(name) for name in agent_names]
         return frozenset(feature for offer in offers if offer is not None for feature in offer.env_features)
+
+    def goal_class_names(self, env: EnvBase) -> tuple[str, ...]:
+        """The goal classes' names, read off one reset of ``env`` (empty without goal classes)."""
+        if self.goal_classes is None:
+            return ()
+        return tuple(self.goal_classes(env.reset()["observation"]))
 
     def success_by_class(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Success rate of an evaluation trace (``evaluate_controller``'s) per goal class (NaN for an empty class)."""

@@ -139,6 +139,10 @@ class GraphTrainer:
         positions_label: The y-axis label of those values, with its unit.
         label_keys: Env entries that hold a node label, by TensorBoard tag (the task's ``label_keys``): each batch
             logs ``selector/<tag>``, the fraction of steps where the running Selector agrees with it.
+        goal_classes: ``observation at reset [E, obs_dim] -> {class: bool mask [E]}`` (the task's): each evaluation
+            logs ``eval/success_by_goal/<class>`` (one run only).
+        episode_metrics: ``episodes -> {name: float}`` (the task's): each evaluation logs ``eval/<name>`` (one run
+            only).
         groups: Independent runs stacked in this one (e.g. seeds): the training env holds ``groups`` contiguous
             blocks of N / groups environments and the evaluation env blocks of E / groups episodes, one block per run,
             and the graph is the runs' disjoint union (a Selector that keeps each block in its run's nodes, see
@@ -171,6 +175,8 @@ class GraphTrainer:
         eval_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
         positions_label: str = "position",
         label_keys: Mapping[str, str] | None = None,
+        goal_classes: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
+        episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None,
         groups: int = 1,
         capture_updates: bool | None = None,
     ) -> None:
@@ -201,6 +207,8 @@ class GraphTrainer:
         self.eval_positions = eval_positions
         self.positions_label = positions_label
         self.label_keys = dict(label_keys or {})
+        self.goal_classes = goal_classes
+        self.episode_metrics = episode_metrics
         self.num_envs = int(env.batch_size[0])
         self.groups = groups
         self.capture_updates = capture_updates
@@ -348,7 +356,8 @@ class GraphTrainer:
             if rounds:
                 self._update(rounds)
         update_time = time.perf_counter()
-        scalars = {**self._selector_scalars(steps), **controller_scalars(self.controller.counters()),
+        scalars = {**self._selector_scalars(steps),
+                   **controller_scalars(self.controller.counters(), names=self.controller.node_names),
                    "train/update_rounds": rounds}
         for name, count in counts.items():
             scalars[f"train/{name}_transitions"] = count
@@ -385,8 +394,23 @@ class GraphTrainer:
         start = time.perf_counter()
         self.evaluate()
         self.next_eval = (self.frames // self.config.eval_interval + 1) * self.config.eval_interval
-        self._log(self.evaluations.add(self.frames, self.last_eval))
+        scalars = self.evaluations.add(self.frames, self.last_eval)
+        if self.groups == 1:
+            scalars.update(self._task_scalars(self.last_eval))
+        self._log(scalars)
         self._log({"time/eval": time.perf_counter() - start})
+
+    def _task_scalars(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
+        """Success by goal class and the task's own quantities of one evaluation (empty classes are left out)."""
+        scalars = {}
+        if self.goal_classes is not None:
+            success = episodes["success"].float()
+            for name, mask in self.goal_classes(episodes["observation"][:, 0]).items():
+                if bool(mask.any()):
+                    scalars[f"eval/success_by_goal/{name}"] = float(success[mask].mean())
+        if self.episode_metrics is not None:
+            scalars.update({f"eval/{name}": float(value) for name, value in self.episode_metrics(episodes).items()})
+        return scalars
 
     @property
     def stopped(self) -> bool:

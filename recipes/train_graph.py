@@ -204,11 +204,14 @@ def main(config: Config) -> dict:
     logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
     if state is None:
         logger.text("config", config_markdown(dataclasses.asdict(config)))
+        logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
+                      metrics=task.metric_names)
         if "selector_test_accuracy" in report:
             logger.scalar("selector/test_accuracy", report["selector_test_accuracy"], 0)
     trainer = GraphTrainer(env, eval_env, controller, router, list(kinds.values()), config=schedule, logger=logger,
                            checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
-                           positions_label=task.positions_label, label_keys=task.label_keys)
+                           positions_label=task.positions_label, label_keys=task.label_keys,
+                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics)
     if state is not None:
         trainer.load_state_dict(state)
 

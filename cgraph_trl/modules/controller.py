@@ -220,6 +220,8 @@ class HierarchicalController(TensorDictModuleBase):
         self.register_buffer("node_steps", torch.zeros(n, dtype=torch.long))
         self.register_buffer("evaluator_choices", torch.zeros(n, n, dtype=torch.long))
         self.register_buffer("options_started", torch.zeros(n, n, dtype=torch.long))
+        self.register_buffer("options_ended_from", torch.zeros(n, dtype=torch.long))
+        self.register_buffer("options_reached_from", torch.zeros(n, dtype=torch.long))
         for name in ("options_reached_goal", "options_left_elsewhere", "options_timed_out", "options_interrupted",
                      "option_length_total"):
             self.register_buffer(name, torch.zeros((), dtype=torch.long))
@@ -229,10 +231,12 @@ class HierarchicalController(TensorDictModuleBase):
 
         ``node_steps`` [num_nodes]: controller steps per Selector node; ``evaluator_choices`` [num_nodes, num_nodes]:
         Evaluator queries in node i that chose node j (j = i: stay); ``options_started`` [i, goal]; options that ended
-        in their goal node, in another node, by reaching their fixed length, or at an episode end; and the total
-        length [actions] of the ended options.
+        in their goal node, in another node, by reaching their fixed length, or at an episode end; the total
+        length [actions] of the ended options; and per start node [num_nodes] the options that ended
+        (``options_ended_from``) and those of them that reached their goal (``options_reached_from``).
         """
-        names = ("node_steps", "evaluator_choices", "options_started", "options_reached_goal",
+        names = ("node_steps", "evaluator_choices", "options_started", "options_ended_from", "options_reached_from",
+                 "options_reached_goal",
                  "options_left_elsewhere", "options_timed_out", "options_interrupted", "option_length_total")
         return {name: getattr(self, name).clone() for name in names}
 
@@ -241,9 +245,11 @@ class HierarchicalController(TensorDictModuleBase):
         for value in self.counters():
             getattr(self, value).zero_()
 
-    def _count(self, node, queried, goal, started, ended, reached, left, timed_out, interrupted, steps):
+    def _count(self, node, queried, goal, started, ended, reached, left, timed_out, interrupted, steps, start):
         """Adds one call to the counters; index_add_ into fixed sizes (no host sync, unlike bincount on CUDA)."""
         n = self.num_nodes
+        self.options_ended_from.index_add_(0, start, (ended & ~interrupted).long())
+        self.options_reached_from.index_add_(0, start, (ended & reached).long())
         self.node_steps.index_add_(0, node, torch.ones_like(node))
         self.evaluator_choices.view(-1).index_add_(0, node * n + goal, queried.long())
         self.options_started.view(-1).index_add_(0, node * n + goal, started.long())
@@ -372,5 +378,5 @@ class HierarchicalController(TensorDictModuleBase):
         if self.track_counters:
             reached = node == goal
             self._count(node, queried, chosen_goal, started, ended, reached & ~is_init, left & ~is_init,
-                        timed_out & ~left & ~is_init, is_init, steps)
+                        timed_out & ~left & ~is_init, is_init, steps, start)
         return td
