@@ -1,8 +1,10 @@
-"""Expert-trajectory options: fixed waypoint sequences played as external agents (algorithm.md §9, envs.md 2.10).
+"""Expert-trajectory options: fixed waypoint sequences played as external agents
+(docs/method.md#rodmanipulator-experiment).
 
 An expert option plays, from its start node and a direction fixed when it starts, waypoints A_1 .. A_W, each held
-``hold`` actions (the RodManipulator reference: A1 A1 A2 A2 A3 A3 A4 A4, so T = 8). The controller ends the option after
-``option_length`` actions (its ``option_lengths``), or earlier at a node change.
+``hold`` actions (RodManipulator's reference experts: A1 A1 A2 A2 A3 A3 A4 A4, so T = 8). The table and the direction
+rule are the environment's (its task description offers the agent); the controller runs the option for its
+``option_length`` actions, across the nodes it passes, or until it reaches its goal node.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["ExpertTrajectoryAgent", "rod_manipulator_direction", "rod_manipulator_expert_table"]
+__all__ = ["ExpertTrajectoryAgent"]
 
 _DIRECTION_KEY = ("option", "direction")
 
@@ -38,9 +40,8 @@ class ExpertTrajectoryAgent(TensorDictModuleBase):
             None: always direction 0.
 
     Example:
-        >>> agent = ExpertTrajectoryAgent(rod_manipulator_expert_table(), hold=2,
-        ...                               direction_fn=rod_manipulator_direction)
-        >>> agent.option_length
+        >>> table = torch.zeros(5, 2, 4, 9)  # [nodes, directions, waypoints, action_dim]
+        >>> ExpertTrajectoryAgent(table, hold=2).option_length
         8
     """
 
@@ -96,45 +97,3 @@ class ExpertTrajectoryAgent(TensorDictModuleBase):
         tensordict.set(_DIRECTION_KEY, direction)
         tensordict.set(("next", *_DIRECTION_KEY), direction)
         return tensordict
-
-
-def rod_manipulator_direction(observation: torch.Tensor) -> torch.Tensor:
-    """The reference's ``dir``: +1 (index 0) if tot_ang <= goal, -1 (index 1) if tot_ang > goal.
-
-    Args:
-        observation: RodManipulator observations [N, 23]; tot_ang [deg] at index -2, the goal angle [deg] at -1.
-
-    Returns:
-        Direction indices, int64 [N].
-    """
-    return (observation[..., -2] > observation[..., -1]).long()
-
-
-# (a2, a3, a8) of A1..A4 (algorithm.md §9); directions: index 0 for dir = +1, 1 for dir = -1.
-_APPROACH = (((-1.0, 0.0, -1.0), (0.7, 0.0, -1.0), (0.7, 0.0, 0.7), (0.3, 0.0, 0.7)),
-             ((1.0, 0.0, -1.0), (-0.7, 0.0, -1.0), (-0.7, 0.0, 0.7), (-0.3, 0.0, 0.7)))
-_ROWS = {
-    1: (((0.7, -0.7, -1.0), (-0.7, -0.5, -1.0), (-0.3, -0.3, 0.8), (-0.3, 0.1, 0.8)),
-        ((0.7, -0.7, -1.0), (-0.7, 1.0, -0.7), (-0.3, 1.0, 0.8), (-0.3, 0.3, 1.0))),
-    3: (((-0.7, -0.7, -1.0), (0.7, 1.0, -0.7), (0.3, 1.0, 0.8), (0.3, 0.3, 1.0)),
-        ((-0.7, -0.7, -1.0), (0.7, -0.5, -1.0), (0.3, -0.3, 0.8), (0.3, 0.1, 0.8))),
-}
-
-
-def rod_manipulator_expert_table(num_nodes: int = 5) -> torch.Tensor:
-    """The reference RodManipulator expert waypoints (``Reconfiguration.get_action``), shape [num_nodes, 2, 4, 9].
-
-    Nodes 1 (reconfiguration 1 -> 4) and 3 (3 -> 2) have their own rows; every other node uses the "approach" rows.
-    Only a2, a3 (finger 0's mid frame roll and pitch), a6 = -a2, a7 = -a3 (finger 1, mirrored) and a8 (base height)
-    are non-zero. Direction index 0 is dir = +1, index 1 is dir = -1 (:func:`rod_manipulator_direction`).
-
-    Args:
-        num_nodes: Nodes of the graph (at least 4, so that nodes 1 and 3 exist).
-    """
-    if isinstance(num_nodes, bool) or not isinstance(num_nodes, int) or num_nodes < 4:
-        raise ValueError(f"num_nodes must be an integer >= 4 (nodes 1 and 3 have their own rows), got {num_nodes!r}.")
-    rows = torch.tensor([_ROWS.get(node, _APPROACH) for node in range(num_nodes)])  # [num_nodes, 2, 4, 3]
-    table = torch.zeros(num_nodes, 2, 4, 9)
-    table[..., 2], table[..., 3], table[..., 8] = rows[..., 0], rows[..., 1], rows[..., 2]
-    table[..., 6], table[..., 7] = -rows[..., 0], -rows[..., 1]
-    return table

@@ -1,14 +1,17 @@
-"""Expert-trajectory options: the reference RodManipulator table, the held waypoint sequence, batched lookup."""
+"""Expert-trajectory options: the RodManipulator reference table, the held waypoint sequence, batched lookup."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from cgraph_envs.rod_manipulator.experts import direction as rod_manipulator_direction
+from cgraph_envs.rod_manipulator.experts import expert_table as rod_manipulator_expert_table
 from tensordict import TensorDict
 
-from cgraph_trl.modules.expert import ExpertTrajectoryAgent, rod_manipulator_direction, rod_manipulator_expert_table
+from cgraph_trl.modules.expert import ExpertTrajectoryAgent
 
-# envs.md 2.10, written as (c, d | g, h; i) = action indices (2, 3 | 6, 7; 8): {(ms, dir): [a1, a2, a3, a4]}.
+# The reference table (docs/method.md#rodmanipulator-experiment), written as (c, d | g, h; i) = action indices
+# (2, 3 | 6, 7; 8): {(ms, dir): [a1, a2, a3, a4]}.
 SPEC = {
     (3, +1): [(-.7, -.7, .7, .7, -1), (.7, 1, -.7, -1, -.7), (.3, 1, -.3, -1, .8), (.3, .3, -.3, -.3, 1)],
     (3, -1): [(-.7, -.7, .7, .7, -1), (.7, -.5, -.7, .5, -1), (.3, -.3, -.3, .3, .8), (.3, .1, -.3, -.1, .8)],
@@ -27,7 +30,7 @@ def spec_action(ms, direction, waypoint) -> torch.Tensor:
 
 
 def test_rod_table_matches_the_reference():
-    """Every (node, direction, waypoint) entry equals envs.md 2.10; unlisted entries are 0."""
+    """Every (node, direction, waypoint) entry equals the reference table; unlisted entries are 0."""
     table = rod_manipulator_expert_table()
     assert table.shape == (5, 2, 4, 9)
     for node in range(5):
