@@ -8,6 +8,7 @@ GPU loads anywhere, and :func:`restore_like` rebuilds them with the types, dtype
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import pickle
 import zipfile
 from collections.abc import Mapping
@@ -25,6 +26,7 @@ __all__ = [
     "host_copy",
     "load_checkpoint",
     "restore_carrier",
+    "restore_generator",
     "restore_like",
     "save_checkpoint",
 ]
@@ -132,3 +134,14 @@ def restore_carrier(collector: Any, saved: Any) -> None:
     for key, value in saved.items(include_nested=True, leaves_only=True):
         device = live.get(key).device if key in keys else live.device
         live.set(key, value.to(device) if device is not None else value)
+
+
+def restore_generator(generator: torch.Generator, state: torch.Tensor) -> None:
+    """Sets a generator to a saved state; a state saved on another device type (a CUDA Philox state loaded into a
+    CPU Mersenne-Twister generator, or back) cannot be set, so the generator is seeded from it instead: a checkpoint
+    moved across devices continues with the same sampling distribution, not the same draws."""
+    try:
+        generator.set_state(state)
+    except RuntimeError:
+        digest = hashlib.sha256(state.cpu().numpy().tobytes()).digest()
+        generator.manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))

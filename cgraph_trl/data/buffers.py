@@ -11,13 +11,14 @@ every node's batch the same size, so the node batches stack.
 
 from __future__ import annotations
 
-import hashlib
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
+
+from cgraph_trl.checkpoint import restore_generator
 
 __all__ = ["NodeReplayBuffers"]
 
@@ -164,15 +165,4 @@ class NodeReplayBuffers:
             if node["data"] is not None:
                 buffer.extend(node["data"].to(self.device))
             buffer.writer.load_state_dict(node["writer"])
-            _restore_generator(generator, node["generator"])
-
-
-def _restore_generator(generator: torch.Generator, state: torch.Tensor) -> None:
-    """Sets a generator to a saved state; a state saved on another device type (a CUDA Philox state loaded into a
-    CPU Mersenne-Twister generator, or back) cannot be set, so the generator is seeded from it instead: a checkpoint
-    moved across devices continues with the same sampling distribution, not the same draws."""
-    try:
-        generator.set_state(state)
-    except RuntimeError:
-        digest = hashlib.sha256(state.cpu().numpy().tobytes()).digest()
-        generator.manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+            restore_generator(generator, node["generator"])

@@ -26,6 +26,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from cgraph_trl.checkpoint import restore_generator
+
 from .render import render_frame
 from .task import (
     FIRST_LAGGED_GOAL_X,
@@ -352,7 +354,7 @@ class CartStemContactEnv(EnvBase):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Bring back a :meth:`state_dict` (the episodes in progress and the reset generator)."""
         self.restore_state(state["episodes"])
-        self._generator.set_state(state["generator"])
+        restore_generator(self._generator, state["generator"])  # a CUDA run's state resumed on the CPU: reseeded
 
     def beam_nodes(self) -> torch.Tensor:
         """Beam centreline of every environment, (x, z) in cm from the base (row 0) to the tip: a copy, [N, K, 2]."""
