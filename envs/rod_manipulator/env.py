@@ -314,11 +314,16 @@ class RodManipulatorEnv(EnvBase):
             state: A snapshot of this env (same ``num_envs`` and device).
 
         Keyword Args:
-            mask: Which environments to restore, bool [num_envs]; the others keep every bit.
+            mask: Which environments to restore, bool [num_envs]; the others keep every bit. Without a mask the
+                restore is exact (the continuation matches the saved run bit for bit); with one the restored
+                environments' contacts start cold (Newton's contact buffer is shared by all worlds).
         """
-        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
         with self._warp_stream():
-            self.sim.restore_state(state["sim"], self._mask_to_warp(mask))
+            # no mask: every world and the shared contact state, an exact resume; a mask: those worlds only, their
+            # contacts starting cold
+            self.sim.restore_state(state["sim"], None if mask is None else self._mask_to_warp(
+                mask.reshape(self.num_envs).to(self.device, torch.bool)))
+        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
         self._goal = torch.where(mask, state["goal"].to(self.device), self._goal)
         self._steps = torch.where(mask, state["steps"].to(self.device), self._steps)
 

@@ -32,6 +32,7 @@ __all__ = [
     "copy_world_blocks",
     "drive_fingers",
     "label_contact_configuration",
+    "mask_to_bool",
     "measure_markers",
     "write_observation",
 ]
@@ -422,6 +423,13 @@ def write_observation(
         observation[world, 3 * i + 2] = p[2] / z_scale
     observation[world, 21] = float(bar_angle[world])
     observation[world, 22] = goal[world]
+
+
+@wp.kernel
+def mask_to_bool(mask: wp.array[wp.int32], worlds: wp.array[wp.bool]):
+    """Newton's per-world reset mask (bool, one entry per world plus a last one for global shapes, left False)."""
+    world = wp.tid()
+    worlds[world] = mask[world] != 0
 
 
 @wp.kernel

@@ -85,7 +85,7 @@ def _integral(function, top: float, bottom: float, samples: int = 2001) -> float
 
 
 _SIGNED = ("bar_start_z", "floor_z")
-_MAY_BE_ZERO = ("rayleigh_stiffness", "tip_load_stiffness", "contact_gap", "friction", "poissons_ratio")
+_MAY_BE_ZERO = ("contact_damping", "rayleigh_stiffness", "tip_load_stiffness", "contact_gap", "friction", "poissons_ratio")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -124,7 +124,9 @@ class RodManipulatorParams:
         friction: Coulomb friction coefficient of every contact pair.
         contact_distance: Surface distance kept between touching shapes [mm] (each shape's margin is half of it).
         contact_stiffness: Penalty stiffness of the contacts [N/m].
+        contact_damping: Normal damping of the contacts [N s/m].
         contact_gap: Extra distance at which Newton starts reporting contacts, ahead of touching [mm].
+        contacts_per_world: Contact slots per world in Newton's contact buffer (a busy grasp uses about 30).
         finger1_floor_contact: Whether finger 1 collides with the floor (False: the reference's collision groups).
         dt: Substep [s].
         substeps: Substeps per action.
@@ -155,8 +157,10 @@ class RodManipulatorParams:
     bar_start_z: float = -140.0
     floor_z: float = -154.0
     friction: float = 0.7
+    contacts_per_world: int = 64
     contact_distance: float = 1.5
     contact_stiffness: float = 1.0e5
+    contact_damping: float = 0.0
     contact_gap: float = 5.0
     finger1_floor_contact: bool = True
     dt: float = 0.01
@@ -346,7 +350,7 @@ class RodManipulatorSim:
         margin = 0.5 * p.contact_distance * MM
 
         def shape_config(group: int, density: float = 0.0):
-            return newton.ModelBuilder.ShapeConfig(density=density, ke=p.contact_stiffness, kd=0.0, mu=p.friction,
+            return newton.ModelBuilder.ShapeConfig(density=density, ke=p.contact_stiffness, kd=p.contact_damping, mu=p.friction,
                                                    margin=margin, gap=p.contact_gap * MM, collision_group=group)
 
         rest = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)  # body +z along the finger, downward
@@ -449,9 +453,12 @@ class RodManipulatorSim:
         scene.color()
         self.model = scene.finalize(skip_validation_joints=True)
         self._check_layout()
-        self.pipeline = newton.CollisionPipeline(self.model)
+        # Contact history (matched contacts warm-start their multipliers from the previous substep) is what makes
+        # static friction hold: without it a bar pushed at half its friction bound creeps 1.4 mm in 0.5 s.
+        self.pipeline = newton.CollisionPipeline(self.model, contact_matching="latest",
+                                                 rigid_contact_max=self.num_envs * p.contacts_per_world)
         self.contacts = self.pipeline.contacts()
-        self.solver = newton.solvers.SolverVBD(self.model, iterations=p.iterations)
+        self.solver = newton.solvers.SolverVBD(self.model, iterations=p.iterations, rigid_contact_history=True)
         self.state = self.model.state()
         self._scratch = self.model.state()
         self.control = self.model.control()
@@ -489,6 +496,7 @@ class RodManipulatorSim:
         self.diverged = zeros(n, wp.int32)
         self.bar_force = zeros(n, wp.vec3)
         self._all_worlds = wp.ones(n, dtype=wp.int32)
+        self._reset_worlds = wp.zeros(n + 1, dtype=wp.bool)  # Newton's world mask (the last entry: global shapes)
 
         segments = p.segments()
         rest = self._rest_rotation
@@ -559,12 +567,23 @@ class RodManipulatorSim:
             self._slots.append((name, array, array.size // n))
 
     def _settle(self) -> None:
-        """Let the bar drop onto the floor with the fingers at rest, then keep that state for every reset."""
+        """Let the bar drop onto the floor with the fingers at rest, then keep that state for every reset.
+
+        Every episode, the first included, then starts from it with cold contacts (no warm-started multipliers).
+        """
         self.relax(self.params.settle_substeps)
         wp.launch(kernels.accumulate_bar_angle, dim=self.num_envs, inputs=[self.bar_markers, 1],
                   outputs=[self._bar_normal, self.bar_angle])
         self.bar_angle.zero_()
-        self._initial = self.save_state()
+        self._initial = SimState(arrays={name: wp.clone(array) for name, array, _ in self._slots})
+        self.pipeline.reset_contact_matching()
+        # Newton's contact buffer, its frame-to-frame matching and the solver's warm-start copies: global arrays
+        # (contacts are not laid out per world), saved whole by save_state for an exact resume.
+        matcher = self.pipeline._contact_matcher
+        self._global_slots = [(f"contacts.{k}", v) for k, v in vars(self.contacts).items() if isinstance(v, wp.array)]
+        self._global_slots += [(f"matcher.{k}", v) for k, v in vars(matcher).items() if isinstance(v, wp.array)]
+        self._global_slots += [(f"solver.{k}", getattr(self.solver, k)) for k in (
+            "_prev_contact_lambda", "_prev_contact_penalty_k", "_prev_contact_normal", "_prev_contact_frame")]
 
     # -- public API ---------------------------------------------------------------------------------------------------
 
@@ -594,36 +613,56 @@ class RodManipulatorSim:
             self._finish()
 
     def reset(self, mask: wp.array | None = None) -> None:
-        """Brings the masked worlds (all when ``mask`` is None) back to the settled initial state, bit for bit.
+        """Brings the masked worlds (all when ``mask`` is None) back to the settled initial state, bit for bit, with
+        their contacts starting cold.
 
         Args:
             mask: int32 [N], nonzero = reset this world.
         """
-        self.restore_state(self._initial, mask)
+        self._restore_worlds(self._initial, mask)
 
     def save_state(self) -> SimState:
-        """Copies of every per-world array (Newton state, solver history, commands, measurements)."""
-        return SimState(arrays={name: wp.clone(array) for name, array, _ in self._slots})
+        """Copies of every per-world array (Newton state, solver history, commands, measurements) and of the global
+        contact state (Newton's contact buffer, its matching history, the solver's warm-start copies)."""
+        arrays = {name: wp.clone(array) for name, array, _ in self._slots}
+        arrays.update({name: wp.clone(array) for name, array in self._global_slots})
+        return SimState(arrays=arrays)
 
     def restore_state(self, state: SimState, mask: wp.array | None = None) -> None:
-        """Copies ``state`` back into the masked worlds (all when ``mask`` is None), bit for bit.
+        """Copies ``state`` back: with ``mask`` None every world and the global contact state, bit for bit (an exact
+        resume); with a mask only the masked worlds, whose contacts then start cold (the contact buffer is shared).
 
         Args:
-            state: A state saved from a simulator of the same size and parameters.
+            state: A state saved by :meth:`save_state` from a simulator of the same size and parameters.
             mask: int32 [N], nonzero = restore this world.
         """
+        self._restore_worlds(state, mask)
+        if mask is None:
+            for name, live in self._global_slots:
+                saved = self._saved_array(state, name, live)
+                wp.copy(live, saved)
+
+    def _restore_worlds(self, state: SimState, mask: wp.array | None) -> None:
+        """Per-world copy of ``state`` into the masked worlds (all if None) and a cold start of their contacts."""
         if not isinstance(state, SimState):
             raise TypeError(f"state must be a SimState, got {type(state).__name__}")
         if mask is None:
             mask = self._all_worlds
         self._check_array("mask", mask, wp.int32, (self.num_envs,))
         for name, live, block in self._slots:
-            saved = state.arrays.get(name)
-            if saved is None:
-                raise ValueError(f"state has no array {name!r}: it was not saved by this simulator")
-            self._check_array(f"state.{name}", saved, live.dtype, live.shape)
+            saved = self._saved_array(state, name, live)
             wp.launch(kernels.copy_world_blocks, dim=(self.num_envs, block),
                       inputs=[saved.flatten(), live.flatten(), mask, block], device=self.device)
+        wp.launch(kernels.mask_to_bool, dim=self.num_envs, inputs=[mask], outputs=[self._reset_worlds],
+                  device=self.device)
+        self.pipeline.reset_contact_matching(self._reset_worlds)
+
+    def _saved_array(self, state: SimState, name: str, live: wp.array) -> wp.array:
+        saved = state.arrays.get(name)
+        if saved is None:
+            raise ValueError(f"state has no array {name!r}: it was not saved by this simulator")
+        self._check_array(f"state.{name}", saved, live.dtype, live.shape)
+        return saved
 
     def write_observation(self, goal: wp.array, out: wp.array, *, xy_scale: float = 100.0,
                           z_scale: float = 150.0) -> None:
@@ -704,7 +743,6 @@ class RodManipulatorSim:
     def _finish(self) -> None:
         """Measurements of the state after a call: markers, contact label, bar angle, divergence flag."""
         p, layout = self.params, self.layout
-        self.pipeline.collide(self.state, self.contacts)
         wp.launch(kernels.measure_markers, dim=self.num_envs, inputs=[
             self.state.body_q, layout.bodies_per_world, self._effector_body, self._effector_offset,
             self._sensor_body, self._sensor_offset, layout.bar_body, 0.5 * p.bar_size[0] * MM, self._frame_body,
