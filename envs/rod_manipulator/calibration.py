@@ -21,13 +21,17 @@ makes neighbouring prisms choose the same diagonal on their shared face and need
 fan triangles around the centre node give prisms with an edge on the axis, not degenerate ones). Order 2 adds
 mid-edge nodes placed at the mean radius and mean angle of the edge's ends, so the lateral surface, the tapers and
 the flange are curved exactly to second order (straight-sided tetrahedra would leave a polygon whose second moment of
-area is a few per cent short).
+area is a few per cent short). The neck is a 90-degree V groove whose root (r = 6, z = -60) makes the strain field
+singular, as do the clamp edge and the edges of the rigid zones: with uniform layers the compliance crept up by about
+1 % per halving of the layer height. The layers therefore shrink to ``refined_layer_height`` at those heights and
+the rings are packed toward the surface (``ring_grading``), where the notch root and the largest bending strains are.
 
 FEM (:func:`stiffness_matrix`): isotropic linear elasticity on 4-node or 10-node isoparametric tetrahedra, the
 4-point Gauss rule (exact for straight 10-node tetrahedra), COO assembly into scipy.sparse. Linear 4-node
-tetrahedra lock in bending (they are 10-30 % too stiff at practical sizes, see ``--convergence``), so the reference
-uses 10-node tetrahedra. Dirichlet and rigid-group conditions are eliminated through a sparse reduction matrix T
-(u = T q); the reduced system T^T K T is factorised once per constraint set by SuperLU.
+tetrahedra lock in bending: on this finger their tip compliance came out 29 % low with 356 nodes (the size of the
+original finger mesh), 17 % low with 1,700 and 7 % low with 12,000, so the reference uses 10-node tetrahedra.
+Dirichlet and rigid-group conditions are eliminated through a sparse reduction matrix T (u = T q); the reduced system
+T^T K T is factorised once per constraint set by SuperLU.
 
 Constraints, as in the environment:
 
@@ -54,7 +58,12 @@ Load cases (:data:`LOAD_CASES`, values from :func:`reference_tip_compliance`, in
   the environment drives the finger); (tip - mid) deflection per newton.
 - ``clamped_tip_axial``: base fixed, tip group rigid, 0.1 N along -z at the tip centre; the tip's descent per newton.
 - ``clamped_gravity`` (d): base fixed, tip group rigid, the 0.1 kg weight as a uniform body force along -z; the tip's
-  descent per newton of weight (times 0.981 N gives the gravity stretch in mm, about 0.07 mm).
+  descent per newton of weight (times 0.981 N gives the gravity stretch in mm, 0.063 mm).
+
+Accuracy, measured on 2026-12-16 (PRODUCTION against FINE, every resolution parameter refined): the clamped, axial and
+gravity cases and the distal cantilever change by 0.1-0.25 %. The two cases whose guided section is the mid group's
+box core (``guided_mid_proximal``, ``guided_mid_tip_distal``) change by 1.1-1.3 %: which nodes stand for the box
+|x|, |y| <= 6 depends on the rings and sectors, so those two carry about +-1.5 % of mesh noise.
 
 :func:`beam_theory_compliance` gives the Euler-Bernoulli (and, with shear, Timoshenko) value of each case from the
 same radius profile, with the rigid group zones (z in [-120, -111] and [-61, -51]) taken as rigid, so the ratio
@@ -170,8 +179,8 @@ class MeshResolution:
     n_flange_rings: int = 1
 
 
-PRODUCTION = MeshResolution(n_rings=4, n_sectors=12, layer_height=6.0, refined_layer_height=0.5)
-FINE = MeshResolution(n_rings=5, n_sectors=16, layer_height=4.0, refined_layer_height=0.35)
+PRODUCTION = MeshResolution(n_rings=5, n_sectors=12, layer_height=6.0, refined_layer_height=0.5)
+FINE = MeshResolution(n_rings=6, n_sectors=16, layer_height=4.0, refined_layer_height=0.35)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -660,6 +669,22 @@ LOAD_CASES: dict[str, LoadCase] = {
         direction=(1.0, 0.0, 0.0),
         measure="tip",
     ),
+    "clamped_tip_axial": LoadCase(
+        description="base fixed, rigid tip group free, 0.1 N along -z at the tip centre; tip descent",
+        tip_group="free",
+        mid_group="none",
+        load="tip_point",
+        direction=(0.0, 0.0, -1.0),
+        measure="tip",
+    ),
+    "clamped_gravity": LoadCase(
+        description="(d) base fixed, rigid tip group free, the 0.1 kg weight as a body force; tip descent per N weight",
+        tip_group="free",
+        mid_group="none",
+        load="gravity",
+        direction=(0.0, 0.0, -1.0),
+        measure="tip",
+    ),
     "clamped_tip_face_traction": LoadCase(
         description="base fixed, no tip group, 0.1 N along +y spread over the tip face; face-mean deflection",
         tip_group="none",
@@ -692,22 +717,6 @@ LOAD_CASES: dict[str, LoadCase] = {
         direction=(0.0, 1.0, 0.0),
         measure="tip_minus_mid",
     ),
-    "clamped_tip_axial": LoadCase(
-        description="base fixed, rigid tip group free, 0.1 N along -z at the tip centre; tip descent",
-        tip_group="free",
-        mid_group="none",
-        load="tip_point",
-        direction=(0.0, 0.0, -1.0),
-        measure="tip",
-    ),
-    "clamped_gravity": LoadCase(
-        description="(d) base fixed, rigid tip group free, the 0.1 kg weight as a body force; tip descent per N weight",
-        tip_group="free",
-        mid_group="none",
-        load="gravity",
-        direction=(0.0, 0.0, -1.0),
-        measure="tip",
-    ),
 }
 
 
@@ -739,9 +748,13 @@ def finger_model(resolution: MeshResolution) -> FingerModel:
     )
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=2)
 def _finger_system(resolution: MeshResolution, tip_group: str, mid_group: str) -> ConstrainedSystem:
-    """Factorised finger system for one constraint set (cached: several load cases share it)."""
+    """Factorised finger system for one constraint set.
+
+    Cached, because several load cases share a constraint set (:data:`LOAD_CASES` lists them grouped), but only two
+    at a time: the convergence test, holding one PRODUCTION and one FINE factorisation, peaked at 4.5 GB.
+    """
     model = finger_model(resolution)
     groups = {}
     if tip_group != "none":
