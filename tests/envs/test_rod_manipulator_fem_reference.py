@@ -109,7 +109,7 @@ def test_finger_gravity_stretch_units():
     assert stretch == pytest.approx(fem.beam_theory_compliance("clamped_gravity") * weight, rel=0.1)
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_finger_mesh_convergence():
     """The finger's clamped tip compliance changes by under 1 % from the production mesh to the fine one."""
     production = fem.reference_tip_compliance("clamped_tip_force")
