@@ -380,10 +380,13 @@ def check_divergence(
     bodies_per_world: int,
     max_distance: float,
     max_speed: float,
+    bar_body: int,
+    min_bar_z: float,
     diverged: wp.array[wp.int32],
 ):
     """Flags a world (``diverged`` = 1, sticky until a reset) whose body poses or velocities are not finite, whose
-    bodies left the box |x| <= max_distance [m] or move faster than max_speed [m/s]."""
+    bodies left the box |x| <= max_distance [m] or move faster than max_speed [m/s], or whose bar centre sank below
+    min_bar_z [m] (pushed through the floor: no resting pose of the bar has its centre that low)."""
     world = wp.tid()
     bad = int(0)
     for local in range(bodies_per_world):
@@ -396,6 +399,8 @@ def check_divergence(
         if not finite:
             bad = 1
         elif wp.max(wp.abs(position)) > max_distance or wp.length(velocity) > max_speed:
+            bad = 1
+        elif local == bar_body and position[2] < min_bar_z:
             bad = 1
     if bad == 1:
         diverged[world] = 1

@@ -135,6 +135,7 @@ class RodManipulatorParams:
         contact_tolerance: Gap below which a finger-bar contact counts for the contact label [mm].
         max_distance: A world whose bodies leave |x| <= max_distance [mm] is flagged as diverged.
         max_speed: A world whose bodies move faster than this [mm/s] is flagged as diverged.
+        max_floor_penetration: A world whose bar sinks deeper than this into the floor [mm] is flagged as diverged.
         gravity: Gravitational acceleration [m/s^2].
     """
 
@@ -170,6 +171,7 @@ class RodManipulatorParams:
     contact_tolerance: float = 0.5
     max_distance: float = 1000.0
     max_speed: float = 20000.0
+    max_floor_penetration: float = 5.0
     gravity: float = 9.81
 
     def __post_init__(self) -> None:
@@ -693,6 +695,23 @@ class RodManipulatorSim:
         self.state.body_q.assign(poses)
         self._scratch.body_q.assign(poses)
 
+    def place_bar(self, position_mm: np.ndarray, yaw_deg: np.ndarray) -> None:
+        """Moves every world's bar, at rest, to ``position_mm`` [N, 3] [mm] turned by ``yaw_deg`` [N] [deg] about +z
+        (a rigid placement for tests and scripted scenes; the next measurement counts the turn in ``bar_angle``)."""
+        position = np.asarray(position_mm, dtype=np.float32).reshape(self.num_envs, 3) * MM
+        half_yaw = np.radians(np.asarray(yaw_deg, dtype=np.float32).reshape(self.num_envs)) / 2.0
+        bars = np.arange(self.num_envs) * self.layout.bodies_per_world + self.layout.bar_body
+        for poses in (self.state.body_q, self._scratch.body_q, self.solver.body_q_prev):
+            values = poses.numpy()
+            values[bars, :3] = position
+            values[bars, 3:] = np.stack([np.zeros_like(half_yaw), np.zeros_like(half_yaw), np.sin(half_yaw),
+                                         np.cos(half_yaw)], axis=-1)
+            poses.assign(values)
+        for velocities in (self.state.body_qd, self._scratch.body_qd):
+            values = velocities.numpy()
+            values[bars] = 0.0
+            velocities.assign(values)
+
     def body_poses(self) -> np.ndarray:
         """Every body's pose per world as [N, bodies_per_world, 7] (position [mm], quaternion x, y, z, w): a copy
         for the renderer and the tests."""
@@ -760,9 +779,10 @@ class RodManipulatorSim:
                   outputs=[self.contact_centroid, self.contact])
         wp.launch(kernels.accumulate_bar_angle, dim=self.num_envs, inputs=[self.bar_markers, 0],
                   outputs=[self._bar_normal, self.bar_angle])
+        lowest_bar = p.floor_z + 0.5 * min(p.bar_size) - p.max_floor_penetration
         wp.launch(kernels.check_divergence, dim=self.num_envs, inputs=[
-            self.state.body_q, self.state.body_qd, layout.bodies_per_world, p.max_distance * MM, p.max_speed * MM],
-            outputs=[self.diverged])
+            self.state.body_q, self.state.body_qd, layout.bodies_per_world, p.max_distance * MM, p.max_speed * MM,
+            layout.bar_body, lowest_bar * MM], outputs=[self.diverged])
 
     def _check_array(self, name: str, array: object, dtype: type, shape: tuple[int, ...]) -> None:
         if not isinstance(array, wp.array):
