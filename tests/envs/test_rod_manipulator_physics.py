@@ -1,0 +1,202 @@
+"""RodManipulator physics against the reference's expectations (docs/envs/rod_manipulator.md, "Checks"): the rest
+state, the imposed frames, free bending, grasping into a two-finger node, an expert reconfiguration, turning the bar
+by friction, Coulomb friction on the floor, the angle accounting, the floor's collision groups and determinism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from cgraph_envs import RodManipulatorEnv
+from cgraph_envs.rod_manipulator.experts import expert_table
+from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim
+
+REST = [0.0] * 8 + [-1.0]
+"""Every frame straight, both bases up."""
+
+
+def squeeze_action(mid_roll: float, base: float, pitch: float = 0.0, lean: float = 0.0) -> list[float]:
+    """Finger 0's mid frame rolled by mid_roll (toward +y) and its tip frame rolled back past vertical by ``lean``
+    (its lower end toward the bar), finger 1 mirrored (toward -y), both bases at -20 base - 20 mm; ``pitch`` swings
+    finger 0's mid frame toward -x and finger 1's toward +x, their tip frames pitched back to vertical in x."""
+    tip_roll = -mid_roll - lean
+    return [tip_roll, -pitch, mid_roll, pitch, -tip_roll, pitch, -mid_roll, -pitch, base]
+
+
+CENTRED = 0.43
+"""Mid pitch (tip pitched back) that brings both fingers' tips over the bar's centre (x = 0)."""
+SQUEEZE_GRASP = ([squeeze_action(0.7, -1.0, CENTRED)] * 2 + [squeeze_action(0.7, 0.5, CENTRED)] * 3
+                 + [squeeze_action(0.33, 0.5, CENTRED, lean=0.2)] * 3)
+"""Open the fingers (S-shaped, the tips about 32 mm off the bar axis, over its centre), lower them to -30 mm beside
+the bar, close them with their lower ends leaning in: each presses the side face it stands at, below the top edge
+(finger 0 the +y face)."""
+
+
+@pytest.fixture(scope="module")
+def env():
+    """One single-environment env shared by the tests of this file (each test resets it)."""
+    return RodManipulatorEnv(1, seed=0)
+
+
+def _play(env, actions) -> list[dict[str, torch.Tensor]]:
+    return [env.step_tensors(torch.tensor([action], dtype=torch.float32)) for action in actions]
+
+
+def test_rest_state(env):
+    """At rest the effectors sit at z = -120, -110.77, -101.54 on the finger axes, the bar centre at -142.5 within
+    0.5 mm, and the reward of a rest action is -3."""
+    env.reset_tensors(goal=torch.tensor([90.0]))
+    out = _play(env, [REST])[-1]
+    effectors = env.sim.effectors.numpy()[0]
+    for finger, x in enumerate((20.0, -20.0)):
+        expected = [[x, 0.0, -120.0 * (1.0 - i / 13.0)] for i in range(3)]
+        assert effectors[3 * finger:3 * finger + 3] == pytest.approx(np.array(expected), abs=0.05)
+    assert env.sim.bar_markers.numpy()[0, 1] == pytest.approx([0.0, 0.0, -142.5], abs=0.5)
+    assert out["reward"].item() == pytest.approx(-3.0, abs=1e-6)
+    assert out["bar_angle"].item() == pytest.approx(0.0, abs=1e-3)
+
+
+def test_imposed_frames_track_their_commands(env):
+    """After each of a series of random actions (tip angles added to the mid ones) every imposed frame's orientation
+    is within 0.5 degree of its command."""
+    env.reset_tensors()
+    generator = torch.Generator().manual_seed(4)
+    for _ in range(6):
+        action = torch.rand(1, 9, generator=generator) * 2 - 1
+        action[0, 8] = -1.0  # bases up: free space
+        env.step_tensors(action)
+        assert env.sim.frame_error.numpy().max() < 0.5
+
+
+def test_free_space_bending_matches_constant_curvature(env):
+    """a[2] = 0.7 (mid roll 31.5 degrees, the tip frame following) bends the upper soft part into an arc: the tip
+    effector ends about 48.6 mm toward +y and 12.5 mm higher (the constant-curvature estimate of a 49 mm arc and a
+    68 mm straight rest); finger 1 stays put."""
+    env.reset_tensors()
+    _play(env, [[0.0, 0.0, 0.7] + [0.0] * 5 + [-1.0]] * 6)
+    tip = env.sim.effectors.numpy()[0, 0]
+    angle = math.radians(31.5)
+    radius = 49.0 / angle
+    expected_y = radius * (1.0 - math.cos(angle)) + 68.0 * math.sin(angle)
+    expected_rise = 120.0 - (3.0 + radius * math.sin(angle) + 68.0 * math.cos(angle))
+    assert tip[1] == pytest.approx(expected_y, abs=2.0)
+    assert tip[2] + 120.0 == pytest.approx(expected_rise, abs=1.5)
+    assert env.sim.effectors.numpy()[0, 3] == pytest.approx([-20.0, 0.0, -120.0], abs=0.05)
+
+
+def test_a_squeezing_grasp_lands_in_a_two_finger_node(env):
+    """The squeeze grasp ends with finger 0 on the bar's +y face at larger x and finger 1 on the -y face: node 2
+    ("no cross, finger 1 on top"), both contact centroids on the side faces below the top edge."""
+    env.reset_tensors()
+    out = _play(env, SQUEEZE_GRASP)
+    assert [o["contact"].item() for o in out[:5]] == [0] * 5
+    assert out[-1]["contact"].item() == 2
+    centroid = env.sim.contact_centroid.numpy()[0]
+    assert centroid[0, 1] > 10.0 and centroid[1, 1] < -10.0 and centroid[0, 0] > centroid[1, 0]
+    bar_top = env.sim.bar_markers.numpy()[0, 1, 2] + 10.0
+    assert np.all(centroid[:, 2] < bar_top - 1.0)
+
+
+def test_a_squeezing_grasp_turns_the_bar_by_friction(env):
+    """From the grasp, swinging the fingers the opposite ways along the bar (finger 0 toward -x on the +y face,
+    finger 1 toward +x on the -y face) drags the bar round counter-clockwise (tot_ang falls by more than 10 degrees)
+    while both fingers keep touching it."""
+    env.reset_tensors()
+    start = _play(env, SQUEEZE_GRASP)[-1]["bar_angle"].item()
+    sweep = [squeeze_action(0.33, 0.5, CENTRED + swing, lean=0.2) for swing in (0.1, 0.2, 0.3, 0.4, 0.4)]
+    out = _play(env, sweep)
+    assert out[-1]["bar_angle"].item() < start - 10.0
+    assert all(o["contact"].item() in (1, 2, 3, 4) for o in out)
+
+
+def test_an_expert_trajectory_changes_the_node(env):
+    """The reference's expert from node 2 (direction -1: finger 0 swings out, away from the bar) lifts the bases to 0
+    (the sensors then up to more than 30 mm from the bar axis: reward_dist < 0), swaps the fingers' sides and lowers
+    them to -34 mm: it ends in another two-finger node."""
+    env.reset_tensors()
+    assert _play(env, SQUEEZE_GRASP)[-1]["contact"].item() == 2
+    table = expert_table()
+    heights, distances, nodes = [], [], []
+    for step in range(8):
+        out = env.step_tensors(table[2, 1, step // 2][None])
+        heights.append(float(env.sim.command.numpy()[0, 8]))
+        distances.append(env.sim.sensor_distance.numpy()[0].min())
+        nodes.append(out["contact"].item())
+    assert max(heights) == pytest.approx(0.0, abs=1e-4) and heights[-1] == pytest.approx(-34.0, abs=1e-3)
+    assert max(distances[:4]) > 30.0
+    assert nodes[-1] in (1, 3, 4)
+
+
+@pytest.fixture(scope="module")
+def floor_sim():
+    """Four bars alone on the floor (the fingers stay up): friction tests."""
+    return RodManipulatorSim(4)
+
+
+def test_bar_sticks_below_the_friction_bound_and_slides_by_coulomb_above(floor_sim):
+    """A horizontal force of 0.5 and 0.9 times mu m g leaves the bar in place (under 0.3 mm in 0.5 s); at 1.2 and
+    1.5 times it slides as Coulomb's law says: the friction coefficient recovered from the distance is 0.7 within
+    3 %."""
+    sim = floor_sim
+    sim.reset()
+    mass, mu, g, duration = 0.2, 0.7, 9.81, 0.5
+    ratios = np.array([0.5, 0.9, 1.2, 1.5])
+    force = np.zeros((4, 3), dtype=np.float32)
+    force[:, 0] = ratios * mu * mass * g
+    sim.bar_force.assign(force)
+    start = sim.bar_markers.numpy()[:, 1, 0].copy()
+    hold = wp.array(np.tile(np.array(REST[:8] + [0.0], dtype=np.float32), (4, 1)), dtype=float)
+    for _ in range(round(duration / sim.params.dt / sim.params.substeps)):
+        sim.step(hold)
+    sim.bar_force.zero_()
+    moved = (sim.bar_markers.numpy()[:, 1, 0] - start) * 1e-3
+    assert np.all(np.abs(moved[:2]) < 0.3e-3)
+    recovered = (ratios[2:] * mu * g - 2.0 * moved[2:] / duration**2) / g
+    assert recovered == pytest.approx([mu, mu], rel=0.03)
+
+
+def test_a_rigid_clockwise_turn_adds_to_the_angle_and_can_end_the_episode():
+    """Turning the bar rigidly by -10 degrees about +z adds +10 to tot_ang; with the goal at 12 the next step
+    terminates with success."""
+    env = RodManipulatorEnv(1, seed=0)
+    env.reset_tensors(goal=torch.tensor([12.0]))
+    env.sim.place_bar(env.sim.bar_markers.numpy()[:, 1], np.array([-10.0]))
+    env.sim.relax(0)
+    assert float(env.sim.bar_angle.numpy()[0]) == pytest.approx(10.0, abs=1e-3)
+    out = env.step_tensors(torch.tensor([REST]))
+    assert out["bar_angle"].item() == pytest.approx(10.0, abs=0.05)
+    assert out["terminated"].item() and out["success"].item()
+
+
+@pytest.mark.parametrize("finger1_floor_contact", [True, False])
+def test_floor_collision_groups(finger1_floor_contact):
+    """By default both fingers stand on the floor when pushed down; with the reference's groups finger 1 goes through
+    it while finger 0 still stands on it (the bar moved out of the way)."""
+    sim = RodManipulatorSim(1, params=RodManipulatorParams(finger1_floor_contact=finger1_floor_contact))
+    sim.place_bar(np.array([[0.0, 150.0, -142.5]]), np.array([0.0]))
+    down = wp.array(np.array([[0.0] * 8 + [-40.0]], dtype=np.float32), dtype=float)
+    for _ in range(3):
+        sim.step(down)
+    tip_z = sim.effectors.numpy()[0, [0, 3], 2]
+    floor = sim.params.floor_z
+    assert tip_z[0] > floor - 1.0
+    if finger1_floor_contact:
+        assert tip_z[1] > floor - 1.0
+    else:
+        assert tip_z[1] < floor - 4.0  # 40 mm down puts a free tip at -160
+
+
+def test_same_seed_same_actions_same_run_on_the_cpu():
+    """Two envs built alike and driven alike agree bit for bit (same machine; not a cross-machine claim)."""
+    generator = torch.Generator().manual_seed(9)
+    actions = [torch.rand(2, 9, generator=generator) * 2 - 1 for _ in range(5)]
+    runs = []
+    for _ in range(2):
+        env = RodManipulatorEnv(2, seed=5)
+        env.reset_tensors()
+        runs.append(torch.stack([env.step_tensors(action)["observation"] for action in actions]))
+    assert torch.equal(runs[0], runs[1])
