@@ -60,8 +60,8 @@ class RodManipulatorEnv(EnvBase):
 
     ``reset`` honours a ``"_reset"`` mask [num_envs, 1] (the other environments are left bitwise untouched) and an
     optional ``"pinned_goal"`` entry [num_envs] (or [num_envs, 1]) in degrees, NaN meaning "sample" (not ``"goal"``:
-    a collector passes the last step's outputs, ``"goal"`` among them, to the reset of a finished episode). Every episode starts
-    from the same settled physical state; only the goal varies (integers in [1, 359] by default).
+    a collector passes the last step's outputs, ``"goal"`` among them, to the reset of a finished episode). Every
+    episode starts from the same settled physical state; only the goal varies (integers in [1, 359] by default).
 
     Args:
         num_envs: Number of environments simulated together (the batch size).

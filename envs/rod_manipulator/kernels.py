@@ -16,7 +16,12 @@ do what the environment adds around it (see ``docs/envs/rod_manipulator.md``):
 Conventions: one thread per world (``world = wp.tid()``) unless stated; bodies, joints and solver slots of world w
 occupy the contiguous block ``[w * block, (w + 1) * block)`` of Newton's flat arrays. Newton works in metres; the
 arrays these kernels publish are in millimetres and degrees (the environment's units).
+
+Loop-carried kernel variables are declared as ``float(0.0)`` / ``int(0)``: Warp treats a bare literal as a constant
+that a dynamic loop may not reassign (hence the file-wide UP018 exemption).
 """
+
+# ruff: noqa: UP018
 
 from __future__ import annotations
 
@@ -122,7 +127,8 @@ def drive_fingers(
         x = finger_x[finger]
         c = 4 * finger
         mid = frame_rotation(command[world, c + 2], command[world, c + 3])
-        tip = frame_rotation(command[world, c + 0] + command[world, c + 2], command[world, c + 1] + command[world, c + 3])
+        tip = frame_rotation(command[world, c + 0] + command[world, c + 2],
+                             command[world, c + 1] + command[world, c + 3])
         poses = wp.vec3i(first + base_body[finger], first + mid_driver[finger], first + tip_driver[finger])
         base_pose = wp.transform(wp.vec3(x, 0.0, base_z), rest_rotation)
         mid_pose = wp.transform(wp.vec3(x, 0.0, mid_frame_z), mid)

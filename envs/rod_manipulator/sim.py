@@ -85,7 +85,8 @@ def _integral(function, top: float, bottom: float, samples: int = 2001) -> float
 
 
 _SIGNED = ("bar_start_z", "floor_z")
-_MAY_BE_ZERO = ("contact_damping", "rayleigh_stiffness", "tip_load_stiffness", "contact_gap", "friction", "poissons_ratio")
+_MAY_BE_ZERO = ("contact_damping", "rayleigh_stiffness", "tip_load_stiffness", "contact_gap", "friction",
+                "poissons_ratio")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -143,9 +144,9 @@ class RodManipulatorParams:
     lower_segments: int = 3
     youngs_modulus: float = 3.0e6
     poissons_ratio: float = 0.3
-    bending_scale_upper: float = 0.8435
-    bending_scale_lower: float = 0.7541
-    shear_scale: float = 3.4749
+    bending_scale_upper: float = 0.8266
+    bending_scale_lower: float = 0.7587
+    shear_scale: float = 4.2402
     rayleigh_stiffness: float = 0.3
     finger_mass: float = 0.1
     finger_weight: bool = False
@@ -252,7 +253,7 @@ class RodManipulatorParams:
                 return _integral(lambda z: soft(z) / section(radius(z)), top, bottom) * MM
 
             joints.append({
-                "bend": 1.0 / compliance(lambda r: scale * e * math.pi * r**4 / 4.0),
+                "bend": 1.0 / compliance(lambda r, scale=scale: scale * e * math.pi * r**4 / 4.0),
                 "twist": 1.0 / compliance(lambda r: g * math.pi * r**4 / 2.0),
                 "stretch": 1.0 / compliance(lambda r: e * math.pi * r**2),
                 "shear": 1.0 / compliance(lambda r: self.shear_scale * self.shear_coefficient * g * math.pi * r**2),
@@ -352,13 +353,15 @@ class RodManipulatorSim:
         margin = 0.5 * p.contact_distance * MM
 
         def shape_config(group: int, density: float = 0.0):
-            return newton.ModelBuilder.ShapeConfig(density=density, ke=p.contact_stiffness, kd=p.contact_damping, mu=p.friction,
+            return newton.ModelBuilder.ShapeConfig(density=density, ke=p.contact_stiffness, kd=p.contact_damping,
+                                                   mu=p.friction,
                                                    margin=margin, gap=p.contact_gap * MM, collision_group=group)
 
         rest = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)  # body +z along the finger, downward
         self._rest_rotation = rest
         segments = p.segments()
-        volumes = np.array([_integral(lambda z: math.pi * finger_radius(z) ** 2, top, bottom) for top, bottom in segments])
+        volumes = np.array([_integral(lambda z: math.pi * finger_radius(z) ** 2, top, bottom)
+                            for top, bottom in segments])
         masses = p.finger_mass * volumes / volumes.sum()
         stiffness = p.joint_stiffness()
         finger_bodies, finger_shapes, base, mid_drv, tip_drv, anchors = [], [], [], [], [], []
@@ -410,12 +413,14 @@ class RodManipulatorSim:
                 # no angular axes: the child's rotation is locked to the driver's, its position held by the springs
                 world.add_joint_d6(driver, bodies[segment], linear_axes=springs, angular_axes=[],
                                    child_xform=wp.transform(wp.vec3(0.0, 0.0, (centre - frame_z) * MM),
-                                                            wp.quat_inverse(rest)), label=f"finger{finger}_{name}_frame")
+                                                            wp.quat_inverse(rest)),
+                                   label=f"finger{finger}_{name}_frame")
                 drivers.append(driver)
             anchor = -1
             if p.tip_load_stiffness > 0.0:
-                anchor = world.add_link(xform=wp.transform(wp.vec3(x_mm * MM, 0.0, TIP_ZONE[1] * MM), wp.quat_identity()),
-                                        mass=0.0, is_kinematic=True, label=f"finger{finger}_tip_anchor")
+                anchor_pose = wp.transform(wp.vec3(x_mm * MM, 0.0, TIP_ZONE[1] * MM), wp.quat_identity())
+                anchor = world.add_link(xform=anchor_pose, mass=0.0, is_kinematic=True,
+                                        label=f"finger{finger}_tip_anchor")
                 centre = 0.5 * sum(segments[p.tip_segment])
                 springs = [newton.ModelBuilder.JointDofConfig(axis=axis, target_ke=p.tip_load_stiffness)
                            for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
@@ -501,7 +506,6 @@ class RodManipulatorSim:
         self._reset_worlds = wp.zeros(n + 1, dtype=wp.bool)  # Newton's world mask (the last entry: global shapes)
 
         segments = p.segments()
-        rest = self._rest_rotation
 
         def body_point(finger: int, z: float, radial: tuple[float, float] = (0.0, 0.0)) -> tuple[int, wp.vec3]:
             """(local body, body-frame offset [m]) of the rest point (finger x + radial, z) [mm]."""
@@ -731,7 +735,7 @@ class RodManipulatorSim:
             self._geometry = SceneGeometry(
                 capsule_body=self.model.shape_body.numpy()[shapes].astype(int), capsule_centre=transforms[:, :3] / MM,
                 capsule_axis=axes, capsule_half_height=scales[:, 1] / MM, capsule_radius=scales[:, 0] / MM,
-                capsule_finger=np.repeat([0, 1], [len(self._finger_shapes_local[0]), len(self._finger_shapes_local[1])]),
+                capsule_finger=np.repeat([0, 1], [len(shapes) for shapes in self._finger_shapes_local]),
                 base_body=self.layout.base_body, bar_body=self.layout.bar_body,
                 bar_half_extents=tuple(0.5 * v for v in self.params.bar_size), floor_z=self.params.floor_z)
         return self._geometry
@@ -788,7 +792,8 @@ class RodManipulatorSim:
         if not isinstance(array, wp.array):
             raise TypeError(f"{name} must be a wp.array, got {type(array).__name__}")
         if array.dtype != dtype:
-            raise TypeError(f"{name} must have dtype {wp.types.type_repr(dtype)}, got {wp.types.type_repr(array.dtype)}")
+            expected, got = wp.types.type_repr(dtype), wp.types.type_repr(array.dtype)
+            raise TypeError(f"{name} must have dtype {expected}, got {got}")
         if tuple(array.shape) != tuple(shape):
             raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(array.shape)}")
         if array.device != self.device:

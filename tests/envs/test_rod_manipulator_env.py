@@ -6,10 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from torchrl.envs.utils import check_env_specs
-
 from cgraph_envs import RodManipulatorEnv
 from cgraph_envs.rod_manipulator.env import PIN_GOAL_KEY
+from torchrl.envs.utils import check_env_specs
 
 NUM_ENVS = 3
 

@@ -5,12 +5,11 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import cgraph_envs
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-
-import cgraph_envs
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 import warp as wp
-
 from cgraph_envs.rod_manipulator import kernels
 from cgraph_envs.rod_manipulator.experts import direction, expert_table
 from cgraph_envs.rod_manipulator.task import (
