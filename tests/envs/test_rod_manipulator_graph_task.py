@@ -1,0 +1,48 @@
+"""RodManipulator as the kit sees it: the GraphTask's graph, Selector, expert option and goal classes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from cgraph_envs.rod_manipulator.graph_task import make_task
+from tensordict import TensorDict
+
+from cgraph_trl.task import env_sizes, parse_env_options
+
+
+def test_task_describes_the_reference_graph():
+    """Five nodes with the reference's directed neighbourhoods, the collision Selector, the expert option."""
+    task = make_task()
+    assert task.neighbours == ((0, 4), (1, 4), (2,), (3, 2), (4,)) and task.num_nodes == 5
+    assert set(task.selectors) == {"contact"} and task.selector_label_key == "contact"
+    assert set(task.external_agents) == {"expert"} and task.gym_id == "cgraph/RodManipulator-v0"
+    assert parse_env_options(task, {"reference_floor_grouping": "true"}) == {"reference_floor_grouping": True}
+
+
+def test_env_selector_and_expert_work_together():
+    """The task's env reports its sizes; the Selector copies the env's contact node; the expert acts from a node."""
+    task = make_task()
+    env = task.make_env(2, device="cpu", seed=0, features=frozenset({"reset_nonfinite"}))
+    assert env_sizes(env) == (23, 9, 30)
+    td = env.reset()
+    node = task.selectors["contact"](env)(td.clone())["node"]
+    assert torch.equal(node, td["contact"])
+    expert = task.external_agents["expert"].make(env)
+    assert expert.option_length == 8
+    option = TensorDict({"observation": td["observation"], ("option", "start_node"): torch.tensor([0, 3]),
+                         ("option", "steps"): torch.tensor([0, 5])}, [2])
+    action = expert(option)["action"]
+    assert action.shape == (2, 9) and action[0, 8].item() == -1.0  # the first waypoint lifts the bases
+    with pytest.raises(ValueError, match="reset_nonfinite"):
+        task.make_env(1, features=frozenset({"linearisation"}))
+
+
+def test_goal_classes_split_the_goal_range():
+    """Each goal falls in exactly one of the four 90-degree classes; 270-360 is the showcase."""
+    observation = torch.zeros(4, 23)
+    observation[:, 22] = torch.tensor([1.0, 90.0, 269.0, 359.0])
+    classes = make_task().goal_classes(observation)
+    assert {name: mask.tolist() for name, mask in classes.items()} == {
+        "0-90": [True, False, False, False], "90-180": [False, True, False, False],
+        "180-270": [False, False, True, False], "270-360": [False, False, False, True]}
+    assert make_task().showcase_classes == ("270-360",)
