@@ -72,12 +72,15 @@ def _alive(pids: set[int], marker: str = "") -> list[str]:
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    """One local Ray instance for the module (2 CPUs); at the end, no process of it may remain."""
+    """One local Ray instance for the module (2 CPUs); at the end, no process of it may remain. Processes this test
+    process had before (e.g. Python's multiprocessing resource tracker, started by an earlier test of the session and
+    living as long as its parent) are not the instance's."""
+    before = _descendants(os.getpid())
     context = ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
                        logging_level="WARNING")
     session = context.address_info["session_dir"]
     yield context
-    started = _descendants(os.getpid())
+    started = _descendants(os.getpid()) - before
     ray.shutdown()
     deadline = time.monotonic() + 30
     while _alive(started, session) and time.monotonic() < deadline:
