@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["EXPERT_HOLD", "direction", "expert_table"]
+__all__ = ["CENTRED_PITCH", "EXPERT_HOLD", "SQUEEZE_GRASP", "direction", "expert_table", "squeeze_action"]
 
 EXPERT_HOLD = 2
 """Actions each waypoint is held (the reference's A1 A1 A2 A2 A3 A3 A4 A4)."""
@@ -58,3 +58,25 @@ def expert_table(num_nodes: int = 5) -> torch.Tensor:
     table[..., 2], table[..., 3], table[..., 8] = rows[..., 0], rows[..., 1], rows[..., 2]
     table[..., 6], table[..., 7] = -rows[..., 0], -rows[..., 1]
     return table
+
+
+def squeeze_action(mid_roll: float, base: float, pitch: float = 0.0, lean: float = 0.0) -> list[float]:
+    """A symmetric two-finger action (not from the reference: the scripted grasp of the checks).
+
+    Finger 0's mid frame rolls by ``mid_roll`` (toward +y) and its tip frame rolls back past vertical by ``lean``
+    (its lower end toward the bar); finger 1 mirrors it (toward -y); ``pitch`` swings finger 0's mid frame toward -x
+    and finger 1's toward +x, their tip frames pitched back to vertical in x; both bases go to -20 base - 20 mm.
+    """
+    tip_roll = -mid_roll - lean
+    return [tip_roll, -pitch, mid_roll, pitch, -tip_roll, pitch, -mid_roll, -pitch, base]
+
+
+CENTRED_PITCH = 0.43
+"""Mid pitch (the tip pitched back) that brings both fingers' lower ends over the bar's centre (x = 0)."""
+SQUEEZE_GRASP: tuple[list[float], ...] = tuple(
+    [squeeze_action(0.7, -1.0, CENTRED_PITCH)] * 2 + [squeeze_action(0.7, 0.5, CENTRED_PITCH)] * 3
+    + [squeeze_action(0.33, 0.5, CENTRED_PITCH, lean=0.2)] * 3)
+"""The checks' grasp from the rest state: open the fingers (S-shaped, the lower ends about 32 mm off the bar axis,
+over its centre), lower them to -30 mm beside the bar, close them with their lower ends leaning in, so that each
+presses the side face it stands at below the top edge (finger 0 the +y face). Standing over the centre matters: two
+fingers pressing opposite faces at different x make a couple that spins the bar out of the grip."""

@@ -12,7 +12,9 @@ task reads. Newton runs in SI units; every array this class publishes is in mill
 
 from __future__ import annotations
 
+import contextlib
 import math
+import time
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -332,6 +334,10 @@ class RodManipulatorSim:
         self.num_envs = num_envs
         self.params = params
         self.device = wp.get_device(device)
+        self.phase_seconds: dict[str, float] | None = None
+        """Set to a dict to accumulate the wall time of each phase of a substep ("drivers", "collision",
+        "solver", "measurements") over the following calls (synchronising the device around each: profiling only,
+        and never with the CUDA graph, which runs the phases as one)."""
         with wp.ScopedDevice(self.device):
             self._build(newton)
             self._allocate()
@@ -458,7 +464,7 @@ class RodManipulatorSim:
                 for shape in finger_shapes[1]:
                     scene.add_shape_collision_filter_pair(floor, w * self._shapes_per_world + shape)
         scene.color()
-        self.model = scene.finalize(skip_validation_joints=True)
+        self.model = scene.finalize(device=self.device, skip_validation_joints=True)
         self._check_layout()
         # Contact history (matched contacts warm-start their multipliers from the previous substep) is what makes
         # static friction hold: without it a bar pushed at half its friction bound creeps 1.4 mm in 0.5 s.
@@ -603,7 +609,7 @@ class RodManipulatorSim:
         self._check_array("target", target, wp.float32, (self.num_envs, 9))
         with wp.ScopedDevice(self.device):
             wp.copy(self.target, target)
-            if self._graph is not None:
+            if self._graph is not None and self.phase_seconds is None:
                 wp.capture_launch(self._graph)
             else:
                 self._simulate_action()
@@ -745,8 +751,9 @@ class RodManipulatorSim:
     def _simulate_action(self) -> None:
         """One action: the increments, the substeps, the measurements (the sequence a CUDA graph replays)."""
         p = self.params
-        wp.launch(kernels.begin_action, dim=(self.num_envs, 9),
-                  inputs=[self.target, self.command, p.substeps, 45.0, 40.0], outputs=[self.increment])
+        with self._phase("drivers"):
+            wp.launch(kernels.begin_action, dim=(self.num_envs, 9),
+                      inputs=[self.target, self.command, p.substeps, 45.0, 40.0], outputs=[self.increment])
         for _ in range(p.substeps):
             self._substep()
         self._finish()
@@ -754,17 +761,37 @@ class RodManipulatorSim:
     def _substep(self) -> None:
         """Drivers and external forces, Newton's contacts and one VBD solve; ``state`` holds the result."""
         p, layout = self.params, self.layout
-        wp.launch(kernels.drive_fingers, dim=self.num_envs, inputs=[
-            self.increment, 45.0, -40.0, 0.0, self._finger_x, 0.5 * sum(BASE_ZONE) * MM, MID_FRAME_Z * MM,
-            TIP_FRAME_Z * MM, self._rest_rotation, layout.bodies_per_world, self._base_body, self._mid_driver,
-            self._tip_driver, layout.bar_body, self.model.body_mass,
-            self._weight_compensation, p.gravity, self.bar_force],
-            outputs=[self.command, self.state.body_q, self._scratch.body_q, self.state.body_f])
-        self.pipeline.collide(self.state, self.contacts)
-        self.solver.step(self.state, self._scratch, self.control, self.contacts, p.dt)
+        with self._phase("drivers"):
+            wp.launch(kernels.drive_fingers, dim=self.num_envs, inputs=[
+                self.increment, 45.0, -40.0, 0.0, self._finger_x, 0.5 * sum(BASE_ZONE) * MM, MID_FRAME_Z * MM,
+                TIP_FRAME_Z * MM, self._rest_rotation, layout.bodies_per_world, self._base_body, self._mid_driver,
+                self._tip_driver, layout.bar_body, self.model.body_mass, self._weight_compensation, p.gravity,
+                self.bar_force], outputs=[self.command, self.state.body_q, self._scratch.body_q, self.state.body_f])
+        with self._phase("collision"):
+            self.pipeline.collide(self.state, self.contacts)
+        with self._phase("solver"):
+            self.solver.step(self.state, self._scratch, self.control, self.contacts, p.dt)
+
+    def _phase(self, name: str) -> contextlib.AbstractContextManager:
+        """Times a phase into ``phase_seconds`` when profiling, else does nothing."""
+        if self.phase_seconds is None:
+            return contextlib.nullcontext()
+        return self._timed(name)
+
+    @contextlib.contextmanager
+    def _timed(self, name: str):
+        wp.synchronize_device(self.device)
+        start = time.perf_counter()
+        yield
+        wp.synchronize_device(self.device)
+        self.phase_seconds[name] = self.phase_seconds.get(name, 0.0) + time.perf_counter() - start
 
     def _finish(self) -> None:
         """Measurements of the state after a call: markers, contact label, bar angle, divergence flag."""
+        with self._phase("measurements"):
+            self._measure()
+
+    def _measure(self) -> None:
         p, layout = self.params, self.layout
         wp.launch(kernels.measure_markers, dim=self.num_envs, inputs=[
             self.state.body_q, layout.bodies_per_world, self._effector_body, self._effector_offset,

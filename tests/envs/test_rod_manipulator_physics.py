@@ -11,28 +11,11 @@ import pytest
 import torch
 import warp as wp
 from cgraph_envs import RodManipulatorEnv
-from cgraph_envs.rod_manipulator.experts import expert_table
+from cgraph_envs.rod_manipulator.experts import CENTRED_PITCH, SQUEEZE_GRASP, expert_table, squeeze_action
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim
 
 REST = [0.0] * 8 + [-1.0]
 """Every frame straight, both bases up."""
-
-
-def squeeze_action(mid_roll: float, base: float, pitch: float = 0.0, lean: float = 0.0) -> list[float]:
-    """Finger 0's mid frame rolled by mid_roll (toward +y) and its tip frame rolled back past vertical by ``lean``
-    (its lower end toward the bar), finger 1 mirrored (toward -y), both bases at -20 base - 20 mm; ``pitch`` swings
-    finger 0's mid frame toward -x and finger 1's toward +x, their tip frames pitched back to vertical in x."""
-    tip_roll = -mid_roll - lean
-    return [tip_roll, -pitch, mid_roll, pitch, -tip_roll, pitch, -mid_roll, -pitch, base]
-
-
-CENTRED = 0.43
-"""Mid pitch (tip pitched back) that brings both fingers' tips over the bar's centre (x = 0)."""
-SQUEEZE_GRASP = ([squeeze_action(0.7, -1.0, CENTRED)] * 2 + [squeeze_action(0.7, 0.5, CENTRED)] * 3
-                 + [squeeze_action(0.33, 0.5, CENTRED, lean=0.2)] * 3)
-"""Open the fingers (S-shaped, the tips about 32 mm off the bar axis, over its centre), lower them to -30 mm beside
-the bar, close them with their lower ends leaning in: each presses the side face it stands at, below the top edge
-(finger 0 the +y face)."""
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +90,7 @@ def test_a_squeezing_grasp_turns_the_bar_by_friction(env):
     while both fingers keep touching it."""
     env.reset_tensors()
     start = _play(env, SQUEEZE_GRASP)[-1]["bar_angle"].item()
-    out = _play(env, [squeeze_action(0.33, 0.5, CENTRED + swing, lean=0.2) for swing in (0.1, 0.2, 0.3)])
+    out = _play(env, [squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3)])
     assert out[-1]["bar_angle"].item() < start - 10.0
     assert all(o["contact"].item() in (1, 2, 3, 4) for o in out)
 

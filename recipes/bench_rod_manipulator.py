@@ -1,0 +1,199 @@
+"""Env-steps/s of RodManipulator against the number of worlds: raw simulator and TorchRL env, with a profile split.
+
+One env-step is one action: 10 VBD substeps of 0.01 s of both fingers, the bar and their contacts (Newton 1.8,
+``SolverVBD``), the drivers and the measurements. "simulator" times ``RodManipulatorSim.step`` on fixed random
+targets (replayed as a CUDA graph on a GPU unless ``--no-capture``); "TorchRL env" times
+``RodManipulatorEnv.step_and_maybe_reset`` with random actions, as a collector drives it (goal, reward, partial
+resets, the NaN check included). On the CPU the rates are also given per CPU second of this process, which stays
+meaningful on a shared machine. A separate, synchronised pass splits one env step into Newton's solver, Newton's
+collision detection, our kernels (drivers, measurements) and the torch glue around them.
+
+Run:
+    python recipes/bench_rod_manipulator.py                                        # CPU, 1 16 64 256 worlds
+    taskset -c 0 env OMP_NUM_THREADS=1 python recipes/bench_rod_manipulator.py --worlds 64
+    python recipes/bench_rod_manipulator.py --device cuda:0 --worlds 64 1024 4096 16384
+    python recipes/bench_rod_manipulator.py --worlds 2 --steps 2 --warmup 1 --profile-steps 1   # smoke test
+
+Prints a markdown table and writes ``bench.json`` (config, machine, results) to
+``runs/bench_rod_manipulator/<timestamp>/`` (or ``--output``).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+import tyro
+import warp as wp
+
+wp.config.quiet = True
+
+from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
+
+
+@dataclass
+class BenchConfig:
+    """What to measure."""
+
+    device: str = "cpu"
+    """Torch / Warp device ("cpu", "cuda:0")."""
+    worlds: list[int] = field(default_factory=lambda: [1, 16, 64, 256])
+    """Numbers of worlds (environments) to time."""
+    steps: int = 20
+    """Timed actions per size."""
+    warmup: int = 3
+    """Untimed actions per size before timing (kernel load, allocator, the first contacts)."""
+    profile_steps: int = 5
+    """Actions of the synchronised profile pass per size (0: no profile)."""
+    capture: bool = True
+    """Replay each action as a CUDA graph on a GPU (ignored on the CPU)."""
+    seed: int = 0
+    """Seed of the envs and of the random actions."""
+    output: Path | None = None
+    """JSON file to write; default runs/bench_rod_manipulator/<timestamp>/bench.json."""
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for queued GPU work of torch and Warp (nothing to do on the CPU)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        wp.synchronize_device(str(device))
+
+
+def timed(device: torch.device, warmup: int, steps: int, run_one) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds) per call of ``run_one(i)`` over ``steps`` calls after ``warmup``."""
+    for i in range(warmup):
+        run_one(i)
+    synchronize(device)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for i in range(warmup, warmup + steps):
+        run_one(i)
+    synchronize(device)
+    return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
+
+
+def bench_size(config: BenchConfig, num_worlds: int) -> dict[str, float]:
+    """Env-steps/s of the simulator and of the TorchRL env at ``num_worlds`` worlds, and the profile split."""
+    env = RodManipulatorEnv(num_worlds, device=config.device, seed=config.seed, capture=config.capture)
+    device = env.device
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+    total = config.warmup + config.steps
+    actions = torch.rand(total, num_worlds, 9, generator=generator, device=device) * 2 - 1
+    targets = [wp.from_torch(torch.cat([45.0 * a[:, :8], -20.0 * a[:, 8:] - 20.0], dim=-1).contiguous())
+               for a in actions]
+
+    env.reset()
+    sim_wall, sim_cpu = timed(device, config.warmup, config.steps, lambda i: env.sim.step(targets[i]))
+    state = {"td": env.reset()}
+
+    def torchrl_step(i: int) -> None:
+        td = state["td"]
+        td["action"] = actions[i]
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    env_wall, env_cpu = timed(device, config.warmup, config.steps, torchrl_step)
+    row = {"num_worlds": num_worlds, "sim_env_steps_per_s": num_worlds / sim_wall,
+           "torchrl_env_steps_per_s": num_worlds / env_wall}
+    if device.type == "cpu":
+        row["sim_env_steps_per_cpu_s"] = num_worlds / sim_cpu
+        row["torchrl_env_steps_per_cpu_s"] = num_worlds / env_cpu
+    if config.profile_steps > 0:
+        row["profile"] = profile_split(env, actions, config.profile_steps)
+    return row
+
+
+def profile_split(env: RodManipulatorEnv, actions: torch.Tensor, steps: int) -> dict[str, float]:
+    """Fractions of a TorchRL env step spent in Newton's solver, Newton's collision, our kernels and the torch glue
+    (synchronised around each phase, without the CUDA graph: the fractions, not the speed, are the result)."""
+    env.sim.phase_seconds = {}
+    td = env.reset()
+    synchronize(env.device)
+    start = time.perf_counter()
+    for i in range(steps):
+        td["action"] = actions[i % len(actions)]
+        _, td = env.step_and_maybe_reset(td)
+    synchronize(env.device)
+    total = time.perf_counter() - start
+    phases, env.sim.phase_seconds = env.sim.phase_seconds, None
+    split = {"solver": phases.get("solver", 0.0), "collision": phases.get("collision", 0.0),
+             "our_kernels": phases.get("drivers", 0.0) + phases.get("measurements", 0.0)}
+    split["torch_glue"] = max(total - sum(split.values()), 0.0)
+    return {name: seconds / total for name, seconds in split.items()}
+
+
+def machine() -> dict[str, str | int]:
+    """Where the figures come from."""
+    info: dict[str, str | int] = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count() or 0,
+        "torch_threads": torch.get_num_threads(),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""),
+        "torch": torch.__version__,
+        "warp": wp.config.version,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+    }
+    try:
+        import newton
+
+        info["newton"] = newton.__version__
+    except ImportError:  # pragma: no cover - newton is a dependency
+        pass
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        info["cpu_model"] = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines()
+                                 if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        pass
+    try:
+        info["load_average"] = " ".join(f"{load:.2f}" for load in os.getloadavg())
+    except OSError:
+        pass
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    return info
+
+
+def main(config: BenchConfig) -> dict:
+    if not config.worlds or min(config.worlds) < 1 or config.steps < 1 or config.warmup < 0:
+        raise ValueError("need --worlds of at least 1, --steps >= 1 and --warmup >= 0")
+    rows = [bench_size(config, size) for size in config.worlds]
+    info = machine()
+    on_cpu = torch.device(config.device).type == "cpu"
+    print(f"\nRodManipulator env-steps/s on {config.device} ({info.get('gpu', info.get('cpu_model', ''))})\n")
+    columns = ["worlds", "simulator", "TorchRL env"] + (["simulator / CPU s", "TorchRL / CPU s"] if on_cpu else [])
+    columns += ["solver", "collision", "our kernels", "torch glue"]
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---:|" * len(columns))
+    for row in rows:
+        cells = [str(row["num_worlds"]), f"{row['sim_env_steps_per_s']:,.0f}", f"{row['torchrl_env_steps_per_s']:,.0f}"]
+        if on_cpu:
+            cells += [f"{row['sim_env_steps_per_cpu_s']:,.0f}", f"{row['torchrl_env_steps_per_cpu_s']:,.0f}"]
+        profile = row.get("profile", {})
+        cells += [f"{100 * profile[name]:.1f} %" if name in profile else "-"
+                  for name in ("solver", "collision", "our_kernels", "torch_glue")]
+        print("| " + " | ".join(cells) + " |")
+    result = {
+        "config": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(config).items()},
+        "machine": info,
+        "results": rows,
+    }
+    output = config.output
+    if output is None:
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        output = Path("runs") / "bench_rod_manipulator" / stamp / "bench.json"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {output}")
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(BenchConfig))

@@ -1,0 +1,217 @@
+"""The RodManipulator physics checks with their measured values (the tests assert them; this prints them).
+
+Runs the scenes of ``tests/envs/test_rod_manipulator_physics.py`` on the CPU and prints each measured quantity beside
+its target: the rest state, the imposed frames, free bending against constant curvature, the squeeze grasp, turning
+the bar by friction, the expert reconfiguration, Coulomb friction on the floor, the angle accounting, the floor's
+collision groups, CPU determinism, and (``--calibration``) the finger's compliance against the tet FEM. ``--stress``
+adds random-action statistics (diverged worlds, deepest contact violations) over many worlds.
+
+Run:
+    python recipes/check_rod_manipulator.py
+    python recipes/check_rod_manipulator.py --calibration --stress-worlds 32 --stress-steps 90
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+import warp as wp
+
+wp.config.quiet = True
+
+from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
+from cgraph_envs.rod_manipulator import stiffness  # noqa: E402
+from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
+    CENTRED_PITCH,
+    SQUEEZE_GRASP,
+    expert_table,
+    squeeze_action,
+)
+from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim  # noqa: E402
+
+REST = [0.0] * 8 + [-1.0]
+
+
+@dataclass
+class CheckConfig:
+    """Which checks to run."""
+
+    calibration: bool = False
+    """also solve the tet-FEM reference (about a minute) and measure the finger against it"""
+    stress_worlds: int = 0
+    """worlds of the random-action stress run (0: none)"""
+    stress_steps: int = 90
+    """actions of the stress run"""
+    output: Path | None = None
+    """JSON file for the measured values (default: print only)"""
+
+
+def play(env, actions) -> list[dict[str, torch.Tensor]]:
+    return [env.step_tensors(torch.tensor([action], dtype=torch.float32)) for action in actions]
+
+
+def contact_violations(sim: RodManipulatorSim) -> dict[str, float]:
+    """Deepest penetration past the contact distance [mm] in the current contact buffer, by pair kind."""
+    c = sim.contacts
+    n = int(c.rigid_contact_count.numpy()[0])
+    if n == 0:
+        return {}
+    poses = sim.state.body_q.numpy()
+    shape_body = sim.model.shape_body.numpy()
+    role = sim._shape_role.numpy()
+    names = {0: "finger", 1: "finger", 2: "bar", -1: "floor"}
+
+    def world_points(shapes, points):
+        out = points.copy()
+        for i, shape in enumerate(shapes):
+            body = shape_body[shape]
+            if body >= 0:
+                pose = poses[body]
+                out[i] = wp.transform_point(wp.transform(wp.vec3(*pose[:3]), wp.quat(*pose[3:])), wp.vec3(*points[i]))
+        return out
+
+    shape0, shape1 = c.rigid_contact_shape0.numpy()[:n], c.rigid_contact_shape1.numpy()[:n]
+    p0 = world_points(shape0, c.rigid_contact_point0.numpy()[:n])
+    p1 = world_points(shape1, c.rigid_contact_point1.numpy()[:n])
+    gap = (np.einsum("ij,ij->i", p1 - p0, c.rigid_contact_normal.numpy()[:n]) - c.rigid_contact_margin0.numpy()[:n]
+           - c.rigid_contact_margin1.numpy()[:n]) * 1000.0
+    worst: dict[str, float] = {}
+    for i in range(n):
+        kind = "-".join(sorted((names[role[shape0[i]]], names[role[shape1[i]]])))
+        worst[kind] = min(worst.get(kind, 0.0), float(gap[i]))
+    return worst
+
+
+def main(config: CheckConfig) -> dict:
+    values: dict[str, object] = {}
+    env = RodManipulatorEnv(1, seed=0)
+
+    env.reset_tensors(goal=torch.tensor([90.0]))
+    out = play(env, [REST])[-1]
+    effectors = env.sim.effectors.numpy()[0]
+    expected = np.array([[x, 0.0, -120.0 * (1 - i / 13)] for x in (20.0, -20.0) for i in range(3)])
+    values["rest_effector_error_mm"] = float(np.abs(effectors - expected).max())
+    values["rest_bar_centre_z_mm"] = float(env.sim.bar_markers.numpy()[0, 1, 2])
+    values["rest_reward"] = out["reward"].item()
+
+    env.reset_tensors()
+    generator = torch.Generator().manual_seed(4)
+    worst = 0.0
+    for _ in range(6):
+        action = torch.rand(1, 9, generator=generator) * 2 - 1
+        action[0, 8] = -1.0
+        env.step_tensors(action)
+        worst = max(worst, float(env.sim.frame_error.numpy().max()))
+    values["frame_error_max_deg"] = worst
+
+    env.reset_tensors()
+    tips = []
+    for _ in range(6):
+        play(env, [[0.0, 0.0, 0.7] + [0.0] * 5 + [-1.0]])
+        tips.append(env.sim.effectors.numpy()[0, 0].tolist())
+    angle = math.radians(31.5)
+    radius = 49.0 / angle
+    values["bending_tip_y_per_action_mm"] = [round(t[1], 2) for t in tips]
+    values["bending_tip_rise_per_action_mm"] = [round(t[2] + 120.0, 2) for t in tips]
+    values["bending_estimate_y_rise_mm"] = [radius * (1 - math.cos(angle)) + 68.0 * math.sin(angle),
+                                            120.0 - (3.0 + radius * math.sin(angle) + 68.0 * math.cos(angle))]
+
+    env.reset_tensors()
+    out = play(env, SQUEEZE_GRASP)
+    values["grasp_nodes"] = [o["contact"].item() for o in out]
+    values["grasp_centroids_mm"] = np.round(env.sim.contact_centroid.numpy()[0], 2).tolist()
+    start = out[-1]["bar_angle"].item()
+    out = play(env, [squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3)])
+    values["friction_turn_nodes"] = [o["contact"].item() for o in out]
+    values["friction_turn_deg"] = out[-1]["bar_angle"].item() - start
+
+    env.reset_tensors()
+    node = play(env, SQUEEZE_GRASP)[-1]["contact"].item()
+    table = expert_table()
+    trace = []
+    for step in range(8):
+        out = env.step_tensors(table[node, 0, step // 2][None])
+        trace.append({"node": out["contact"].item(), "base_mm": float(env.sim.command.numpy()[0, 8]),
+                      "sensor_distance_mm": round(float(env.sim.sensor_distance.numpy()[0].min()), 1)})
+    values["expert_start_node"] = node
+    values["expert_trace"] = trace
+
+    sim = RodManipulatorSim(4)
+    mass, mu, g, duration = 0.2, 0.7, 9.81, 0.5
+    ratios = np.array([0.5, 0.9, 1.2, 1.5])
+    force = np.zeros((4, 3), dtype=np.float32)
+    force[:, 0] = ratios * mu * mass * g
+    sim.bar_force.assign(force)
+    start_x = sim.bar_markers.numpy()[:, 1, 0].copy()
+    hold = wp.array(np.tile(np.array([0.0] * 9, dtype=np.float32), (4, 1)), dtype=float)
+    for _ in range(round(duration / (sim.params.dt * sim.params.substeps))):
+        sim.step(hold)
+    moved = (sim.bar_markers.numpy()[:, 1, 0] - start_x) * 1e-3
+    values["friction_push_ratios"] = ratios.tolist()
+    values["friction_displacement_mm"] = (moved * 1e3).round(4).tolist()
+    values["friction_mu_recovered"] = ((ratios[2:] * mu * g - 2 * moved[2:] / duration**2) / g).round(4).tolist()
+
+    turn = RodManipulatorEnv(1, seed=0)
+    turn.reset_tensors(goal=torch.tensor([12.0]))
+    turn.sim.place_bar(turn.sim.bar_markers.numpy()[:, 1], np.array([-10.0]))
+    turn.sim.relax(0)
+    values["rigid_turn_tot_ang_deg"] = float(turn.sim.bar_angle.numpy()[0])
+    out = turn.step_tensors(torch.tensor([REST]))
+    values["rigid_turn_terminated"] = bool(out["terminated"].item())
+
+    for contact in (True, False):
+        floor = RodManipulatorSim(1, params=RodManipulatorParams(finger1_floor_contact=contact))
+        floor.place_bar(np.array([[0.0, 150.0, -142.5]]), np.array([0.0]))
+        down = wp.array(np.array([[0.0] * 8 + [-40.0]], dtype=np.float32), dtype=float)
+        for _ in range(3):
+            floor.step(down)
+        values[f"floor_tips_z_mm_{'both' if contact else 'reference'}"] = floor.effectors.numpy()[0, [0, 3], 2].tolist()
+
+    generator = torch.Generator().manual_seed(9)
+    actions = [torch.rand(2, 9, generator=generator) * 2 - 1 for _ in range(5)]
+    runs = []
+    for _ in range(2):
+        twin = RodManipulatorEnv(2, seed=5)
+        twin.reset_tensors()
+        runs.append(torch.stack([twin.step_tensors(a)["observation"] for a in actions]))
+    values["cpu_rerun_bitwise_equal"] = bool(torch.equal(runs[0], runs[1]))
+
+    if config.calibration:
+        from cgraph_envs.rod_manipulator.calibration import reference_tip_compliance
+
+        measured = stiffness.newton_compliances(RodManipulatorParams())
+        values["calibration"] = {case: {"fem": reference_tip_compliance(case), "newton": value,
+                                        "ratio": value / reference_tip_compliance(case)}
+                                 for case, value in measured.items()}
+
+    if config.stress_worlds > 0:
+        stress = RodManipulatorEnv(config.stress_worlds, seed=0)
+        generator = torch.Generator().manual_seed(1)
+        td = stress.reset()
+        diverged, worst = 0, {}
+        for _ in range(config.stress_steps):
+            td["action"] = torch.rand(config.stress_worlds, 9, generator=generator) * 2 - 1
+            out, td = stress.step_and_maybe_reset(td)
+            diverged += int(out["next", "diverged"].sum())
+            for kind, gap in contact_violations(stress.sim).items():
+                worst[kind] = min(worst.get(kind, 0.0), gap)
+        values["stress_env_steps"] = config.stress_worlds * config.stress_steps
+        values["stress_diverged"] = diverged
+        values["stress_worst_violation_mm"] = worst
+
+    for name, value in values.items():
+        print(f"{name}: {value}")
+    if config.output is not None:
+        config.output.parent.mkdir(parents=True, exist_ok=True)
+        config.output.write_text(json.dumps(values, indent=2))
+    return values
+
+
+if __name__ == "__main__":
+    main(tyro.cli(CheckConfig))
