@@ -48,6 +48,9 @@ class CheckConfig:
     """worlds of the random-action stress run (0: none)"""
     stress_steps: int = 90
     """actions of the stress run"""
+    solver_study: bool = False
+    """also measure how the solver settings shape the response: the finger-weight sag, and per action the bending
+    and the loaded-tip responses for damping 0.1 / 0.3 / 0.5 s at 5 iterations and for 40 iterations"""
     output: Path | None = None
     """JSON file for the measured values (default: print only)"""
 
@@ -86,6 +89,38 @@ def contact_violations(sim: RodManipulatorSim) -> dict[str, float]:
         kind = "-".join(sorted((names[role[shape0[i]]], names[role[shape1[i]]])))
         worst[kind] = min(worst.get(kind, 0.0), float(gap[i]))
     return worst
+
+
+def solver_study() -> dict[str, object]:
+    """Responses that depend on the VBD iterations and the joint damping (docs, "Solver settings")."""
+    study: dict[str, object] = {}
+    for iterations in (5, 20):
+        sim = RodManipulatorSim(1, params=RodManipulatorParams(finger_weight=True, iterations=iterations))
+        sim.step(wp.array(np.array([REST], dtype=np.float32), dtype=float))
+        for _ in range(9):
+            sim.step(wp.array(np.array([REST], dtype=np.float32), dtype=float))
+        study[f"finger_weight_tip_sag_mm_{iterations}_iterations"] = float(-120.0 - sim.effectors.numpy()[0, 0, 2])
+    bend = wp.array(np.array([[0.0, 0.0, 31.5] + [0.0] * 6], dtype=np.float32), dtype=float)
+    for damping, iterations in ((0.1, 5), (0.3, 5), (0.5, 5), (0.3, 40)):
+        params = RodManipulatorParams(rayleigh_stiffness=damping, iterations=iterations)
+        sim = RodManipulatorSim(1, params=params)
+        bending = []
+        for _ in range(8):
+            sim.step(bend)
+            bending.append(round(float(sim.effectors.numpy()[0, 0, 1]), 2))
+        loaded = RodManipulatorSim(1, params=RodManipulatorParams(
+            rayleigh_stiffness=damping, iterations=iterations, drive_mid_frames=False, drive_tip_frames=False,
+            tip_load_stiffness=10.0))
+        offset = np.zeros((1, 2, 3))
+        offset[0, 0, 1] = 10.0
+        loaded.move_tip_anchors(offset)
+        load = []
+        for _ in range(20):
+            loaded.step(wp.zeros((1, 9), dtype=float))
+            load.append(round(float(loaded.effectors.numpy()[0, 0, 1]), 3))
+        study[f"bend_tip_y_mm_damping_{damping}_iterations_{iterations}"] = bending
+        study[f"loaded_tip_y_mm_damping_{damping}_iterations_{iterations}"] = load
+    return study
 
 
 def main(config: CheckConfig) -> dict:
@@ -204,6 +239,9 @@ def main(config: CheckConfig) -> dict:
         values["stress_env_steps"] = config.stress_worlds * config.stress_steps
         values["stress_diverged"] = diverged
         values["stress_worst_violation_mm"] = worst
+
+    if config.solver_study:
+        values.update(solver_study())
 
     for name, value in values.items():
         print(f"{name}: {value}")
