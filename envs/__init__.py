@@ -48,6 +48,7 @@ if ROD_MANIPULATOR_ID not in gym.registry:
 
 TASKS: dict[str, str] = {
     "cart_stem_contact": "cgraph_envs.cart_stem_contact.graph_task:make_task",
+    "rod_manipulator": "cgraph_envs.rod_manipulator.graph_task:make_task",
 }
 """Graph tasks by name (``--task``): ``"module:function"`` of each environment's ``make_task() -> GraphTask``."""
 
