@@ -106,6 +106,7 @@ __all__ = [
     "mesh_volume",
     "nodes_in_box",
     "reduction_matrix",
+    "PRODUCTION_COMPLIANCE",
     "reference_tip_compliance",
     "revolved_tet_mesh",
     "stiffness_matrix",
@@ -799,6 +800,17 @@ def case_compliance(case: str, resolution: MeshResolution = PRODUCTION, *, force
     else:
         displacement = translation[spec.measure]
     return float(displacement @ direction) / magnitude * MILLINEWTONS_PER_NEWTON
+
+
+PRODUCTION_COMPLIANCE: dict[str, float] = {
+    "clamped_tip_force": 27.7378,
+    "guided_mid_distal": 4.4442,
+    "guided_mid_proximal": 0.5878,
+    "guided_mid_tip_distal": 0.8980,
+}
+"""The production mesh's compliances [mm/N] of the cases the rod fingers are calibrated on, as
+:func:`reference_tip_compliance` computed them (2026-12-16; a heavy test recomputes them): the calibration test reads
+these instead of solving the 69,021-dof FEM (about a minute and 3 GB) in every test run."""
 
 
 @functools.cache

@@ -115,3 +115,10 @@ def test_finger_mesh_convergence():
     production = fem.reference_tip_compliance("clamped_tip_force")
     fine = fem.case_compliance("clamped_tip_force", fem.FINE)
     assert production == pytest.approx(fine, rel=0.01)
+
+
+@pytest.mark.heavy
+def test_stored_production_compliances_are_the_solvers():
+    """The production values the calibration test reads are what the FEM computes (to their four digits)."""
+    for case, stored in fem.PRODUCTION_COMPLIANCE.items():
+        assert fem.reference_tip_compliance(case) == pytest.approx(stored, rel=2e-4), case
