@@ -9,6 +9,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``sac-sb3`` | ``train_sac.py --preset sb3`` (the reference's SB3 run: batch 200, 5 updates per env step) | |
 | ``sac-sb3-terminal`` | ``train_sac.py --preset sb3 --timeouts-terminal`` | |
 | ``sac-sb3-defaults`` | ``train_sac.py --preset sb3-defaults`` (SB3's own defaults, in the kit) | |
+| ``sac-no-distance`` | ``sac`` with ``--env.options distance_term=false`` (no distance term in the reward) | |
 | ``sb3`` | ``train_sb3_sac.py`` (Stable-Baselines3's SAC itself on the Gymnasium face) | the task's ``gym_id`` |
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
@@ -72,7 +73,8 @@ class Method:
     family: Literal["sac", "graph"]
     """SAC baselines (one-node, capped at the task's sac_total_frames) or graph agents (total_frames)"""
     needs: tuple[str, str] | None = None
-    """(role, agent) the task must offer: ("internal", "qp"), ("external", "expert")"""
+    """(role, agent) the task must offer: ("internal", "qp"), ("external", "expert"); or ("env_option", name): an
+    env option the task must have"""
 
     @property
     def recipe(self) -> str:
@@ -90,6 +92,9 @@ METHODS = {
     "sac-sb3-terminal": Method("recipes/train_sac.py", ("--preset", "sb3", "--timeouts-terminal"),
                                "SAC (SB3 settings, terminal time-outs)", "sac"),
     "sac-sb3-defaults": Method("recipes/train_sac.py", ("--preset", "sb3-defaults"), "SAC (SB3 defaults)", "sac"),
+    "sac-no-distance": Method("recipes/train_sac.py", ("--preset", "same-settings", "--env.options",
+                                                       "distance_term=false"),
+                              "SAC (no distance term)", "sac", ("env_option", "distance_term")),
     "sb3": Method("recipes/train_sb3_sac.py", (), "Stable-Baselines3 SAC", "sac"),
     "graph": Method("recipes/train_graph.py", ("--internal", "sac", "--external", "sac"), "graph (SAC internal)",
                     "graph"),
@@ -97,8 +102,8 @@ METHODS = {
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
 }
-MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sb3", "graph", "graph-qp",
-                     "graph-expert"]
+MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
+                     "graph-qp", "graph-expert"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a
@@ -128,7 +133,11 @@ def available_methods(task) -> dict[str, str | None]:
     why = {}
     for name, method in METHODS.items():
         reason = None
-        if method.needs is not None:
+        if method.needs is not None and method.needs[0] == "env_option":
+            options = [field.name for field in dataclasses.fields(task.env_options)] if task.env_options else []
+            if method.needs[1] not in options:
+                reason = f"task {task.name!r} has no env option {method.needs[1]!r} (its options: {options})"
+        elif method.needs is not None:
             role, agent = method.needs
             offers = task.internal_agents if role == "internal" else task.external_agents
             if agent not in offers:
@@ -181,7 +190,7 @@ def parse_frames(items: list[str], caps: dict[str, int]) -> dict[str, int]:
 def method_args(task: str, method: str, seeds: list[int], *, frames: int, device: str = "cpu",
                 num_cells: int | None = None, depth: int | None = None, eval_episodes: int | None = None,
                 eval_interval: int | None = None, checkpoint_interval: int | None = None,
-                updates_per_frame: float | None = None) -> tuple[str, tuple[str, ...]]:
+                updates_per_frame: float | None = None, num_envs: int | None = None) -> tuple[str, tuple[str, ...]]:
     """The recipe and flags of one run of ``method`` (``seeds``: one seed, or the stacked seeds of a SAC process).
     A None setting keeps the recipe's (or preset's) own value."""
     spec = METHODS[method]
@@ -193,6 +202,8 @@ def method_args(task: str, method: str, seeds: list[int], *, frames: int, device
         if updates_per_frame is not None:
             raise ConfigError("method sb3 (Stable-Baselines3) has no --optim.updates-per-frame: its ratio is "
                               "--sac.gradient-steps / --sac.train-freq")
+        if num_envs is not None:
+            raise ConfigError("method sb3 (Stable-Baselines3) trains on one environment: no --num-envs")
         if num_cells is not None or depth is not None:
             args += ["--sac.net-arch", *[str(num_cells or 256)] * (depth or 2)]
     else:
@@ -202,7 +213,8 @@ def method_args(task: str, method: str, seeds: list[int], *, frames: int, device
             args += ["--network.depth", str(depth)]
         if updates_per_frame is not None:
             args += ["--optim.updates-per-frame", repr(float(updates_per_frame))]
-    for flag, value in (("--env.eval-episodes", eval_episodes), ("--collector.eval-interval", eval_interval),
+    for flag, value in (("--env.num-envs", num_envs), ("--env.eval-episodes", eval_episodes),
+                        ("--collector.eval-interval", eval_interval),
                         ("--logger.checkpoint-interval", checkpoint_interval)):
         if value is not None:
             args += [flag, str(value)]
@@ -237,6 +249,8 @@ class Run:
     """hidden layers of every network (None: each recipe's default, 2; the paper: 3)"""
     eval_episodes: int | None = None
     """evaluation episodes (None: the recipes' 100)"""
+    num_envs: int | None = None
+    """training environments per run (None: the recipes' 8)"""
     eval_interval: int | None = None
     """env steps between evaluations (None: the recipes' 600)"""
     checkpoint_interval: int | None = None
@@ -308,7 +322,7 @@ def make_specs(config: Run) -> list[RunSpec]:
         script, args = method_args(task.name, method, seeds, frames=caps[method], device=config.device,
                                    num_cells=config.num_cells, depth=config.depth,
                                    eval_episodes=config.eval_episodes, eval_interval=config.eval_interval,
-                                   checkpoint_interval=config.checkpoint_interval)
+                                   checkpoint_interval=config.checkpoint_interval, num_envs=config.num_envs)
         folder = run_folder(root, method, seeds)
         specs.append(RunSpec(name=f"{method}/{folder.name}", folder=str(folder), script=script, args=args,
                              cpus=config.cpus_per_run, gpus=config.gpus_per_run, nice=config.nice, repo=str(REPO)))

@@ -76,6 +76,8 @@ class RodManipulatorEnv(EnvBase):
             outputs (this draws goals every step, so its random stream differs from "raise"); "raise": the step raises
             ``RuntimeError`` naming the environments (reset them to go on).
         capture: Replay each action's substeps as a CUDA graph (``None``: on CUDA devices; never on the CPU).
+        distance_term: Whether the reward has the reference's distance term reward_dist / 4 (``False``: the reward
+            is 3 reward_ang alone; :func:`~cgraph_envs.rod_manipulator.task.compute_reward`).
 
     Raises:
         ValueError: A bad argument (non-positive sizes, unknown policy).
@@ -96,6 +98,7 @@ class RodManipulatorEnv(EnvBase):
         seed: int | None = None,
         on_diverged: Literal["reset", "raise"] = "reset",
         capture: bool | None = None,
+        distance_term: bool = True,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -110,6 +113,7 @@ class RodManipulatorEnv(EnvBase):
         self.num_envs = num_envs
         self.max_episode_steps = max_episode_steps
         self.on_diverged = on_diverged
+        self.distance_term = bool(distance_term)
 
         import warp as wp  # imported here so that `import cgraph_envs` stays cheap
 
@@ -287,7 +291,8 @@ class RodManipulatorEnv(EnvBase):
             "diverged": diverged.clone(),
         }
         if after_step:
-            reward = compute_reward(bar_angle, self._goal, self._view("sensor_distance").reshape(self.num_envs, 2))
+            reward = compute_reward(bar_angle, self._goal, self._view("sensor_distance").reshape(self.num_envs, 2),
+                                    distance_term=self.distance_term)
             out["reward"] = reward.unsqueeze(-1)
             out["terminated"] = success.clone()
             out["truncated"] = (self._steps >= self.max_episode_steps).unsqueeze(-1) | diverged

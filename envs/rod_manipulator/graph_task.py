@@ -10,6 +10,7 @@ trajectories, played from the node and the direction (toward the goal) at their 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 
 import torch
 
@@ -18,13 +19,26 @@ from cgraph_trl.modules.selector import LabelSelector
 from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
+from .task import SUCCESS_TOLERANCE, Z_SCALE
 
-__all__ = ["RodManipulatorOptions", "make_task"]
+__all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
+           "turning_phases"]
 
 NEIGHBOURS = ((0, 4), (1, 4), (2,), (3, 2), (4,))
 NODE_NAMES = ("none", "cross_f1_top", "nocross_f1_top", "cross_f2_top", "nocross_f2_top")
 GOAL_CLASSES = ((0.0, 90.0), (90.0, 180.0), (180.0, 270.0), (270.0, 360.0))
 """Goal ranges [deg] of the per-class success rates; the last one is beyond any single grasp's turn."""
+SINGLE_GRASP_ROTATION = 206.5
+"""The largest bar rotation [deg] one grasp gave on this simulator: the checks' squeeze grasp, then a scripted turn
+(the fingers' lower ends led round a circle about the bar centre) until the bar stopped following, over a grid of 30
+leads and radii (``python recipes/measure_rod_single_grasp.py``, 2026-12-17, CPU; ``docs/bench/
+rod_manipulator_single_grasp.json``). Goals from this plus the 5-degree tolerance up need more than one grasp."""
+BAR_HALF_HEIGHT = 10.0
+"""Half the bar's 20 mm height [mm]: its top face lies this far above the observed bar centre."""
+LIFT_CLEARANCE = 1.0
+"""A finger is lifted when its tip effector is this far [mm] above the bar's top face."""
+TURN_THRESHOLD = 10.0
+"""A contact phase (between two lifts) turns the bar when tot_ang changes by at least this [deg] across it."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,10 +48,13 @@ class RodManipulatorOptions:
     reference_floor_grouping: bool = False
     """the reference's collision groups: the floor does not collide with finger 1
     (docs/envs/rod_manipulator.md#collision-groups)"""
+    distance_term: bool = True
+    """the reward's distance term reward_dist / 4 (the reference's reward has it; false: 3 reward_ang alone)"""
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
-             features: frozenset[str] = frozenset(), reference_floor_grouping: bool = False):
+             features: frozenset[str] = frozenset(), reference_floor_grouping: bool = False,
+             distance_term: bool = True):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
     a diverged world inside the step."""
     from .env import RodManipulatorEnv
@@ -47,7 +64,8 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
     if unknown:
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
     params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping)
-    return RodManipulatorEnv(num_envs, device=device, seed=seed, params=params, on_diverged="reset")
+    return RodManipulatorEnv(num_envs, device=device, seed=seed, params=params, on_diverged="reset",
+                             distance_term=distance_term)
 
 
 def contact_selector(env) -> LabelSelector:
@@ -65,6 +83,92 @@ def goal_classes(observation: torch.Tensor) -> dict[str, torch.Tensor]:
     """The goal's range (read from the observation at reset, its last entry [deg])."""
     goal = observation[:, 22]
     return {f"{low:.0f}-{high:.0f}": (goal >= low) & (goal < high) for low, high in GOAL_CLASSES}
+
+
+def _episode_states(episodes: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every episode's observations before each action and after its last one, [E, T + 1, 23], and the mask of the
+    states that belong to it (the first length + 1; the trace of a finished episode goes on in lock-step)."""
+    observation = episodes["observation"]
+    length = episodes["length"].long()
+    steps = torch.arange(observation.shape[1] + 1)
+    states = torch.cat([observation, observation[:, -1:]], dim=1).clone()
+    states[torch.arange(len(length)), length] = episodes["final_observation"]
+    return states, steps[None] <= length[:, None]
+
+
+def turning_phases(states: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Contact phases that turned the bar, per episode [E] (int64).
+
+    A state is *lifted* when both fingers' tip effectors are more than ``LIFT_CLEARANCE`` above the bar's top face
+    (the fingers are clear of the bar: at rest, and in the lift of every expert trajectory). A contact phase is a run
+    of states that are not lifted, between the lifted (or first / last) states around it; it turns the bar when
+    tot_ang differs by at least ``TURN_THRESHOLD`` between those two states. Read from observations alone, so it
+    applies to any agent (the SAC baseline has no contact nodes in its trace).
+
+    Args:
+        states: Observations [E, S, 23] (``_episode_states``).
+        valid: The episode's states [E, S] (a prefix).
+    """
+    z = states[..., [2, 11]] * Z_SCALE
+    top = states[..., 20:21] * Z_SCALE + BAR_HALF_HEIGHT
+    lifted = (z > top + LIFT_CLEARANCE).all(-1) | ~valid
+    angle = states[..., 21]
+    count = torch.zeros(states.shape[0], dtype=torch.long)
+    last = valid.sum(-1) - 1
+    opened = angle[:, 0].clone()  # tot_ang where the current phase began (the lifted state before it)
+    in_phase = ~lifted[:, 0]
+    for step in range(1, states.shape[1]):
+        starting = ~in_phase & ~lifted[:, step]
+        opened = torch.where(starting, angle[:, step - 1], opened)
+        in_phase = in_phase | starting
+        ending = in_phase & (lifted[:, step] | (last == step))
+        count += (ending & ((angle[:, step] - opened).abs() >= TURN_THRESHOLD)).long()
+        in_phase = in_phase & ~ending
+    return count
+
+
+def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
+    """The task's evaluation quantities (``eval/<name>``), from the rollout trace.
+
+    ``abs_error`` and ``abs_error/<class>``: mean |goal - final tot_ang| [deg], overall and per goal class;
+    ``angle_reached``: mean over episodes of the largest |tot_ang| reached, ``angle_reached_max`` the largest of all;
+    ``options_per_episode`` / ``options_per_solved_episode``: options started (rising edges of ``in_option``);
+    ``reconfigurations_per_episode`` / ``..._per_solved_episode``: contact phases that turned the bar, minus one
+    (:func:`turning_phases`: a grasp that turned the bar, both fingers lifted clear, another grasp that turned it);
+    ``success_beyond_single_grasp``: the success rate on goals of at least ``SINGLE_GRASP_ROTATION`` + 5 degrees.
+    Rates over an empty set are left out (TensorBoard takes finite numbers only).
+    """
+    states, valid = _episode_states(episodes)
+    goal = episodes["observation"][:, 0, 22]
+    final = episodes["final_observation"][:, 21]
+    error = (goal - final).abs()
+    solved = episodes["success"].bool()
+    out = {"abs_error": float(error.mean())}
+    for name, mask in goal_classes(episodes["observation"][:, 0]).items():
+        if bool(mask.any()):
+            out[f"abs_error/{name}"] = float(error[mask].mean())
+    reached = torch.where(valid, states[..., 21].abs(), 0.0).amax(-1)
+    out.update(angle_reached=float(reached.mean()), angle_reached_max=float(reached.max()))
+    in_option = episodes["in_option"].bool() & valid[:, :-1]
+    previous = torch.cat([torch.zeros_like(in_option[:, :1]), in_option[:, :-1]], dim=1)
+    options = (in_option & ~previous).sum(-1).float()
+    reconfigurations = (turning_phases(states, valid) - 1).clamp(min=0).float()
+    out.update(options_per_episode=float(options.mean()),
+               reconfigurations_per_episode=float(reconfigurations.mean()))
+    if bool(solved.any()):
+        out.update(options_per_solved_episode=float(options[solved].mean()),
+                   reconfigurations_per_solved_episode=float(reconfigurations[solved].mean()))
+    beyond = goal >= SINGLE_GRASP_ROTATION + SUCCESS_TOLERANCE
+    if bool(beyond.any()):
+        out["success_beyond_single_grasp"] = float(solved[beyond].float().mean())
+    return out
+
+
+METRIC_NAMES = ("abs_error", *(f"abs_error/{low:.0f}-{high:.0f}" for low, high in GOAL_CLASSES), "angle_reached",
+                "angle_reached_max", "options_per_episode", "options_per_solved_episode",
+                "reconfigurations_per_episode", "reconfigurations_per_solved_episode",
+                "success_beyond_single_grasp")
+"""The names :func:`episode_metrics` returns (TensorBoard's first screen charts them)."""
 
 
 def episode_positions(observation: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -87,6 +191,8 @@ def make_task() -> GraphTask:
                                               description="the reference's expert reconfiguration trajectories")},
         goal_classes=goal_classes,
         showcase_classes=("270-360",),
+        episode_metrics=episode_metrics,
+        metric_names=METRIC_NAMES,
         episode_positions=episode_positions,
         positions_label="angle [deg]",
         env_options=RodManipulatorOptions,

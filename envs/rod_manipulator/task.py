@@ -90,8 +90,9 @@ def action_to_target(action: torch.Tensor, *, num_envs: int) -> torch.Tensor:
     return torch.cat([MAX_FRAME_ANGLE * action[:, :8], -BASE_HALF_RANGE * action[:, 8:] - BASE_HALF_RANGE], dim=-1)
 
 
-def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance: torch.Tensor) -> torch.Tensor:
-    """The reference's reward 3 reward_ang + reward_dist / 4.
+def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance: torch.Tensor, *,
+                   distance_term: bool = True) -> torch.Tensor:
+    """The reference's reward 3 reward_ang + reward_dist / 4 (``distance_term=False``: 3 reward_ang alone).
 
     reward_ang = -|goal - tot_ang| / |goal|; reward_dist = sum over the fingers of min(0, (30 - d_f) / 30), d_f the
     smallest distance from finger f's sensors to the bar axis.
@@ -101,10 +102,16 @@ def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance:
         goal: Goal angle [deg], shape [num_envs] (never 0: goals are drawn in [1, 359]).
         sensor_distance: d_f [mm], shape [num_envs, 2].
 
+    Keyword Args:
+        distance_term: Whether reward_dist is added (the reference's reward has it; without it nothing rewards
+            approaching the bar before it turns).
+
     Returns:
         float32 [num_envs].
     """
     reward_ang = -(goal - bar_angle).abs() / goal.abs()
+    if not distance_term:
+        return (3.0 * reward_ang).float()
     reward_dist = torch.clamp((SENSOR_REACH - sensor_distance) / SENSOR_REACH, max=0.0).sum(dim=-1)
     return (3.0 * reward_ang + 0.25 * reward_dist).float()
 
