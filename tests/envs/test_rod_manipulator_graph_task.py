@@ -16,7 +16,8 @@ def test_task_describes_the_reference_graph():
     assert task.neighbours == ((0, 4), (1, 4), (2,), (3, 2), (4,)) and task.num_nodes == 5
     assert set(task.selectors) == {"contact"} and task.selector_label_key == "contact"
     assert set(task.external_agents) == {"expert"} and task.gym_id == "cgraph/RodManipulator-v0"
-    assert parse_env_options(task, {"reference_floor_grouping": "true"}) == {"reference_floor_grouping": True}
+    assert parse_env_options(task, {"reference_floor_grouping": "true", "distance_term": "false"}) == {
+        "reference_floor_grouping": True, "distance_term": False}
 
 
 def test_env_selector_and_expert_work_together():

@@ -148,6 +148,7 @@ def test_method_availability_follows_the_task_offers():
         name = "fake"
         internal_agents: dict = {}
         external_agents = {"expert": None}
+        env_options = None
         gym_id = None
 
         @staticmethod
