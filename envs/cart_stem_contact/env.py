@@ -16,7 +16,6 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import secrets
 from typing import Any, Literal
 
@@ -28,6 +27,7 @@ from torchrl.envs import EnvBase
 
 from cgraph_trl.checkpoint import restore_generator
 
+from ..warp_torch import WarpTorchBridge, import_warp
 from .render import render_frame
 from .task import (
     FIRST_LAGGED_GOAL_X,
@@ -118,14 +118,11 @@ class CartStemContactEnv(EnvBase):
         self.linearisation = linearisation
         self.on_nonfinite = on_nonfinite
 
-        import warp as wp  # imported here so that `import cgraph_envs` stays cheap
-
-        wp.config.quiet = True  # before the simulator module initialises Warp: no banner in every script
+        import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import CartStemContactSim
 
-        self._wp = wp
         self.sim = CartStemContactSim(num_envs, device=str(device), params=params)
-        self._views: dict[str, tuple[Any, torch.Tensor]] = {}
+        self._warp = WarpTorchBridge(self.sim, device)
         self._generator = torch.Generator(device=device)
         self._x_goal = torch.zeros(num_envs, device=device)
         self._max_move = torch.ones(num_envs, device=device)
@@ -162,29 +159,6 @@ class CartStemContactEnv(EnvBase):
         """Reseed the env's generator and restart the goal-lag chain, so a seed fixes the whole episode sequence."""
         self._generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
         self._lagged_goal_x.fill_(FIRST_LAGGED_GOAL_X)
-
-    # ------------------------------------------------------------------------------------------ Warp <-> torch glue
-    def _view(self, name: str) -> torch.Tensor:
-        """Zero-copy torch view of the simulator array ``name`` (re-wrapped only if the sim replaced the array)."""
-        array = getattr(self.sim, name)
-        cached = self._views.get(name)
-        if cached is None or cached[0] is not array:
-            cached = (array, self._wp.to_torch(array, requires_grad=False))
-            self._views[name] = cached
-        return cached[1]
-
-    def _to_warp(self, tensor: torch.Tensor, like: str) -> Any:
-        """Wrap ``tensor`` (contiguous, on the env device) as a Warp array of the same dtype as ``sim.<like>``."""
-        return self._wp.from_torch(tensor.contiguous(), dtype=getattr(self.sim, like).dtype)
-
-    def _mask_to_warp(self, mask: torch.Tensor) -> Any:
-        return self._wp.from_torch(mask.to(torch.int32).contiguous(), dtype=self._wp.int32)
-
-    def _warp_stream(self) -> contextlib.AbstractContextManager:
-        """Launch Warp work on torch's current stream, so tensors freed by torch are not reused too early."""
-        if self.device.type != "cuda":
-            return contextlib.nullcontext()
-        return self._wp.ScopedStream(self._wp.stream_from_torch(torch.cuda.current_stream(self.device)))
 
     # -------------------------------------------------------------------------------------------- tensor interface
     def reset_tensors(
@@ -231,10 +205,10 @@ class CartStemContactEnv(EnvBase):
                              f"{list(action.shape)}")
         action = action.to(self.device)
         command = action_to_command(action, self._max_move)
-        with self._warp_stream():
-            self.sim.step(self._to_warp(command, "base_x"))
+        with self._warp.stream():
+            self.sim.step(self._warp.to_warp(command, "base_x"))
         self._steps += 1
-        nonfinite = self._view("nonfinite").reshape(self.num_envs) != 0
+        nonfinite = self._warp.view("nonfinite").reshape(self.num_envs) != 0
         if self.on_nonfinite == "raise":
             if bool(nonfinite.any()):
                 bad = torch.nonzero(nonfinite).flatten().tolist()
@@ -271,9 +245,9 @@ class CartStemContactEnv(EnvBase):
                 raise ValueError(f"reset needs x_left < x_right; pinned values break it for environment(s) "
                                  f"{torch.nonzero(crossed).flatten().tolist()}")
         obstacle_x = torch.stack([sample.x_left, sample.x_right], dim=-1)
-        with self._warp_stream():
-            self.sim.reset(self._to_warp(sample.x_cart, "base_x"), self._to_warp(obstacle_x, "obstacle_x"),
-                           self._mask_to_warp(mask))
+        with self._warp.stream():
+            self.sim.reset(self._warp.to_warp(sample.x_cart, "base_x"), self._warp.to_warp(obstacle_x, "obstacle_x"),
+                           self._warp.mask(mask))
         self._x_goal = torch.where(mask, sample.x_goal, self._x_goal)
         self._max_move = torch.where(mask, sample.max_move, self._max_move)
         self._steps = torch.where(mask, 0, self._steps)
@@ -287,15 +261,15 @@ class CartStemContactEnv(EnvBase):
         are all False, as TorchRL requires.
         """
         if self.linearisation:
-            with self._warp_stream():
+            with self._warp.stream():
                 self.sim.compute_tip_sensitivity()
-        nodes = self._view("nodes").reshape(self.num_envs, -1, 2)
-        obstacle_x = self._view("obstacle_x").reshape(self.num_envs, 2)
+        nodes = self._warp.view("nodes").reshape(self.num_envs, -1, 2)
+        obstacle_x = self._warp.view("obstacle_x").reshape(self.num_envs, 2)
         tip = nodes[:, -1].clone()
-        observation = make_observation(self._view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
+        observation = make_observation(self._warp.view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
         out = {
             "observation": observation,
-            "contact": self._view("contact").reshape(-1).to(torch.int64),
+            "contact": self._warp.view("contact").reshape(-1).to(torch.int64),
             "config_rule": config_rule(observation, half_diagonal=self.sim.params.obstacle_half_diagonal),
             "tip": tip,
             "success": compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
@@ -310,7 +284,7 @@ class CartStemContactEnv(EnvBase):
             out["terminated"] = out["truncated"] = torch.zeros_like(nonfinite)
         out["done"] = out["terminated"] | out["truncated"]
         if self.linearisation:
-            out["tip_sensitivity"] = self._view("tip_sensitivity").reshape(-1, 1).clone()
+            out["tip_sensitivity"] = self._warp.view("tip_sensitivity").reshape(-1, 1).clone()
         if self.on_nonfinite == "reset":
             out["nonfinite"] = nonfinite
         return out
@@ -340,8 +314,8 @@ class CartStemContactEnv(EnvBase):
             mask: Which environments to restore, bool [num_envs]; the others keep every bit.
         """
         mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
-        with self._warp_stream():
-            self.sim.restore_state(state["sim"], self._mask_to_warp(mask))
+        with self._warp.stream():
+            self.sim.restore_state(state["sim"], self._warp.mask(mask))
         self._x_goal = torch.where(mask, state["x_goal"], self._x_goal)
         self._max_move = torch.where(mask, state["max_move"], self._max_move)
         self._steps = torch.where(mask, state["steps"], self._steps)
@@ -358,7 +332,7 @@ class CartStemContactEnv(EnvBase):
 
     def beam_nodes(self) -> torch.Tensor:
         """Beam centreline of every environment, (x, z) in cm from the base (row 0) to the tip: a copy, [N, K, 2]."""
-        return self._view("nodes").reshape(self.num_envs, -1, 2).clone()
+        return self._warp.view("nodes").reshape(self.num_envs, -1, 2).clone()
 
     def render(self, env_index: int = 0, *, width: int = 480, height: int = 480) -> np.ndarray:
         """RGB picture of one environment (see :func:`~cgraph_envs.cart_stem_contact.render.render_frame`).
@@ -377,9 +351,9 @@ class CartStemContactEnv(EnvBase):
         """
         if not 0 <= env_index < self.num_envs:
             raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
-        nodes = self._view("nodes").reshape(self.num_envs, -1, 2)[env_index].cpu().numpy().copy()
-        obstacle_x = self._view("obstacle_x").reshape(self.num_envs, 2)[env_index].cpu().numpy()
-        contact = int(self._view("contact").reshape(-1)[env_index])
+        nodes = self._warp.view("nodes").reshape(self.num_envs, -1, 2)[env_index].cpu().numpy().copy()
+        obstacle_x = self._warp.view("obstacle_x").reshape(self.num_envs, 2)[env_index].cpu().numpy()
+        contact = int(self._warp.view("contact").reshape(-1)[env_index])
         contacts = None
         if contact in (0, 2):
             side = 1.0 if contact == 0 else -1.0

@@ -16,7 +16,6 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import secrets
 from typing import Any, Literal
 
@@ -26,6 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from ..warp_torch import WarpTorchBridge, import_warp, warp_stream
 from .task import (
     ACTION_DIM,
     OBSERVATION_DIM,
@@ -115,15 +115,12 @@ class RodManipulatorEnv(EnvBase):
         self.on_diverged = on_diverged
         self.distance_term = bool(distance_term)
 
-        import warp as wp  # imported here so that `import cgraph_envs` stays cheap
-
-        wp.config.quiet = True  # before the simulator module initialises Warp: no banner in every script
+        import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import RodManipulatorSim
 
-        self._wp = wp
-        with self._warp_stream():
+        with warp_stream(device):
             self.sim = RodManipulatorSim(num_envs, device=str(device), params=params, capture=capture)
-        self._views: dict[str, tuple[Any, torch.Tensor]] = {}
+        self._warp = WarpTorchBridge(self.sim, device)
         self._generator = torch.Generator(device=device)
         self._goal = torch.ones(num_envs, device=device)
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
@@ -152,25 +149,6 @@ class RodManipulatorEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         """Reseed the env's generator, so a seed fixes the whole sequence of goals."""
         self._generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
-
-    # ------------------------------------------------------------------------------------------ Warp <-> torch glue
-    def _view(self, name: str) -> torch.Tensor:
-        """Zero-copy torch view of the simulator array ``name`` (its arrays are never rebound)."""
-        cached = self._views.get(name)
-        if cached is None:
-            array = getattr(self.sim, name)
-            cached = (array, self._wp.to_torch(array, requires_grad=False))
-            self._views[name] = cached
-        return cached[1]
-
-    def _mask_to_warp(self, mask: torch.Tensor) -> Any:
-        return self._wp.from_torch(mask.to(torch.int32).contiguous(), dtype=self._wp.int32)
-
-    def _warp_stream(self) -> contextlib.AbstractContextManager:
-        """Launch Warp work on torch's current stream, so tensors freed by torch are not reused too early."""
-        if self.device.type != "cuda":
-            return contextlib.nullcontext()
-        return self._wp.ScopedStream(self._wp.stream_from_torch(torch.cuda.current_stream(self.device)))
 
     # -------------------------------------------------------------------------------------------- tensor interface
     def reset_tensors(self, mask: torch.Tensor | None = None, *,
@@ -214,11 +192,11 @@ class RodManipulatorEnv(EnvBase):
                 the environments); the state is unchanged.
             RuntimeError: With ``on_diverged="raise"``, the simulation of some environments diverged.
         """
-        target = action_to_target(action.to(self.device), num_envs=self.num_envs).contiguous()
-        with self._warp_stream():
-            self.sim.step(self._wp.from_torch(target, dtype=self._wp.float32))
+        target = action_to_target(action.to(self.device), num_envs=self.num_envs)
+        with self._warp.stream():
+            self.sim.step(self._warp.to_warp(target))
         self._steps += 1
-        diverged = (self._view("diverged") != 0).clone()
+        diverged = (self._warp.view("diverged") != 0).clone()
         if self.on_diverged == "raise":
             if bool(diverged.any()):
                 bad = torch.nonzero(diverged).flatten().tolist()
@@ -259,16 +237,15 @@ class RodManipulatorEnv(EnvBase):
         sampled = sample_goal(self._generator, self.num_envs)
         if goal is not None:
             sampled = torch.where(torch.isnan(goal), sampled, goal)
-        with self._warp_stream():
-            self.sim.reset(self._mask_to_warp(mask))
+        with self._warp.stream():
+            self.sim.reset(self._warp.mask(mask))
         self._goal = torch.where(mask, sampled, self._goal)
         self._steps = torch.where(mask, 0, self._steps)
 
     def _observation(self) -> torch.Tensor:
         observation = torch.empty(self.num_envs, OBSERVATION_DIM, dtype=torch.float32, device=self.device)
-        with self._warp_stream():
-            self.sim.write_observation(self._wp.from_torch(self._goal.contiguous(), dtype=self._wp.float32),
-                                       self._wp.from_torch(observation, dtype=self._wp.float32),
+        with self._warp.stream():
+            self.sim.write_observation(self._warp.to_warp(self._goal), self._warp.to_warp(observation),
                                        xy_scale=XY_SCALE, z_scale=Z_SCALE)
         return observation
 
@@ -279,19 +256,19 @@ class RodManipulatorEnv(EnvBase):
         hold at once) or where a diverged simulation is reset, and the ``reward``. After a reset the done flags are
         all False, as TorchRL requires.
         """
-        bar_angle = self._view("bar_angle").to(torch.float32)
+        bar_angle = self._warp.view("bar_angle").to(torch.float32)
         diverged = diverged.reshape(self.num_envs, 1)
         success = compute_success(bar_angle, self._goal).unsqueeze(-1) & ~diverged
         out = {
             "observation": self._observation(),
-            "contact": self._view("contact").to(torch.int64),
+            "contact": self._warp.view("contact").to(torch.int64),
             "bar_angle": bar_angle.unsqueeze(-1),
             "goal": self._goal.unsqueeze(-1).clone(),
             "success": success,
             "diverged": diverged.clone(),
         }
         if after_step:
-            reward = compute_reward(bar_angle, self._goal, self._view("sensor_distance").reshape(self.num_envs, 2),
+            reward = compute_reward(bar_angle, self._goal, self._warp.view("sensor_distance").reshape(self.num_envs, 2),
                                     distance_term=self.distance_term)
             out["reward"] = reward.unsqueeze(-1)
             out["terminated"] = success.clone()
@@ -308,7 +285,7 @@ class RodManipulatorEnv(EnvBase):
         Returns:
             ``{"sim": sim.save_state(), "goal", "steps"}`` (tensors are copies).
         """
-        with self._warp_stream():
+        with self._warp.stream():
             sim_state = self.sim.save_state()
         return {"sim": sim_state, "goal": self._goal.clone(), "steps": self._steps.clone()}
 
@@ -323,10 +300,10 @@ class RodManipulatorEnv(EnvBase):
                 restore is exact (the continuation matches the saved run bit for bit); with one the restored
                 environments' contacts start cold (Newton's contact buffer is shared by all worlds).
         """
-        with self._warp_stream():
+        with self._warp.stream():
             # no mask: every world and the shared contact state, an exact resume; a mask: those worlds only, their
             # contacts starting cold
-            self.sim.restore_state(state["sim"], None if mask is None else self._mask_to_warp(
+            self.sim.restore_state(state["sim"], None if mask is None else self._warp.mask(
                 mask.reshape(self.num_envs).to(self.device, torch.bool)))
         mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
         self._goal = torch.where(mask, state["goal"].to(self.device), self._goal)
@@ -359,7 +336,7 @@ class RodManipulatorEnv(EnvBase):
         if not 0 <= env_index < self.num_envs:
             raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
         centroids = self.sim.contact_centroid.numpy()[env_index]
-        touching = bool(self._view("contact")[env_index] > 0)
+        touching = bool(self._warp.view("contact")[env_index] > 0)
         return render_frame(self.sim.body_poses()[env_index], self.sim.scene_geometry(),
                             goal=float(self._goal[env_index]), contacts=centroids if touching else None, width=width,
                             height=height)

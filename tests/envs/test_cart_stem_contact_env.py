@@ -208,7 +208,7 @@ def test_nonfinite_simulation_raises_by_default_and_resets_on_request():
     for policy in ("raise", "reset"):
         env = CartStemContactEnv(3, seed=0, on_nonfinite=policy)
         td = env.reset()
-        force = env._view("tip_force")  # an external tip load of NaN makes env 1's next action diverge
+        force = env._warp.view("tip_force")  # an external tip load of NaN makes env 1's next action diverge
         force[1] = math.nan
         td["action"] = torch.zeros(3, 1)
         if policy == "raise":
