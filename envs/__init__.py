@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
+from .lazy import lazy_getattr
+
 if TYPE_CHECKING:
     from .cart_stem_contact import CartStemContactEnv
     from .rod_manipulator import RodManipulatorEnv
@@ -73,14 +75,5 @@ def make_task(name: str) -> Any:
     return factory()
 
 
-def __getattr__(name: str) -> Any:
-    """Load environment classes on first use, keeping the package import free of torch and Warp."""
-    if name == "CartStemContactEnv":
-        from .cart_stem_contact.env import CartStemContactEnv
-
-        return CartStemContactEnv
-    if name == "RodManipulatorEnv":
-        from .rod_manipulator.env import RodManipulatorEnv
-
-        return RodManipulatorEnv
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, {"CartStemContactEnv": ".cart_stem_contact.env",
+                                      "RodManipulatorEnv": ".rod_manipulator.env"})

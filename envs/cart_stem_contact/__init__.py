@@ -8,7 +8,9 @@ importing the package pulls in neither TorchRL nor Warp.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from ..lazy import lazy_getattr
 
 if TYPE_CHECKING:
     from .env import CartStemContactEnv
@@ -16,13 +18,4 @@ if TYPE_CHECKING:
 
 __all__ = ["CartStemContactEnv", "CartStemContactGymEnv"]
 
-_LAZY = {"CartStemContactEnv": ".env", "CartStemContactGymEnv": ".gym"}
-
-
-def __getattr__(name: str) -> Any:
-    """Import ``env`` or ``gym`` only when their class is asked for."""
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, {"CartStemContactEnv": ".env", "CartStemContactGymEnv": ".gym"})

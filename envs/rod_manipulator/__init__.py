@@ -10,7 +10,9 @@ sees it). Classes load on first use so that importing the package pulls in neith
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from ..lazy import lazy_getattr
 
 if TYPE_CHECKING:
     from .env import RodManipulatorEnv
@@ -18,13 +20,4 @@ if TYPE_CHECKING:
 
 __all__ = ["RodManipulatorEnv", "RodManipulatorGymEnv"]
 
-_LAZY = {"RodManipulatorEnv": ".env", "RodManipulatorGymEnv": ".gym"}
-
-
-def __getattr__(name: str) -> Any:
-    """Import ``env`` or ``gym`` only when their class is asked for."""
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, {"RodManipulatorEnv": ".env", "RodManipulatorGymEnv": ".gym"})
