@@ -29,6 +29,7 @@ __all__ = [
     "fill_defaults",
     "make_schedule",
     "run_cli",
+    "run_subcommand_cli",
     "sac_settings",
 ]
 
@@ -167,9 +168,28 @@ def run_cli(main: Callable[[ConfigT], Any], config_type: type[ConfigT], *, prog:
     is printed as one line naming the problem, and the process exits with status 2 (no Python traceback)."""
     import tyro
 
-    config = tyro.cli(config_type, prog=prog)
+    _run_reporting_errors(main, tyro.cli(config_type, prog=prog))
+
+
+def run_subcommand_cli(commands: Mapping[str, tuple[type, Callable[[Any], int | None]]], *, prog: str) -> None:
+    """Parses ``<prog> <subcommand> ...`` into the subcommand's config type (tyro) and runs its function, then exits
+    with the status it returns (None: 0); errors as in :func:`run_cli`.
+
+    Args:
+        commands: ``{subcommand: (config type, function)}``, e.g. ``{"run": (Run, launch), "report": (Report,
+            write_report)}``.
+    """
+    import tyro
+
+    config = tyro.extras.subcommand_cli_from_dict({name: kind for name, (kind, _) in commands.items()}, prog=prog)
+    main = next(function for kind, function in commands.values() if isinstance(config, kind))
+    sys.exit(_run_reporting_errors(main, config) or 0)
+
+
+def _run_reporting_errors(main: Callable[[Any], Any], config: Any) -> Any:
+    """``main(config)``; a configuration or checkpoint error becomes one ``error: ...`` line and exit status 2."""
     try:
-        main(config)
+        return main(config)
     except (ConfigError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)

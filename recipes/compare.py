@@ -50,8 +50,8 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
 
+from cgraph_trl.config import run_subcommand_cli
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.evaluation import steps_to_solve
 from cgraph_trl.logging import rolling_mean
@@ -616,13 +616,7 @@ def write_report(config: Report) -> None:
 
 
 def main() -> None:
-    command = tyro.extras.subcommand_cli_from_dict({"run": Run, "report": Report}, prog="compare.py")
-    try:
-        status = launch(command) if isinstance(command, Run) else write_report(command)
-    except ConfigError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(status or 0)
+    run_subcommand_cli({"run": (Run, launch), "report": (Report, write_report)}, prog="compare.py")
 
 
 if __name__ == "__main__":

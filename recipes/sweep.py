@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare import (  # noqa: E402 (the comparison recipe beside this one)
@@ -44,6 +43,7 @@ from compare import (  # noqa: E402 (the comparison recipe beside this one)
     steps_to_reach,
 )
 
+from cgraph_trl.config import run_subcommand_cli  # noqa: E402
 from cgraph_trl.errors import ConfigError  # noqa: E402
 from cgraph_trl.runner import RunSpec, StopRule, latest_run, read_attempts, read_evaluations, run_all  # noqa: E402
 
@@ -251,13 +251,7 @@ def write_report(config: Report) -> None:
 
 
 def main() -> None:
-    command = tyro.extras.subcommand_cli_from_dict({"run": Run, "report": Report}, prog="sweep.py")
-    try:
-        status = launch(command) if isinstance(command, Run) else write_report(command)
-    except ConfigError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(status or 0)
+    run_subcommand_cli({"run": (Run, launch), "report": (Report, write_report)}, prog="sweep.py")
 
 
 if __name__ == "__main__":
