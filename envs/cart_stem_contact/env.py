@@ -1,7 +1,7 @@
 """CartStemContactEnv: the batched TorchRL face of the CartStemContact Warp simulator.
 
-The simulator state stays in Warp arrays on the env's device; this class reads them through zero-copy
-``wp.to_torch`` views and writes commands through ``wp.from_torch``, so a step moves no data between host and device.
+The simulator state stays in Warp arrays on the env's device; this class reads them and writes commands through
+zero-copy :class:`~cgraph_envs.warp_torch.WarpTorchBridge` views, so a step moves no data between host and device.
 The task (reset distribution, action scaling, observation, reward, termination, the rule label) is
 :mod:`cgraph_envs.cart_stem_contact.task`; the episode bookkeeping (goal, M, action counter) is held here as
 ``[num_envs]`` tensors and updated with masks, never with Python loops over environments.

@@ -1,7 +1,7 @@
 """RodManipulatorEnv: the batched TorchRL face of the RodManipulator Newton simulator.
 
-The simulator state stays in Warp arrays on the env's device; this class reads them through zero-copy
-``wp.to_torch`` views and writes the action targets through ``wp.from_torch``, so a step moves no data between host and
+The simulator state stays in Warp arrays on the env's device; this class reads them and writes the action targets
+through zero-copy :class:`~cgraph_envs.warp_torch.WarpTorchBridge` views, so a step moves no data between host and
 device. The task (action mapping, reward, success, goal sampling) is :mod:`cgraph_envs.rod_manipulator.task`; the
 episode bookkeeping (goal, action counter) is held here as ``[num_envs]`` tensors and updated with masks, never with
 Python loops over environments.
