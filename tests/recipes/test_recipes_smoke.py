@@ -143,6 +143,50 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
         assert -30.0 <= entry["mean_return"] <= 0.0 and 0.0 <= entry["success_rate"] <= 1.0
 
 
+def _scalar_tags(run_dir: Path) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return set(accumulator.Tags()["scalars"])
+
+
+def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_path):
+    """The RodManipulator graph agent (collision Selector, SAC internal agents, expert options) through the generic
+    recipe: the run outputs, the expert options' counters per start node, the task's episode metrics and the
+    per-goal-class success in TensorBoard."""
+    result = _run("train_graph.py", *TINY, "--task", "rod_manipulator", "--buffer.batch-size", "8",
+                  "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = _only_run_dir(tmp_path, "train_graph")
+    for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt"):
+        assert (run_dir / name).is_file(), name
+    config = json.loads((run_dir / "config.json").read_text())
+    assert (config["task"], config["selector"], config["internal"], config["external"]) == (
+        "rod_manipulator", "contact", "sac", "expert")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]
+    assert all(-1_000.0 < value < 0.0 for value in summary["eval_mean_return"])
+    tags = _scalar_tags(run_dir)
+    assert "option/from_none/started" in tags
+    by_goal = {tag for tag in tags if tag.startswith("eval/success_by_goal/")}  # the classes 4 episodes drew
+    classes = ("0-90", "90-180", "180-270", "270-360")
+    assert by_goal and by_goal <= {f"eval/success_by_goal/{goals}" for goals in classes}
+    assert {"eval/abs_error", "eval/angle_reached_max", "eval/options_per_episode"} <= tags
+
+
+def test_sac_recipe_on_rod_manipulator_without_the_distance_term(tmp_path):
+    """The one-node SAC baseline on RodManipulator with the reward's distance term switched off by an env option."""
+    result = _run("train_sac.py", *TINY, "--task", "rod_manipulator", "--env.options", "distance_term=false",
+                  "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = _only_run_dir(tmp_path, "train_sac")
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["task"] == "rod_manipulator" and config["env"]["options"] == ["distance_term=false"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 100 and (run_dir / "learning_curve.png").is_file()
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("internal", ["qp", "sac"])
