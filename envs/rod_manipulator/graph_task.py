@@ -196,7 +196,8 @@ def make_task() -> GraphTask:
         episode_positions=episode_positions,
         positions_label="angle [deg]",
         env_options=RodManipulatorOptions,
-        defaults={"selector": "contact", "internal": "sac", "external": "expert", "total_frames": 200_000},
+        defaults={"selector": "contact", "internal": "sac", "external": "expert", "total_frames": 200_000,
+                  "sac_total_frames": 200_000},
         gym_id="cgraph/RodManipulator-v0",
         docs="docs/envs/rod_manipulator.md",
     )
