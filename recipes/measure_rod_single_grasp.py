@@ -15,8 +15,22 @@ single-grasp rotation is the largest tot_ang at an action after which both finge
 node (1-4) and the bar turned by at most ``max_increment`` degrees in that action (a larger jump is the bar spinning
 out of the grip, not following it). The result is the largest over the grid; the JSON keeps every world's trace.
 
+With ``--regrasp``, the same script also measures what one regrasp adds within one 30-action episode of the
+task's goal ``--regrasp-goal`` (280 degrees, the paper's figure): grasp, turn until tot_ang passes a release angle,
+grasp again (``SQUEEZE_GRASP`` lifts and reopens the fingers first; the bar is symmetric under a half turn, so the
+same grasp holds it again), turn on with the bar angle less 180 degrees, until the env reports success or the episode
+ends. One world per (lead, radius, release angle); ``--gif`` replays one world's episode alone and renders it. Per
+world the JSON gives where it was solved and what the release did to the bar: the largest bar turn in one action
+with no finger touching it, and how far its centre moved during the regrasp (a bar at rest on the floor does
+neither; a flung one does both).
+
 Run:
     OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --output docs/bench/rod_manipulator_single_grasp.json
+    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp \
+        --output docs/bench/rod_manipulator_regrasp.json --gif docs/figures/rod_manipulator_regrasp.gif --gif-world 12
+    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --release-study \
+        --output docs/bench/rod_manipulator_release.json
+``--release-study`` compares ways of letting go of the bar right after the grasp and after a few turn actions.
 """
 
 from __future__ import annotations
@@ -35,7 +49,8 @@ import warp as wp
 wp.config.quiet = True
 
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
-from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, squeeze_action  # noqa: E402
+from cgraph_envs.rod_manipulator.experts import CENTRED_PITCH, SQUEEZE_GRASP, squeeze_action  # noqa: E402
+from cgraph_envs.rod_manipulator.sim import MM  # noqa: E402
 from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
 LEAN = 0.2
@@ -63,6 +78,24 @@ class Config:
     """also report the largest rotation within an episode of this many actions, grasp included"""
     output: Path | None = None
     """JSON file of the result (default: print only)"""
+    regrasp: bool = False
+    """measure the scripted grasp-turn-regrasp-turn episode instead (see the module docstring)"""
+    release_study: bool = False
+    """measure instead what letting go does to the bar, after the grasp and after --release-turns turn actions"""
+    release_turns: int = 4
+    """with --release-study: turn actions (lead 75 deg, radius 21 mm) before the release"""
+    regrasp_goal: float = 280.0
+    """goal [deg] of the regrasp episodes"""
+    regrasp_leads: tuple[float, ...] = (60.0, 75.0)
+    """leads [deg] of the regrasp episodes' turns"""
+    regrasp_radii: tuple[float, ...] = (18.0, 21.0, 24.0)
+    """radii [mm] of the regrasp episodes' turns"""
+    release_angles: tuple[float, ...] = (150.0, 170.0, 190.0)
+    """tot_ang [deg] past which the first grasp lets go"""
+    gif: Path | None = None
+    """with --regrasp: GIF of world --gif-world's episode (rendered by env.render)"""
+    gif_world: int = 0
+    """with --gif: the grid index of the world to replay"""
 
 
 def fit_tip_map(num_rolls: int = 5, num_pitches: int = 4) -> dict[str, float]:
@@ -178,7 +211,190 @@ def measure(config: Config) -> dict:
     }
 
 
+LIFT = (squeeze_action(0.33, 0.0, CENTRED_PITCH, lean=0.2), squeeze_action(0.33, -1.0, CENTRED_PITCH, lean=0.2))
+"""The regrasp's first actions: back to the closed pose while the bases rise to -20 mm, then 0 mm. Opening the
+fingers at the bar, or lifting them in the turn's pose, releases the couple the turn built up (the fingers lead the
+bar) and flings it (docs/envs/rod_manipulator.md#limitations). Then the squeeze grasp from its start (open in the air,
+lower, close)."""
+
+
+def _grasp_step(sequence: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """The grasp sequence's action [N, 9] at each world's step (the last one held)."""
+    return sequence[step.clamp(max=len(sequence) - 1)]
+
+
+def play_regrasp(env, goal: float, lead, radius, release, tip_map,
+                 frames: list | None = None) -> dict[str, torch.Tensor]:
+    """One episode per world toward ``goal`` [deg]: grasp, turn, regrasp at ``release`` [deg], turn (``lead`` [deg],
+    ``radius`` [mm], ``release``: [N] float64). Returns per world the angle and node after every action [N, T],
+    the phase (0 grasp, 1 turn, 2 regrasp, 3 second turn) of every action, and the actions of the first success and
+    of the first divergence (the env resets a diverged world, with a new goal: the bar was thrown out of the scene;
+    -1: none)."""
+    n = len(lead)
+    out = env.reset_tensors(goal=torch.full((n,), goal))
+    phase = torch.zeros(n, dtype=torch.long)
+    phase_step = torch.zeros(n, dtype=torch.long)
+    first_success = torch.full((n,), -1, dtype=torch.long)
+    first_diverged = torch.full((n,), -1, dtype=torch.long)
+    first_grasp = torch.tensor(SQUEEZE_GRASP, dtype=torch.float32)
+    regrasp = torch.tensor(LIFT + SQUEEZE_GRASP, dtype=torch.float32)
+    angles, nodes, phases, centres = [], [], [], []
+    for action_index in range(env.max_episode_steps):
+        observation = out["observation"].double()
+        centre = observation[:, 18:20] * XY_SCALE
+        half_turns = (phase == 3).double() * 180.0  # the second grasp holds the bar turned by a half turn
+        target = torch.deg2rad(observation[:, 21] - half_turns + lead)
+        turn = turn_action(centre, target, radius, tip_map)
+        grasping = (phase == 0) | (phase == 2)
+        grasp = torch.where((phase == 0)[:, None], _grasp_step(first_grasp, phase_step),
+                            _grasp_step(regrasp, phase_step))
+        action = torch.where(grasping[:, None], grasp, turn)
+        out = env.step_tensors(action)
+        if frames is not None:
+            frames.append(env.render(0))
+        angle = out["bar_angle"].flatten().double()
+        angles.append(angle)
+        nodes.append(out["contact"].clone())
+        phases.append(phase.clone())
+        centres.append(out["observation"][:, 18:20].double() * XY_SCALE)
+        first_diverged = torch.where((first_diverged < 0) & out["diverged"].flatten(), action_index, first_diverged)
+        solved = out["success"].flatten() & (first_diverged < 0)  # a diverged world was reset with a new goal
+        first_success = torch.where((first_success < 0) & solved, action_index, first_success)
+        phase_step += 1
+        grasp_done = ((phase == 0) & (phase_step >= len(first_grasp))) | ((phase == 2) & (phase_step >= len(regrasp)))
+        released = (phase == 1) & (angle >= release)
+        advance = grasp_done | released
+        phase = torch.where(advance, phase + 1, phase)
+        phase_step = torch.where(advance, 0, phase_step)
+    return {"angle": torch.stack(angles, 1), "node": torch.stack(nodes, 1), "phase": torch.stack(phases, 1),
+            "centre": torch.stack(centres, 1), "first_success": first_success, "first_diverged": first_diverged}
+
+
+def measure_regrasp(config: Config) -> dict:
+    """Runs the regrasp grid (one world per lead, radius and release angle) and replays the first success."""
+    started = time.perf_counter()
+    tip_map = fit_tip_map()
+    grid = [(lead, radius, release) for lead in config.regrasp_leads for radius in config.regrasp_radii
+            for release in config.release_angles]
+    lead, radius, release = (torch.tensor(column, dtype=torch.float64) for column in zip(*grid, strict=True))
+    env = RodManipulatorEnv(len(grid), seed=0)
+    trace = play_regrasp(env, config.regrasp_goal, lead, radius, release, tip_map)
+    turned = torch.diff(trace["angle"], dim=1, prepend=torch.zeros(len(grid), 1, dtype=torch.float64)).abs()
+    before_divergence = torch.arange(turned.shape[1])[None] < torch.where(
+        trace["first_diverged"] >= 0, trace["first_diverged"], turned.shape[1])[:, None]
+    untouched_turn = torch.where((trace["node"] == 0) & (trace["phase"] == 2) & before_divergence, turned,
+                                 0.0).amax(1)
+    worlds = []
+    for world, (world_lead, world_radius, world_release) in enumerate(grid):
+        success_at, diverged_at = int(trace["first_success"][world]), int(trace["first_diverged"][world])
+        end = success_at + 1 if success_at >= 0 else diverged_at if diverged_at >= 0 else trace["angle"].shape[1]
+        regrasp = (trace["phase"][world, :end] == 2).nonzero().flatten()
+        moved = 0.0
+        if len(regrasp):
+            centre = trace["centre"][world]
+            moved = float((centre[int(regrasp[-1])] - centre[max(int(regrasp[0]) - 1, 0)]).norm())
+        worlds.append({
+            "lead_deg": world_lead, "radius_mm": world_radius, "release_deg": world_release,
+            "solved_at_action": success_at + 1 if success_at >= 0 else None,
+            "diverged_at_action": diverged_at + 1 if diverged_at >= 0 else None,
+            "final_angle_deg": round(float(trace["angle"][world, end - 1]), 2),
+            "regrasp_untouched_turn_deg": round(float(untouched_turn[world]), 2),
+            "regrasp_bar_moved_mm": round(moved, 1),
+            "angle_trace_deg": [round(v, 2) for v in trace["angle"][world, :end].tolist()],
+            "node_trace": trace["node"][world, :end].tolist(), "phase_trace": trace["phase"][world, :end].tolist(),
+        })
+    solved = [w for w in worlds if w["solved_at_action"] is not None]
+    if config.gif is not None:
+        from cgraph_envs.rod_manipulator.render import write_episode
+
+        shown = worlds[config.gif_world]
+        replay = RodManipulatorEnv(1, seed=0)
+        frames = [replay.render(0)]
+        settings = [torch.tensor([shown[key]], dtype=torch.float64) for key in ("lead_deg", "radius_mm", "release_deg")]
+        replayed = play_regrasp(replay, config.regrasp_goal, *settings, tip_map, frames=frames)
+        shown["replay_final_angle_deg"] = round(float(replayed["angle"][0, -1]), 2)
+        write_episode(frames, config.gif, fps=4.0)
+    return {
+        "date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
+        "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp", "config": {
+            k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
+        "tip_map": tip_map, "goal_deg": config.regrasp_goal, "solved_worlds": len(solved), "worlds_run": len(worlds),
+        "seconds": round(time.perf_counter() - started, 1), "worlds": worlds,
+    }
+
+
+RELEASES = {
+    "open at the bar": [squeeze_action(0.7, BASE, CENTRED_PITCH)] * 2,
+    "unlean, then open": [squeeze_action(0.33, BASE, CENTRED_PITCH, lean=0.1),
+                          squeeze_action(0.33, BASE, CENTRED_PITCH)] + [
+                          squeeze_action(roll, BASE, CENTRED_PITCH) for roll in (0.45, 0.6, 0.7)],
+    "open slowly": [squeeze_action(0.33 + 0.05 * k, BASE, CENTRED_PITCH, lean=max(0.2 - 0.05 * k, 0.0))
+                    for k in range(1, 9)],
+    "closed pose, lift": list(LIFT),
+}
+"""Ways of letting go of the bar, each followed by two actions of the open pose lifted to 0 mm."""
+
+
+def measure_release(config: Config) -> dict:
+    """Per release style (``RELEASES``), right after the squeeze grasp and after ``release_turns`` turn actions: the
+    bar's peak angular speed while the fingers let go and how far its centre moved (one world each)."""
+    tip_map = fit_tip_map()
+    names = list(RELEASES)
+    rows = []
+    for turns in (0, config.release_turns):
+        env = RodManipulatorEnv(len(names), seed=0, max_episode_steps=10_000)
+        env.reset_tensors(goal=torch.full((len(names),), 359.0))
+        bars = np.arange(len(names)) * env.sim.layout.bodies_per_world + env.sim.layout.bar_body
+        for action in SQUEEZE_GRASP:
+            out = env.step_tensors(torch.tensor([action] * len(names)))
+        for _ in range(turns):
+            observation = out["observation"].double()
+            out = env.step_tensors(turn_action(observation[:, 18:20] * XY_SCALE,
+                                               torch.deg2rad(observation[:, 21] + 75.0),
+                                               torch.full((len(names),), 21.0, dtype=torch.float64), tip_map))
+        before, start = out["bar_angle"].flatten().clone(), env.sim.state.body_q.numpy()[bars, :3].copy()
+        sequences = [RELEASES[name] + [squeeze_action(0.7, -1.0)] * 2 for name in names]
+        peak = np.zeros(len(names))
+        for step in range(max(map(len, sequences))):
+            action = [sequence[min(step, len(sequence) - 1)] for sequence in sequences]
+            out = env.step_tensors(torch.tensor(action))
+            peak = np.maximum(peak, np.abs(env.sim.state.body_qd.numpy()[bars, 3:]).max(1))
+        moved = np.linalg.norm(env.sim.state.body_q.numpy()[bars, :3] - start, axis=1) / MM
+        for world, name in enumerate(names):
+            rows.append({"turn_actions": turns, "release": name, "angle_before_deg": round(float(before[world]), 1),
+                         "angle_after_deg": round(float(out["bar_angle"][world]), 1),
+                         "peak_angular_speed_rad_s": round(float(peak[world]), 1),
+                         "bar_moved_mm": round(float(moved[world]), 1)})
+    return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
+            "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --release-study",
+            "rows": rows}
+
+
 def main(config: Config) -> dict:
+    if config.release_study:
+        result = measure_release(config)
+        print("| turn actions | release | bar angle before -> after [deg] | peak angular speed [rad/s] | "
+              "bar moved [mm] |")
+        print("|---:|---|---|---:|---:|")
+        for row in result["rows"]:
+            print(f"| {row['turn_actions']} | {row['release']} | {row['angle_before_deg']} -> "
+                  f"{row['angle_after_deg']} | {row['peak_angular_speed_rad_s']} | {row['bar_moved_mm']} |")
+        _write(result, config.output)
+        return result
+    if config.regrasp:
+        result = measure_regrasp(config)
+        print("| lead [deg] | radius [mm] | release [deg] | solved at action | diverged at action | final angle [deg] "
+              "| largest untouched turn in the regrasp [deg] | bar moved in the regrasp [mm] |")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for world in result["worlds"]:
+            print(f"| {world['lead_deg']:.0f} | {world['radius_mm']:.0f} | {world['release_deg']:.0f} | "
+                  f"{world['solved_at_action'] or '-'} | {world['diverged_at_action'] or '-'} | "
+                  f"{world['final_angle_deg']:.1f} | "
+                  f"{world['regrasp_untouched_turn_deg']:.1f} | {world['regrasp_bar_moved_mm']:.1f} |")
+        print(f"goal {result['goal_deg']:.0f} deg solved by {result['solved_worlds']} of {result['worlds_run']} "
+              f"scripted regrasp episodes ({result['seconds']} s)")
+        _write(result, config.output)
+        return result
     result = measure(config)
     key = f"within_{config.episode_actions}_actions_deg"
     print(f"tip map: {result['tip_map']}")
@@ -191,10 +407,14 @@ def main(config: Config) -> dict:
     print(f"largest single-grasp rotation: {result['largest_single_grasp_rotation_deg']:.1f} deg at "
           f"{result['largest_at']}; within {config.episode_actions} actions: {result['largest_' + key]:.1f} deg "
           f"({result['seconds']} s)")
-    if config.output is not None:
-        config.output.parent.mkdir(parents=True, exist_ok=True)
-        config.output.write_text(json.dumps(result, indent=1) + "\n")
+    _write(result, config.output)
     return result
+
+
+def _write(result: dict, output: Path | None) -> None:
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps(result, indent=1) + "\n")
 
 
 if __name__ == "__main__":
