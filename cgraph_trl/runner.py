@@ -202,8 +202,9 @@ def resume_marks(folder: str | Path) -> dict[str, int]:
 
 def read_evaluations(run_dir: str | Path) -> dict[str, dict[str, list]]:
     """The evaluation scalars of one recipe run folder, from its TensorBoard events (purged steps of a resumed run
-    dropped): ``{prefix: {"steps", "success", "returns", "wall_times"}}`` with prefix ``"eval"``, or
-    ``"eval/group_<g>"`` for each run of a stacked process. Empty when nothing was logged yet."""
+    dropped): ``{prefix: {"steps", "success", "returns", "wall_times", "final"}}`` with prefix ``"eval"``, or
+    ``"eval/group_<g>"`` for each run of a stacked process; ``"final"`` maps every other scalar under the prefix
+    (``success_by_goal/<class>``, the task's episode metrics) to its last value. Empty when nothing was logged yet."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
@@ -221,7 +222,9 @@ def read_evaluations(run_dir: str | Path) -> dict[str, dict[str, list]]:
             if f"{prefix}/mean_return" in scalars else {}
         curves[prefix] = {"steps": [event.step for event in success], "success": [event.value for event in success],
                           "returns": [returns.get(event.step, float("nan")) for event in success],
-                          "wall_times": [event.wall_time for event in success]}
+                          "wall_times": [event.wall_time for event in success],
+                          "final": {tag[len(prefix) + 1:]: accumulator.Scalars(tag)[-1].value for tag in scalars
+                                    if tag.startswith(prefix + "/") and not tag.startswith(prefix + "/group_")}}
     return curves
 
 

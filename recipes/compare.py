@@ -43,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
+import re
 import sys
 import time
 import warnings
@@ -366,8 +367,8 @@ def read_runs(folder: Path, recipe: str) -> list[dict]:
         group = int(prefix.rsplit("_", 1)[1]) if prefix.startswith("eval/group_") else None
         walls = curves["wall_times"]
         runs.append({"steps": curves["steps"], "success": curves["success"], "returns": curves["returns"],
-                     "wall": walls[-1] - walls[0], "complete": complete, "group": group, "device": device,
-                     "resumed": marks})
+                     "final": curves["final"], "wall": walls[-1] - walls[0], "complete": complete, "group": group,
+                     "device": device, "resumed": marks})
     return runs
 
 
@@ -431,6 +432,32 @@ def transfer_lines(root: Path, task) -> list[str]:
         changes = [results[seed][key]["return_change_percent"] for seed in seeds]
         lines.append(f"| {labels.get(key, key)} | " + " | ".join(f"{c:+.2f} %" for c in changes)
                      + f" | {np.mean(changes):+.2f} % | {np.mean(np.abs(changes)):.2f} % |")
+    return lines
+
+
+def natural_key(text: str) -> list:
+    """Sort key that orders the numbers inside a name by value ("90-180" before "180-270")."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
+
+
+def final_metric_lines(results: dict[str, list[dict]], task) -> list[str]:
+    """A table of each method's last evaluation (mean over its seeds): success by goal class and the task's episode
+    metrics (``GraphTask.metric_names``), one row per quantity; none when the task has neither."""
+    classes = {key for runs in results.values() for run in runs for key in run.get("final", {})
+               if key.startswith("success_by_goal/")}
+    names = sorted(classes, key=natural_key) + list(task.metric_names or ())
+    if not names:
+        return []
+    methods = list(results)
+    lines = ["", "Last evaluation of each run (mean over its seeds; '–': not logged, e.g. no solved episode to "
+             "average over):", "", "| quantity | " + " | ".join(METHODS[m].label for m in methods) + " |",
+             "|---|" + "---:|" * len(methods)]
+    for name in names:
+        cells = []
+        for method in methods:
+            values = [run["final"][name] for run in results[method] if name in run.get("final", {})]
+            cells.append(f"{np.mean(values):.3g}" if values else "–")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -584,6 +611,7 @@ def write_report(config: Report) -> None:
         shown = f"{lower_median:,.0f}" if np.isfinite(lower_median) else "–"
         lines.append(f"| {METHODS[method].label} | {seed_list(reached, runs)} | {shown} |"
                      + against(lower_median, best_lower, "lower_median"))
+    lines += final_metric_lines(results, task)
     lines += transfer_lines(root, task)
     resumed = any(run["resumed"]["lost_worker"] or run["resumed"]["later_invocation"]
                   for runs in results.values() for run in runs)
