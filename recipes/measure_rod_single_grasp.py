@@ -49,7 +49,13 @@ import warp as wp
 wp.config.quiet = True
 
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
-from cgraph_envs.rod_manipulator.experts import CENTRED_PITCH, SQUEEZE_GRASP, squeeze_action  # noqa: E402
+from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
+    CENTRED_PITCH,
+    EXPERT_HOLD,
+    SQUEEZE_GRASP,
+    expert_table,
+    squeeze_action,
+)
 from cgraph_envs.rod_manipulator.sim import MM  # noqa: E402
 from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
@@ -331,8 +337,10 @@ RELEASES = {
     "open slowly": [squeeze_action(0.33 + 0.05 * k, BASE, CENTRED_PITCH, lean=max(0.2 - 0.05 * k, 0.0))
                     for k in range(1, 9)],
     "closed pose, lift": list(LIFT),
+    "expert option": None,
 }
-"""Ways of letting go of the bar, each followed by two actions of the open pose lifted to 0 mm."""
+"""Ways of letting go of the bar, each followed by two actions of the open pose lifted to 0 mm. ``"expert option"``:
+the reference's expert trajectory of the node the bar is held in, toward a larger angle (eight actions)."""
 
 
 def measure_release(config: Config) -> dict:
@@ -353,7 +361,10 @@ def measure_release(config: Config) -> dict:
                                                torch.deg2rad(observation[:, 21] + 75.0),
                                                torch.full((len(names),), 21.0, dtype=torch.float64), tip_map))
         before, start = out["bar_angle"].flatten().clone(), env.sim.state.body_q.numpy()[bars, :3].copy()
-        sequences = [RELEASES[name] + [squeeze_action(0.7, -1.0)] * 2 for name in names]
+        out_node = out["contact"].flatten().clone()
+        expert = expert_table()[out["contact"].flatten(), 0].repeat_interleave(EXPERT_HOLD, 1).tolist()
+        sequences = [(RELEASES[name] or expert[world]) + [squeeze_action(0.7, -1.0)] * 2
+                     for world, name in enumerate(names)]
         peak = np.zeros(len(names))
         for step in range(max(map(len, sequences))):
             action = [sequence[min(step, len(sequence) - 1)] for sequence in sequences]
@@ -361,7 +372,8 @@ def measure_release(config: Config) -> dict:
             peak = np.maximum(peak, np.abs(env.sim.state.body_qd.numpy()[bars, 3:]).max(1))
         moved = np.linalg.norm(env.sim.state.body_q.numpy()[bars, :3] - start, axis=1) / MM
         for world, name in enumerate(names):
-            rows.append({"turn_actions": turns, "release": name, "angle_before_deg": round(float(before[world]), 1),
+            rows.append({"turn_actions": turns, "release": name, "node": int(out_node[world]),
+                         "angle_before_deg": round(float(before[world]), 1),
                          "angle_after_deg": round(float(out["bar_angle"][world]), 1),
                          "peak_angular_speed_rad_s": round(float(peak[world]), 1),
                          "bar_moved_mm": round(float(moved[world]), 1)})
@@ -373,11 +385,11 @@ def measure_release(config: Config) -> dict:
 def main(config: Config) -> dict:
     if config.release_study:
         result = measure_release(config)
-        print("| turn actions | release | bar angle before -> after [deg] | peak angular speed [rad/s] | "
+        print("| turn actions | node | release | bar angle before -> after [deg] | peak angular speed [rad/s] | "
               "bar moved [mm] |")
-        print("|---:|---|---|---:|---:|")
+        print("|---:|---:|---|---|---:|---:|")
         for row in result["rows"]:
-            print(f"| {row['turn_actions']} | {row['release']} | {row['angle_before_deg']} -> "
+            print(f"| {row['turn_actions']} | {row['node']} | {row['release']} | {row['angle_before_deg']} -> "
                   f"{row['angle_after_deg']} | {row['peak_angular_speed_rad_s']} | {row['bar_moved_mm']} |")
         _write(result, config.output)
         return result

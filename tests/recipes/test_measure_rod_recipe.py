@@ -3,33 +3,25 @@ of the bar, and the scripted regrasp episode's bookkeeping."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
-
-RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "measure_rod_single_grasp.py"
+from recipe_loader import load_recipe
 
 
 @pytest.fixture(scope="module")
 def recipe():
-    spec = importlib.util.spec_from_file_location("measure_rod_single_grasp", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their annotations through it
-    spec.loader.exec_module(module)
-    return module
+    return load_recipe("measure_rod_single_grasp.py")
 
 
 def test_letting_go_leaves_the_bar_in_place_after_the_grasp_and_when_lifted_in_the_closed_pose(recipe):
-    """Right after the squeeze grasp every release style leaves the bar where it is; after four fast turn actions
-    lifting the fingers in the closed pose still does (docs/envs/rod_manipulator.md#limitations: the other styles
-    fling it)."""
+    """Right after the squeeze grasp every release style leaves the bar where it is (the expert option turns it in
+    place); after four fast turn actions lifting the fingers in the closed pose still does
+    (docs/envs/rod_manipulator.md#limitations: opening them flings it)."""
     rows = recipe.measure_release(recipe.Config(release_turns=4))["rows"]
     assert {row["release"] for row in rows} == set(recipe.RELEASES)
     for row in rows:
         if row["turn_actions"] == 0:
-            assert row["bar_moved_mm"] < 1.0 and row["peak_angular_speed_rad_s"] < 1.0, row
+            assert row["bar_moved_mm"] < 1.0, row
+            assert row["peak_angular_speed_rad_s"] < 1.0 or row["release"] == "expert option", row  # it turns it
     lift = next(row for row in rows if row["turn_actions"] == 4 and row["release"] == "closed pose, lift")
     assert lift["angle_before_deg"] > 90.0, lift  # the turn did turn the bar
     assert lift["bar_moved_mm"] < 20.0 and abs(lift["angle_after_deg"] - lift["angle_before_deg"]) < 30.0, lift
