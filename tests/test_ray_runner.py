@@ -8,7 +8,6 @@ last bit (CPU determinism). The teardown checks that no process of the Ray insta
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import os
 import signal
@@ -19,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recipe_loader import load_recipe
 
 from cgraph_trl import runner
 
@@ -27,14 +27,6 @@ ray = pytest.importorskip("ray")
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"frames": ["sac=2400"], "eval_episodes": 10, "checkpoint_interval": 600, "num_cells": 16, "depth": 1}
 """2,400 env steps, 10 evaluation episodes every 600 env steps, a checkpoint every 600, 1x16 networks."""
-
-
-def _compare():
-    spec = importlib.util.spec_from_file_location("compare_recipe", REPO / "recipes" / "compare.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _processes() -> dict[int, tuple[int, str, str]]:
@@ -124,7 +116,7 @@ def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(ray_insta
     """Three copies of one tiny SAC run: uninterrupted; its Ray worker killed; its recipe process killed. The two
     victims are retried, resume from their first checkpoint (the same run folder, not a new one) and finish with the
     uninterrupted run's evaluations exactly; the report marks them."""
-    compare = _compare()
+    compare = load_recipe("compare.py", "compare_recipe")
     roots = {name: tmp_path / name for name in ("reference", "worker", "recipe")}
     specs = []
     for name, root in roots.items():

@@ -3,7 +3,6 @@ the report's section per task, the method checks, and the strongest-SAC rule of 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -15,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recipe_loader import load_recipe
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "recipes" / "compare.py"
@@ -24,14 +24,6 @@ TINY = ["--num-cells", "16", "--depth", "1", "--eval-episodes", "10"]
 def _run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=600,
                           check=False, env=env)
-
-
-def _compare():
-    spec = importlib.util.spec_from_file_location("compare_recipe", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
@@ -122,7 +114,7 @@ def test_methods_the_task_does_not_offer_are_refused_in_one_line(tmp_path):
 def test_ratios_are_to_the_strongest_sac_row():
     """The smallest median steps to solve; none solving: the smallest median at the lower bar; none reaching it:
     the highest final rolling success."""
-    compare = _compare()
+    compare = load_recipe("compare.py", "compare_recipe")
     inf = math.inf
     rows = {"sac": {"median": 90_000.0, "lower_median": 30_000.0, "cap": 150_000, "final": 0.9},
             "sac-sb3": {"median": 60_000.0, "lower_median": 40_000.0, "cap": 150_000, "final": 0.95},
@@ -142,7 +134,7 @@ def test_ratios_are_to_the_strongest_sac_row():
 
 def test_method_availability_follows_the_task_offers():
     """A task without "qp" but with "expert": graph-qp is refused, graph-expert offered (and a default method)."""
-    compare = _compare()
+    compare = load_recipe("compare.py", "compare_recipe")
 
     class Task:
         name = "fake"
@@ -167,7 +159,7 @@ def test_method_availability_follows_the_task_offers():
 def test_the_transfer_table_is_labelled_from_the_task(tmp_path):
     """The transfer rows come from a graph run's summary.json, labelled by the task's transfer_swaps and node
     names."""
-    compare = _compare()
+    compare = load_recipe("compare.py", "compare_recipe")
     run = tmp_path / "graph" / "seed_0" / "train_graph" / "20261216-000000"
     run.mkdir(parents=True)
     (run / "config.json").write_text(json.dumps({"transfer_episodes": 1000}))

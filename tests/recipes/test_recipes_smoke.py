@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -10,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_loader import load_recipe
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 TINY = [
@@ -82,15 +82,6 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     assert list(run_dir.glob("events.out.tfevents.*")) and (run_dir / "learning_curve.png").is_file()
 
 
-def _recipe(script: str):
-    """The recipe as a module, imported in this process (no interpreter start per case)."""
-    spec = importlib.util.spec_from_file_location(Path(script).stem, RECIPES / script)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their annotations through it
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize(("args", "message"), [
     (("--task", "nope"), "unknown task 'nope'"),
     (("--internal", "lqr"), "offers no internal agent 'lqr'"),
@@ -111,7 +102,7 @@ def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monk
     corrupt.mkdir()
     (corrupt / "checkpoint.pt").write_text("garbage\n")
     (corrupt / "config.json").write_text("{}")
-    recipe = _recipe("train_graph.py")
+    recipe = load_recipe("train_graph.py")  # in this process: no interpreter start per case
     argv = [arg.format(tmp=tmp_path) for arg in args]
     monkeypatch.setattr(sys, "argv", ["train_graph.py", *argv, "--logger.root", str(tmp_path / "runs")])
     with pytest.raises(SystemExit) as exit_info:

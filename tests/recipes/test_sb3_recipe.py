@@ -8,7 +8,6 @@ uninterrupted, and bad input.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -19,6 +18,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from recipe_loader import load_recipe
 
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "train_sb3_sac.py"
 TINY = ["--collector.eval-interval", "150", "--env.eval-episodes", "10", "--sac.net-arch", "16", "16",
@@ -30,14 +30,6 @@ EVAL_STEPS = [150 * k for k in range(1, 9)]
 def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300,
                           check=False, env={**os.environ, "OMP_NUM_THREADS": "1"})
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("train_sb3_sac", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["train_sb3_sac"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _only_run_dir(root: Path) -> Path:
@@ -159,7 +151,7 @@ def test_stop_after_solved_ends_between_steps(tmp_path):
     stop_after_solved=8), logging eval/steps_to_solve."""
     from cgraph_trl.logging import TrainingLogger
 
-    recipe = _recipe()
+    recipe = load_recipe("train_sb3_sac.py")
     logger = TrainingLogger(tmp_path)
 
     def perfect():

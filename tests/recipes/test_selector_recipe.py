@@ -2,25 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import torch
+from recipe_loader import load_recipe
 
 from cgraph_trl.data.selector_data import load_selector, load_selector_checkpoint
 
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "train_selector.py"
-
-
-def _recipe_module():
-    spec = importlib.util.spec_from_file_location("train_selector", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their module by name
-    spec.loader.exec_module(module)
-    return module
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
@@ -70,7 +62,7 @@ def test_tiny_run_writes_config_events_checkpoint_and_summary(tmp_path):
 
 def test_first_occurrences_and_balanced_rows():
     """Exact duplicate states keep their first row; the balanced subset has the smallest class's count per class."""
-    recipe = _recipe_module()
+    recipe = load_recipe("train_selector.py")
     observation = torch.tensor([[1.0, 2.0], [3.0, 4.0], [1.0, 2.0], [5.0, 6.0], [3.0, 4.0]])
     assert recipe.first_occurrences(observation).tolist() == [0, 1, 3]
     labels = torch.tensor([0] * 5 + [1] * 20 + [2] * 9)

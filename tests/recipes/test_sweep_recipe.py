@@ -3,12 +3,12 @@ reported (local backend)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+from recipe_loader import load_recipe
 from torch.utils.tensorboard import SummaryWriter
 
 from cgraph_trl import runner
@@ -22,18 +22,10 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           check=False)
 
 
-def _sweep():
-    spec = importlib.util.spec_from_file_location("sweep_recipe", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_grid_is_update_ratio_by_width_by_seed(tmp_path):
     """2 update ratios x 2 widths x 2 seeds: 8 trials, one folder each, the flags and the stop rule at half the cap;
     sb3 is refused (no update ratio flag)."""
-    sweep = _sweep()
+    sweep = load_recipe("sweep.py", "sweep_recipe")
     root, specs, cap = sweep.make_specs(sweep.Run(method="sac", updates_per_frame=[0.25, 1.0], num_cells=[16, 32],
                                                   seeds=[0, 1], frames=4000, root=str(tmp_path)))
     assert cap == 4000 and len(specs) == 8 and len({spec.folder for spec in specs}) == 8
