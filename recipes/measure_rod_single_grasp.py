@@ -15,19 +15,24 @@ single-grasp rotation is the largest tot_ang at an action after which both finge
 node (1-4) and the bar turned by at most ``max_increment`` degrees in that action (a larger jump is the bar spinning
 out of the grip, not following it). The result is the largest over the grid; the JSON keeps every world's trace.
 
-With ``--regrasp``, the same script also measures what one regrasp adds within one 30-action episode of the
+With ``--regrasp``, the same script also measures what one reconfiguration adds within one 30-action episode of the
 task's goal ``--regrasp-goal`` (280 degrees, the paper's figure): grasp, turn until tot_ang passes a release angle,
-grasp again (``SQUEEZE_GRASP`` lifts and reopens the fingers first; the bar is symmetric under a half turn, so the
-same grasp holds it again), turn on with the bar angle less 180 degrees, until the env reports success or the episode
-ends. One world per (lead, radius, release angle); ``--gif`` replays one world's episode alone and renders it. Per
-world the JSON gives where it was solved and what the release did to the bar: the largest bar turn in one action
-with no finger touching it, and how far its centre moved during the regrasp (a bar at rest on the floor does
-neither; a flung one does both).
+reconfigure (``--regrasp-by expert``: the reference's expert option of the node held, toward the goal, which lifts
+the fingers, swaps their sides and lowers them onto the other faces; ``squeeze``: lift in the closed pose, then the
+squeeze grasp again from the air), turn on with the bar angle less 180 degrees (the fingers hold the other faces),
+leading the bar at most ``GOAL_LEAD`` past the goal, until the env reports success or the episode ends. One world per
+(lead, radius, release angle); ``--gif`` replays one world's episode alone and renders it. Per world the JSON gives
+where it was solved and what the reconfiguration did to the bar: the largest bar turn in one action with no finger
+touching it, and how far its centre moved (a bar at rest on the floor does neither; a flung one does both). These are
+scripted internal agents around the reference's expert option: they say the goal is reachable on this simulator with
+one reconfiguration, not that a learned agent finds it.
 
 Run:
     OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --output docs/bench/rod_manipulator_single_grasp.json
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp \
-        --output docs/bench/rod_manipulator_regrasp.json --gif docs/figures/rod_manipulator_regrasp.gif --gif-world 12
+    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp --output \
+        docs/bench/rod_manipulator_regrasp.json --gif docs/figures/rod_manipulator_regrasp_280.gif --gif-world 30
+    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp --regrasp-by squeeze \
+        --output docs/bench/rod_manipulator_regrasp_squeeze.json
     OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --release-study \
         --output docs/bench/rod_manipulator_release.json
 ``--release-study`` compares ways of letting go of the bar right after the grasp and after a few turn actions.
@@ -40,6 +45,7 @@ import json
 import platform
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -53,6 +59,7 @@ from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
     CENTRED_PITCH,
     EXPERT_HOLD,
     SQUEEZE_GRASP,
+    direction,
     expert_table,
     squeeze_action,
 )
@@ -92,12 +99,14 @@ class Config:
     """with --release-study: turn actions (lead 75 deg, radius 21 mm) before the release"""
     regrasp_goal: float = 280.0
     """goal [deg] of the regrasp episodes"""
-    regrasp_leads: tuple[float, ...] = (60.0, 75.0)
+    regrasp_leads: tuple[float, ...] = (45.0, 60.0, 75.0)
     """leads [deg] of the regrasp episodes' turns"""
     regrasp_radii: tuple[float, ...] = (18.0, 21.0, 24.0)
     """radii [mm] of the regrasp episodes' turns"""
-    release_angles: tuple[float, ...] = (150.0, 170.0, 190.0)
+    release_angles: tuple[float, ...] = (110.0, 130.0, 150.0, 170.0)
     """tot_ang [deg] past which the first grasp lets go"""
+    regrasp_by: Literal["expert", "squeeze"] = "expert"
+    """how the regrasp episodes reconfigure (REGRASPS)"""
     gif: Path | None = None
     """with --regrasp: GIF of world --gif-world's episode (rendered by env.render)"""
     gif_world: int = 0
@@ -218,42 +227,51 @@ def measure(config: Config) -> dict:
 
 
 LIFT = (squeeze_action(0.33, 0.0, CENTRED_PITCH, lean=0.2), squeeze_action(0.33, -1.0, CENTRED_PITCH, lean=0.2))
-"""The regrasp's first actions: back to the closed pose while the bases rise to -20 mm, then 0 mm. Opening the
-fingers at the bar, or lifting them in the turn's pose, releases the couple the turn built up (the fingers lead the
-bar) and flings it (docs/envs/rod_manipulator.md#limitations). Then the squeeze grasp from its start (open in the air,
-lower, close)."""
+"""Back to the grasp's closed pose while the bases rise to -20 mm, then 0 mm: the one way of letting go after a turn
+that leaves the bar in place besides the expert option (opening the fingers at the bar releases the couple the turn
+built up and flings it, docs/envs/rod_manipulator.md#limitations)."""
+GOAL_LEAD = 20.0
+"""The regrasp episodes' turn leads the bar by at most this much [deg] past the goal, so that it stops there."""
+REGRASPS = ("expert", "squeeze")
+"""How the regrasp episodes reconfigure: the reference's expert option of the node held at the release (toward the
+goal), or LIFT then the squeeze grasp again from the air."""
 
 
-def _grasp_step(sequence: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """The grasp sequence's action [N, 9] at each world's step (the last one held)."""
-    return sequence[step.clamp(max=len(sequence) - 1)]
+def regrasp_actions(kind: str, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
+    """The regrasp's actions per world [N, L, 9] for the nodes held at the release [N]."""
+    if kind == "expert":
+        return expert_table()[node, direction(observation)].repeat_interleave(EXPERT_HOLD, 1)
+    return torch.tensor(LIFT + SQUEEZE_GRASP, dtype=torch.float32).expand(len(node), -1, -1)
 
 
-def play_regrasp(env, goal: float, lead, radius, release, tip_map,
+def play_regrasp(env, goal: float, lead, radius, release, tip_map, regrasp: str = "expert",
                  frames: list | None = None) -> dict[str, torch.Tensor]:
-    """One episode per world toward ``goal`` [deg]: grasp, turn, regrasp at ``release`` [deg], turn (``lead`` [deg],
-    ``radius`` [mm], ``release``: [N] float64). Returns per world the angle and node after every action [N, T],
-    the phase (0 grasp, 1 turn, 2 regrasp, 3 second turn) of every action, and the actions of the first success and
-    of the first divergence (the env resets a diverged world, with a new goal: the bar was thrown out of the scene;
-    -1: none)."""
+    """One episode per world toward ``goal`` [deg]: grasp, turn, regrasp (``REGRASPS``) once tot_ang passes
+    ``release`` [deg], turn on (``lead`` [deg], ``radius`` [mm], ``release``: [N] float64). Returns per world the
+    angle and node after every action [N, T], the phase (0 grasp, 1 turn, 2 regrasp, 3 second turn) of every action,
+    and the actions of the first success and of the first divergence (the env resets a diverged world, with a new
+    goal: the bar was thrown out of the scene; -1: none)."""
     n = len(lead)
+    worlds = torch.arange(n)
     out = env.reset_tensors(goal=torch.full((n,), goal))
     phase = torch.zeros(n, dtype=torch.long)
     phase_step = torch.zeros(n, dtype=torch.long)
     first_success = torch.full((n,), -1, dtype=torch.long)
     first_diverged = torch.full((n,), -1, dtype=torch.long)
     first_grasp = torch.tensor(SQUEEZE_GRASP, dtype=torch.float32)
-    regrasp = torch.tensor(LIFT + SQUEEZE_GRASP, dtype=torch.float32)
+    regrasp_sequence = regrasp_actions(regrasp, torch.zeros(n, dtype=torch.long), out["observation"])
     angles, nodes, phases, centres = [], [], [], []
     for action_index in range(env.max_episode_steps):
         observation = out["observation"].double()
         centre = observation[:, 18:20] * XY_SCALE
-        half_turns = (phase == 3).double() * 180.0  # the second grasp holds the bar turned by a half turn
-        target = torch.deg2rad(observation[:, 21] - half_turns + lead)
+        half_turns = (phase == 3).double() * 180.0  # after the regrasp the fingers hold the other faces
+        # lead no further than GOAL_LEAD past the goal (the bar lags the fingers' target by about that much)
+        target_lead = torch.minimum(lead, (goal - observation[:, 21]).clamp(min=0.0) + GOAL_LEAD)
+        target = torch.deg2rad(observation[:, 21] - half_turns + target_lead)
         turn = turn_action(centre, target, radius, tip_map)
         grasping = (phase == 0) | (phase == 2)
-        grasp = torch.where((phase == 0)[:, None], _grasp_step(first_grasp, phase_step),
-                            _grasp_step(regrasp, phase_step))
+        grasp = torch.where((phase == 0)[:, None], first_grasp[phase_step.clamp(max=len(first_grasp) - 1)],
+                            regrasp_sequence[worlds, phase_step.clamp(max=regrasp_sequence.shape[1] - 1)])
         action = torch.where(grasping[:, None], grasp, turn)
         out = env.step_tensors(action)
         if frames is not None:
@@ -267,8 +285,12 @@ def play_regrasp(env, goal: float, lead, radius, release, tip_map,
         solved = out["success"].flatten() & (first_diverged < 0)  # a diverged world was reset with a new goal
         first_success = torch.where((first_success < 0) & solved, action_index, first_success)
         phase_step += 1
-        grasp_done = ((phase == 0) & (phase_step >= len(first_grasp))) | ((phase == 2) & (phase_step >= len(regrasp)))
+        grasp_done = ((phase == 0) & (phase_step >= len(first_grasp))) | (
+            (phase == 2) & (phase_step >= regrasp_sequence.shape[1]))
         released = (phase == 1) & (angle >= release)
+        regrasp_sequence = torch.where(released[:, None, None],
+                                       regrasp_actions(regrasp, out["contact"].flatten(), out["observation"]),
+                                       regrasp_sequence)
         advance = grasp_done | released
         phase = torch.where(advance, phase + 1, phase)
         phase_step = torch.where(advance, 0, phase_step)
@@ -284,7 +306,7 @@ def measure_regrasp(config: Config) -> dict:
             for release in config.release_angles]
     lead, radius, release = (torch.tensor(column, dtype=torch.float64) for column in zip(*grid, strict=True))
     env = RodManipulatorEnv(len(grid), seed=0)
-    trace = play_regrasp(env, config.regrasp_goal, lead, radius, release, tip_map)
+    trace = play_regrasp(env, config.regrasp_goal, lead, radius, release, tip_map, config.regrasp_by)
     turned = torch.diff(trace["angle"], dim=1, prepend=torch.zeros(len(grid), 1, dtype=torch.float64)).abs()
     before_divergence = torch.arange(turned.shape[1])[None] < torch.where(
         trace["first_diverged"] >= 0, trace["first_diverged"], turned.shape[1])[:, None]
@@ -317,12 +339,13 @@ def measure_regrasp(config: Config) -> dict:
         replay = RodManipulatorEnv(1, seed=0)
         frames = [replay.render(0)]
         settings = [torch.tensor([shown[key]], dtype=torch.float64) for key in ("lead_deg", "radius_mm", "release_deg")]
-        replayed = play_regrasp(replay, config.regrasp_goal, *settings, tip_map, frames=frames)
+        replayed = play_regrasp(replay, config.regrasp_goal, *settings, tip_map, config.regrasp_by, frames=frames)
         shown["replay_final_angle_deg"] = round(float(replayed["angle"][0, -1]), 2)
         write_episode(frames, config.gif, fps=4.0)
     return {
         "date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
-        "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp", "config": {
+        "command": f"OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp --regrasp-by "
+                   f"{config.regrasp_by}", "config": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
         "tip_map": tip_map, "goal_deg": config.regrasp_goal, "solved_worlds": len(solved), "worlds_run": len(worlds),
         "seconds": round(time.perf_counter() - started, 1), "worlds": worlds,

@@ -27,13 +27,18 @@ def test_letting_go_leaves_the_bar_in_place_after_the_grasp_and_when_lifted_in_t
     assert lift["bar_moved_mm"] < 20.0 and abs(lift["angle_after_deg"] - lift["angle_before_deg"]) < 30.0, lift
 
 
-def test_the_regrasp_episode_records_its_phases_in_order(recipe):
-    """One scripted regrasp episode: 30 actions, phases 0 -> 1 -> 2 (-> 3) never going back, the first grasp of the
-    squeeze grasp's length, and a solved or diverged action only inside the episode."""
-    config = recipe.Config(regrasp=True, regrasp_leads=(75.0,), regrasp_radii=(21.0,), release_angles=(150.0,))
-    world = recipe.measure_regrasp(config)["worlds"][0]
-    phases = world["phase_trace"]
+def test_the_expert_option_reconfigures_the_grasp_and_the_bar_turns_on_to_280_degrees(recipe):
+    """One scripted episode (squeeze grasp, turn past 150 degrees, the reference's expert option of the held node,
+    turn on with the fingers on the other faces): the phases follow in order, the expert lifts the fingers (node 0)
+    and lands them in node 2 (the graph's edge 3 -> 2) without moving the bar, and the 280-degree goal is solved
+    within the episode."""
+    settings = {"regrasp": True, "regrasp_leads": (75.0,), "regrasp_radii": (21.0,), "release_angles": (150.0,)}
+    world = recipe.measure_regrasp(recipe.Config(**settings))["worlds"][0]
+    phases, nodes = world["phase_trace"], world["node_trace"]
     assert phases[: len(recipe.SQUEEZE_GRASP)] == [0] * len(recipe.SQUEEZE_GRASP)
-    assert all(later >= earlier for earlier, later in zip(phases, phases[1:], strict=False)) and 2 in phases
-    for key in ("solved_at_action", "diverged_at_action"):
-        assert world[key] is None or 1 <= world[key] <= 30
+    assert all(later >= earlier for earlier, later in zip(phases, phases[1:], strict=False)) and 3 in phases
+    reconfiguring = [node for node, phase in zip(nodes, phases, strict=True) if phase == 2]
+    assert nodes[phases.index(2) - 1] == 3 and 0 in reconfiguring and nodes[phases.index(3)] == 2, (nodes, phases)
+    assert world["regrasp_bar_moved_mm"] < 5.0 and world["diverged_at_action"] is None
+    assert world["solved_at_action"] is not None and world["solved_at_action"] <= 30
+    assert abs(world["final_angle_deg"] - 280.0) < 5.0
