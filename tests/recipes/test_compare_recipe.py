@@ -132,6 +132,31 @@ def test_ratios_are_to_the_strongest_sac_row():
     assert compare.ratio_text(inf, (60_000.0, 150_000)) == "–"
 
 
+def test_the_last_evaluation_table_lists_goal_classes_in_order_and_the_task_metrics():
+    """One row per goal class (in numeric order) and per task metric, the mean over a method's seeds, '–' where a
+    method never logged the quantity; no table for a task with neither."""
+    compare = load_recipe("compare.py", "compare_recipe")
+
+    class Task:
+        metric_names = ("abs_error", "reconfigurations_per_solved_episode")
+
+    def run(**final):
+        return {"final": {key.replace("__", "/").replace("_to_", "-"): value for key, value in final.items()}}
+
+    results = {"sac": [run(success_by_goal__90_to_180=0.2, success_by_goal__0_to_90=1.0, abs_error=30.0),
+                       run(success_by_goal__90_to_180=0.4, success_by_goal__0_to_90=0.5, abs_error=50.0)],
+               "graph-expert": [run(success_by_goal__0_to_90=1.0, abs_error=4.0,
+                                    reconfigurations_per_solved_episode=1.5)]}
+    lines = compare.final_metric_lines(results, Task)
+    rows = [line for line in lines if line.startswith("| ") and not line.startswith("| quantity")]
+    assert [row.split(" | ")[0][2:] for row in rows] == [
+        "success_by_goal/0-90", "success_by_goal/90-180", "abs_error", "reconfigurations_per_solved_episode"]
+    assert rows[0] == "| success_by_goal/0-90 | 0.75 | 1 |" and rows[1] == "| success_by_goal/90-180 | 0.3 | – |"
+    assert rows[3].endswith("| – | 1.5 |")
+    Task.metric_names = ()
+    assert compare.final_metric_lines({"sac": [run(abs_error=1.0)]}, Task) == []
+
+
 def test_method_availability_follows_the_task_offers():
     """A task without "qp" but with "expert": graph-qp is refused, graph-expert offered (and a default method)."""
     compare = load_recipe("compare.py", "compare_recipe")

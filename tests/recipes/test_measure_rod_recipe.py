@@ -1,5 +1,5 @@
 """The RodManipulator grasp measurements (recipes/measure_rod_single_grasp.py) on the real simulator: how to let go
-of the bar, and the scripted regrasp episode's bookkeeping."""
+of the bar, and a reconfiguration by the expert option that reaches 280 degrees."""
 
 from __future__ import annotations
 
