@@ -214,3 +214,19 @@ def test_the_reward_without_its_distance_term():
         env.reset_tensors(goal=torch.tensor([90.0]))
     rewards = [env.step_tensors(lift)["reward"].item() for env in (with_term, without)]
     assert rewards[1] == pytest.approx(-3.0, abs=1e-5) and rewards[0] < -3.0 - 0.01
+
+
+def test_the_approach_lands_in_mirror_nodes_for_the_two_directions():
+    """From rest the approach (node 0's row) ends in node 4 toward a smaller angle (dir -1) and in its mirror image,
+    node 2, toward a larger one (dir +1), turning the bar by opposite angles (docs/envs/rod_manipulator.md#expert-
+    trajectories: the graph's edge 0 -> 4 is the option's target in both cases)."""
+    from cgraph_envs.rod_manipulator.experts import EXPERT_HOLD, direction, expert_table
+
+    env = make_task().make_env(2, seed=0)
+    out = env.reset_tensors(goal=torch.tensor([90.0, -30.0]))
+    plan = expert_table()[torch.zeros(2, dtype=torch.long), direction(out["observation"])]
+    for action in plan.repeat_interleave(EXPERT_HOLD, 1).unbind(1):
+        out = env.step_tensors(action)
+    assert out["contact"].flatten().tolist() == [2, 4]
+    turned = out["bar_angle"].flatten()
+    assert turned[0] > 5.0 and turned[1] < -5.0 and abs(turned[0] + turned[1]) < 2.0, turned
