@@ -106,7 +106,8 @@ class Config:
     release_angles: tuple[float, ...] = (110.0, 130.0, 150.0, 170.0)
     """tot_ang [deg] past which the first grasp lets go"""
     regrasp_by: Literal["expert", "squeeze"] = "expert"
-    """how the regrasp episodes reconfigure (REGRASPS)"""
+    """how the regrasp episodes reconfigure: the reference's expert option of the node held at the release (toward
+    the goal), or LIFT then the squeeze grasp again from the air"""
     gif: Path | None = None
     """with --regrasp: GIF of world --gif-world's episode (rendered by env.render)"""
     gif_world: int = 0
@@ -232,9 +233,6 @@ that leaves the bar in place besides the expert option (opening the fingers at t
 built up and flings it, docs/envs/rod_manipulator.md#limitations)."""
 GOAL_LEAD = 20.0
 """The regrasp episodes' turn leads the bar by at most this much [deg] past the goal, so that it stops there."""
-REGRASPS = ("expert", "squeeze")
-"""How the regrasp episodes reconfigure: the reference's expert option of the node held at the release (toward the
-goal), or LIFT then the squeeze grasp again from the air."""
 
 
 def regrasp_actions(kind: str, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
@@ -246,7 +244,7 @@ def regrasp_actions(kind: str, node: torch.Tensor, observation: torch.Tensor) ->
 
 def play_regrasp(env, goal: float, lead, radius, release, tip_map, regrasp: str = "expert",
                  frames: list | None = None) -> dict[str, torch.Tensor]:
-    """One episode per world toward ``goal`` [deg]: grasp, turn, regrasp (``REGRASPS``) once tot_ang passes
+    """One episode per world toward ``goal`` [deg]: grasp, turn, regrasp (``Config.regrasp_by``) once tot_ang passes
     ``release`` [deg], turn on (``lead`` [deg], ``radius`` [mm], ``release``: [N] float64). Returns per world the
     angle and node after every action [N, T], the phase (0 grasp, 1 turn, 2 regrasp, 3 second turn) of every action,
     and the actions of the first success and of the first divergence (the env resets a diverged world, with a new
@@ -299,7 +297,8 @@ def play_regrasp(env, goal: float, lead, radius, release, tip_map, regrasp: str 
 
 
 def measure_regrasp(config: Config) -> dict:
-    """Runs the regrasp grid (one world per lead, radius and release angle) and replays the first success."""
+    """Runs the regrasp grid (one world per lead, radius and release angle); with ``gif``, replays one world alone
+    and renders it."""
     started = time.perf_counter()
     tip_map = fit_tip_map()
     grid = [(lead, radius, release) for lead in config.regrasp_leads for radius in config.regrasp_radii
