@@ -78,6 +78,7 @@ class RodManipulatorEnv(EnvBase):
         capture: Replay each action's substeps as a CUDA graph (``None``: on CUDA devices; never on the CPU).
         distance_term: Whether the reward has the reference's distance term reward_dist / 4 (``False``: the reward
             is 3 reward_ang alone; :func:`~cgraph_envs.rod_manipulator.task.compute_reward`).
+        clip_angle_reward: Whether reward_ang is clipped at -1, the untouched bar's value (not the reference's).
 
     Raises:
         ValueError: A bad argument (non-positive sizes, unknown policy).
@@ -99,6 +100,7 @@ class RodManipulatorEnv(EnvBase):
         on_diverged: Literal["reset", "raise"] = "reset",
         capture: bool | None = None,
         distance_term: bool = True,
+        clip_angle_reward: bool = False,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -114,6 +116,7 @@ class RodManipulatorEnv(EnvBase):
         self.max_episode_steps = max_episode_steps
         self.on_diverged = on_diverged
         self.distance_term = bool(distance_term)
+        self.clip_angle_reward = bool(clip_angle_reward)
 
         import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import RodManipulatorSim
@@ -269,7 +272,7 @@ class RodManipulatorEnv(EnvBase):
         }
         if after_step:
             reward = compute_reward(bar_angle, self._goal, self._warp.view("sensor_distance").reshape(self.num_envs, 2),
-                                    distance_term=self.distance_term)
+                                    distance_term=self.distance_term, clip_angle_reward=self.clip_angle_reward)
             out["reward"] = reward.unsqueeze(-1)
             out["terminated"] = success.clone()
             out["truncated"] = (self._steps >= self.max_episode_steps).unsqueeze(-1) | diverged

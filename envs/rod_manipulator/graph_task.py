@@ -50,11 +50,14 @@ class RodManipulatorOptions:
     (docs/envs/rod_manipulator.md#collision-groups)"""
     distance_term: bool = True
     """the reward's distance term reward_dist / 4 (the reference's reward has it; false: 3 reward_ang alone)"""
+    clip_angle_reward: bool = False
+    """reward_ang clipped at -1, the untouched bar's value (not the reference's: turning the bar the wrong way then
+    costs no more than not touching it)"""
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
              features: frozenset[str] = frozenset(), reference_floor_grouping: bool = False,
-             distance_term: bool = True):
+             distance_term: bool = True, clip_angle_reward: bool = False):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
     a diverged world inside the step."""
     from .env import RodManipulatorEnv
@@ -65,7 +68,7 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
     params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping)
     return RodManipulatorEnv(num_envs, device=device, seed=seed, params=params, on_diverged="reset",
-                             distance_term=distance_term)
+                             distance_term=distance_term, clip_angle_reward=clip_angle_reward)
 
 
 def contact_selector(env) -> LabelSelector:

@@ -91,7 +91,7 @@ def action_to_target(action: torch.Tensor, *, num_envs: int) -> torch.Tensor:
 
 
 def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance: torch.Tensor, *,
-                   distance_term: bool = True) -> torch.Tensor:
+                   distance_term: bool = True, clip_angle_reward: bool = False) -> torch.Tensor:
     """The reference's reward 3 reward_ang + reward_dist / 4 (``distance_term=False``: 3 reward_ang alone).
 
     reward_ang = -|goal - tot_ang| / |goal|; reward_dist = sum over the fingers of min(0, (30 - d_f) / 30), d_f the
@@ -105,11 +105,15 @@ def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance:
     Keyword Args:
         distance_term: Whether reward_dist is added (the reference's reward has it; without it nothing rewards
             approaching the bar before it turns).
+        clip_angle_reward: Whether reward_ang is clipped at -1, its value for an untouched bar (not the reference's:
+            with it, turning the bar the wrong way or past twice the goal costs no more than not touching it).
 
     Returns:
         float32 [num_envs].
     """
     reward_ang = -(goal - bar_angle).abs() / goal.abs()
+    if clip_angle_reward:
+        reward_ang = reward_ang.clamp(min=-1.0)
     if not distance_term:
         return (3.0 * reward_ang).float()
     reward_dist = torch.clamp((SENSOR_REACH - sensor_distance) / SENSOR_REACH, max=0.0).sum(dim=-1)

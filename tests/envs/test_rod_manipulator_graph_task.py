@@ -17,7 +17,7 @@ def test_task_describes_the_reference_graph():
     assert set(task.selectors) == {"contact"} and task.selector_label_key == "contact"
     assert set(task.external_agents) == {"expert"} and task.gym_id == "cgraph/RodManipulator-v0"
     assert parse_env_options(task, {"reference_floor_grouping": "true", "distance_term": "false"}) == {
-        "reference_floor_grouping": True, "distance_term": False}
+        "reference_floor_grouping": True, "distance_term": False, "clip_angle_reward": False}
 
 
 def test_env_selector_and_expert_work_together():

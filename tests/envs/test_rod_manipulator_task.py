@@ -50,6 +50,16 @@ def test_reward_is_three_reward_ang_plus_a_quarter_reward_dist():
     assert reward.tolist() == pytest.approx(expected)
 
 
+def test_the_clipped_angle_reward_costs_no_more_than_an_untouched_bar():
+    """clip_angle_reward: reward_ang >= -1, so a bar turned the wrong way (-30 for goal 90) or past twice the goal
+    (200 for 90) scores as an untouched one; nearer the goal nothing changes."""
+    angles, goals, near = torch.tensor([-30.0, 200.0, 45.0]), torch.full((3,), 90.0), torch.full((3, 2), 28.5)
+    reference = compute_reward(angles, goals, near, distance_term=False)
+    clipped = compute_reward(angles, goals, near, distance_term=False, clip_angle_reward=True)
+    assert reference.tolist() == pytest.approx([-4.0, -3.0 * 110 / 90, -1.5])
+    assert clipped.tolist() == pytest.approx([-3.0, -3.0, -1.5])
+
+
 def test_success_uses_the_angle_rounded_to_a_tenth():
     """|goal - round(tot_ang, 1)| < 5 degrees: for goal 100, 95.06 rounds to 95.1 (success), 95.04 to 95.0 (not: the
     bound is strict), 104.94 to 104.9 (success), 105.05 to 105.0 or 105.1 (not)."""
