@@ -404,27 +404,33 @@ def measure_release(config: Config) -> dict:
             "rows": rows}
 
 
+def print_table(columns: list[str], rows: list[list]) -> None:
+    """A markdown table; a column title ending in ":" is left-aligned (text), the others right-aligned."""
+    print("| " + " | ".join(title.rstrip(":") for title in columns) + " |")
+    print("|" + "".join("---|" if title.endswith(":") else "---:|" for title in columns))
+    for row in rows:
+        print("| " + " | ".join(str(cell) for cell in row) + " |")
+
+
 def main(config: Config) -> dict:
     if config.release_study:
         result = measure_release(config)
-        print("| turn actions | node | release | bar angle before -> after [deg] | peak angular speed [rad/s] | "
-              "bar moved [mm] |")
-        print("|---:|---:|---|---|---:|---:|")
-        for row in result["rows"]:
-            print(f"| {row['turn_actions']} | {row['node']} | {row['release']} | {row['angle_before_deg']} -> "
-                  f"{row['angle_after_deg']} | {row['peak_angular_speed_rad_s']} | {row['bar_moved_mm']} |")
+        print_table(["turn actions", "node", "release:", "bar angle before -> after [deg]:",
+                     "peak angular speed [rad/s]", "bar moved [mm]"],
+                    [[row["turn_actions"], row["node"], row["release"],
+                      f"{row['angle_before_deg']} -> {row['angle_after_deg']}", row["peak_angular_speed_rad_s"],
+                      row["bar_moved_mm"]] for row in result["rows"]])
         _write(result, config.output)
         return result
     if config.regrasp:
         result = measure_regrasp(config)
-        print("| lead [deg] | radius [mm] | release [deg] | solved at action | diverged at action | final angle [deg] "
-              "| largest untouched turn in the regrasp [deg] | bar moved in the regrasp [mm] |")
-        print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-        for world in result["worlds"]:
-            print(f"| {world['lead_deg']:.0f} | {world['radius_mm']:.0f} | {world['release_deg']:.0f} | "
-                  f"{world['solved_at_action'] or '-'} | {world['diverged_at_action'] or '-'} | "
-                  f"{world['final_angle_deg']:.1f} | "
-                  f"{world['regrasp_untouched_turn_deg']:.1f} | {world['regrasp_bar_moved_mm']:.1f} |")
+        print_table(["lead [deg]", "radius [mm]", "release [deg]", "solved at action", "diverged at action",
+                     "final angle [deg]", "largest untouched turn in the regrasp [deg]",
+                     "bar moved in the regrasp [mm]"],
+                    [[f"{w['lead_deg']:.0f}", f"{w['radius_mm']:.0f}", f"{w['release_deg']:.0f}",
+                      w["solved_at_action"] or "-", w["diverged_at_action"] or "-", f"{w['final_angle_deg']:.1f}",
+                      f"{w['regrasp_untouched_turn_deg']:.1f}", f"{w['regrasp_bar_moved_mm']:.1f}"]
+                     for w in result["worlds"]])
         print(f"goal {result['goal_deg']:.0f} deg solved by {result['solved_worlds']} of {result['worlds_run']} "
               f"scripted regrasp episodes ({result['seconds']} s)")
         _write(result, config.output)
@@ -432,12 +438,10 @@ def main(config: Config) -> dict:
     result = measure(config)
     key = f"within_{config.episode_actions}_actions_deg"
     print(f"tip map: {result['tip_map']}")
-    print("| lead [deg] | radius [mm] | single-grasp rotation [deg] | within "
-          f"{config.episode_actions} actions [deg] | largest step [deg] | stop |")
-    print("|---:|---:|---:|---:|---:|---|")
-    for world in result["worlds"]:
-        print(f"| {world['lead_deg']:.0f} | {world['radius_mm']:.0f} | {world['single_grasp_rotation_deg']:.1f} | "
-              f"{world[key]:.1f} | {world['largest_step_deg']:.1f} | {world['stop']} |")
+    print_table(["lead [deg]", "radius [mm]", "single-grasp rotation [deg]",
+                 f"within {config.episode_actions} actions [deg]", "largest step [deg]", "stop:"],
+                [[f"{w['lead_deg']:.0f}", f"{w['radius_mm']:.0f}", f"{w['single_grasp_rotation_deg']:.1f}",
+                  f"{w[key]:.1f}", f"{w['largest_step_deg']:.1f}", w["stop"]] for w in result["worlds"]])
     print(f"largest single-grasp rotation: {result['largest_single_grasp_rotation_deg']:.1f} deg at "
           f"{result['largest_at']}; within {config.episode_actions} actions: {result['largest_' + key]:.1f} deg "
           f"({result['seconds']} s)")
