@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Both comparisons on one GPU in one short lease: the runs start in the background, share the card and the host's
+# cores, stop at TIME_LIMIT seconds (checkpoints kept: running `launch` again resumes them), and `collect` packs
+# their folders, checkpoints left out, into one archive for `compare.py report`. docs/benchmarks.md and
+# docs/results.md give what each phase measured and on which card.
+#
+#   bash recipes/gpu_comparison.sh bench    # RodManipulator env-steps/s against the number of worlds (card alone)
+#   bash recipes/gpu_comparison.sh launch   # the training runs, in the background (setsid: they outlive the shell)
+#   bash recipes/gpu_comparison.sh tests    # python -m pytest -m gpu, beside the runs
+#   bash recipes/gpu_comparison.sh wait     # until every run has stopped (or WAIT seconds passed)
+#   bash recipes/gpu_comparison.sh collect  # $OUT/gpu_runs.tar.gz (no checkpoints) and the logs
+#
+# Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
+# 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-runs/gpu/out}
+TIME_LIMIT=${TIME_LIMIT:-1100}
+DEVICE=${DEVICE:-cuda:0}
+ROOT=runs/gpu
+LOGS=$ROOT/logs
+mkdir -p "$OUT" "$LOGS"
+export PYTHONUNBUFFERED=1
+
+start() {  # start NAME COMMAND...: a run in its own session, single-threaded, logging to $LOGS/NAME.log
+    local name=$1; shift
+    OMP_NUM_THREADS=1 setsid nohup "$@" >"$LOGS/$name.log" 2>&1 </dev/null &
+    echo "started $name (pid $!)"
+}
+
+case ${1:?phase: bench, launch, tests, wait or collect} in
+bench)
+    python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds 64 1024 4096 16384 \
+        --output "$OUT/rod_manipulator_gpu.json" 2>&1 | tee "$OUT/rod_manipulator_gpu.txt"
+    ;;
+launch)
+    nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 >"$LOGS/nvidia_smi.csv" &
+    disown
+    # CartStemContact: the README's main job on the GPU and, beside it, the same command on the host's CPU
+    start main_job_cuda timeout "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
+        --logger.root "$ROOT/main_job_cuda" --logger.no-progress
+    start main_job_cpu timeout "$TIME_LIMIT" python recipes/train_graph.py \
+        --logger.root "$ROOT/main_job_cpu" --logger.no-progress
+    # graph + QP at the paper's network sizes (3x512), one process per seed
+    start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 --frames graph-qp=100000 \
+        --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 --time-limit "$TIME_LIMIT" \
+        --root "$ROOT/cart_stem_contact"
+    # the project's SAC with Stable-Baselines3's defaults, five seeds stacked in one process
+    start cart_sac_sb3_defaults python recipes/compare.py run --methods sac-sb3-defaults --seeds 0 1 2 3 4 --stack 5 \
+        --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
+    # RodManipulator: SAC with and without the distance term (five stacked seeds each), graph + expert options
+    start rod python recipes/compare.py run --task rod_manipulator --methods sac sac-no-distance graph-expert \
+        --seeds 0 1 2 3 4 --stack 5 --num-envs 32 --eval-interval 3000 --eval-episodes 50 --device "$DEVICE" \
+        --backend local --jobs 7 --time-limit "$TIME_LIMIT" --root "$ROOT/rod_manipulator"
+    ;;
+tests)
+    set -o pipefail
+    python -m pytest -m gpu -q -W ignore::DeprecationWarning --ignore=tests/test_ray_runner.py tests/ 2>&1 \
+        | tee "$OUT/gpu_tests.txt"
+    ;;
+wait)
+    deadline=$((SECONDS + ${WAIT:-600}))
+    while pgrep -f "recipes/(train_|compare)" >/dev/null && ((SECONDS < deadline)); do sleep 10; done
+    pgrep -fa "recipes/(train_|compare)" || echo "every run has stopped"
+    ;;
+collect)
+    tar -czf "$OUT/gpu_runs.tar.gz" --exclude=checkpoint.pt --exclude=out "$ROOT" || [ $? -eq 1 ]  # 1: a file grew
+    ls -la "$OUT"
+    ;;
+*)
+    echo "unknown phase $1" >&2; exit 2
+    ;;
+esac
