@@ -296,6 +296,9 @@ class Report:
     and the curve data go under figures/ beside it)"""
     machine: str = ""
     """where the runs ran (written into the page; default: platform.platform())"""
+    label: str = ""
+    """makes this a section of its own beside the task's (e.g. 'gpu' for runs on another machine): its markers,
+    heading and figure files carry the label, so the task's other section stays as it is"""
 
 
 def default_root(task: str) -> Path:
@@ -522,7 +525,8 @@ def write_report(config: Report) -> None:
     import matplotlib.pyplot as plt
 
     task = load_task(config.task)
-    name, heading = task.name, title(task.name)
+    name = f"{task.name}_{config.label}" if config.label else task.name
+    heading = f"{title(task.name)} ({config.label})" if config.label else title(task.name)
     root = Path(config.runs) if config.runs else default_root(name)
     output = Path(config.output)
     results = collect(root)
@@ -573,13 +577,13 @@ def write_report(config: Report) -> None:
         return f" {ratio_text(value, (row[key], row['cap']))} |"
 
     start, end = markers(name)
-    runs_arg = f" --runs {config.runs}" if config.runs else ""
+    runs_arg = (f" --runs {config.runs}" if config.runs else "") + (f" --label {config.label}" if config.label else "")
     lines = [
         start,
         f"## {heading}: method comparison",
         "",
         f"Machine: {config.machine or platform.platform()}. Written by `python recipes/compare.py report --task "
-        f"{name}{runs_arg}` on {time.strftime('%Y-%m-%d')}.",
+        f"{task.name}{runs_arg}` on {time.strftime('%Y-%m-%d')}.",
         "",
         f"![learning curves](figures/{name}_learning_curves.png)",
         "",

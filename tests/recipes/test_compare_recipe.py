@@ -28,7 +28,8 @@ def _run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
 
 def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
     """Two methods for one seed each, 720 env steps, local backend, then the report: both rows, the plot, the page
-    kept around the section, another task's section untouched, and a second report replaces its own section."""
+    kept around the section, another task's section untouched, a second report replaces its own section, and a
+    labelled report adds a section of its own."""
     runs = tmp_path / "runs"
     result = _run("run", "--backend", "local", "--methods", "graph-qp", "sac", "--seeds", "0", "--jobs", "2",
                   "--root", str(runs), "--frames", "graph-qp=720", "sac=720", *TINY)
@@ -50,6 +51,12 @@ def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
     assert "## CartStemContact: method comparison" in text
     assert "| SAC | 1 |" in text and "| graph + QP | 1 |" in text and "ratio to SAC |" in text
     assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
+    labelled = _run("report", "--runs", str(runs), "--output", str(page), "--label", "gpu")
+    assert labelled.returncode == 0, labelled.stderr[-3000:]
+    both = page.read_text()
+    assert both.startswith(text.rstrip()) and both.count("<!-- comparison:cart_stem_contact_gpu:start -->") == 1
+    assert "## CartStemContact (gpu): method comparison" in both and "--label gpu`" in both
+    assert (page.parent / "figures" / "cart_stem_contact_gpu_learning_curves.png").is_file()
 
 
 def test_stacked_sac_seeds_on_a_ray_instance_of_its_own(tmp_path):
