@@ -399,6 +399,8 @@ class GraphTrainer:
             scalars.update(self._task_scalars(self.last_eval))
         self._log(scalars)
         self._log({"time/eval": time.perf_counter() - start})
+        if self.logger is not None:  # a run stopped by a time limit or a signal keeps every evaluation
+            self.logger.flush()
 
     def _task_scalars(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Success by goal class and the task's own quantities of one evaluation (empty classes are left out)."""

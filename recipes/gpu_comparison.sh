@@ -37,9 +37,9 @@ launch)
     nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 >"$LOGS/nvidia_smi.csv" &
     disown
     # CartStemContact: the README's main job on the GPU and, beside it, the same command on the host's CPU
-    start main_job_cuda timeout "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
+    start main_job_cuda timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
         --logger.root "$ROOT/main_job_cuda" --logger.no-progress
-    start main_job_cpu timeout "$TIME_LIMIT" python recipes/train_graph.py \
+    start main_job_cpu timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py \
         --logger.root "$ROOT/main_job_cpu" --logger.no-progress
     # graph + QP at the paper's network sizes (3x512), one process per seed
     start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 --frames graph-qp=100000 \
@@ -48,6 +48,13 @@ launch)
     # the project's SAC with Stable-Baselines3's defaults, five seeds stacked in one process
     start cart_sac_sb3_defaults python recipes/compare.py run --methods sac-sb3-defaults --seeds 0 1 2 3 4 --stack 5 \
         --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
+    # graph with SAC internal agents at 3x512 and 1 gradient step per env step per agent (the best SAC's ratio)
+    for seed in 0 1; do
+        start "cart_graph_upf1_$seed" timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --internal sac \
+            --external sac --seed "$seed" --collector.total-frames 100000 --network.num-cells 512 --network.depth 3 \
+            --optim.updates-per-frame 1 --env.device "$DEVICE" --logger.no-progress \
+            --logger.root "$ROOT/cart_stem_contact_upf1/graph/seed_$seed"
+    done
     # RodManipulator: SAC with and without the distance term (five stacked seeds each), graph + expert options
     start rod python recipes/compare.py run --task rod_manipulator --methods sac sac-no-distance graph-expert \
         --seeds 0 1 2 3 4 --stack 5 --num-envs 32 --eval-interval 3000 --eval-episodes 50 --device "$DEVICE" \
