@@ -30,8 +30,12 @@ start() {  # start NAME COMMAND...: a run in its own session, single-threaded, l
 
 case ${1:?phase: bench, launch, tests, wait or collect} in
 bench)
-    python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds 64 1024 4096 16384 \
-        --output "$OUT/rod_manipulator_gpu.json" 2>&1 | tee "$OUT/rod_manipulator_gpu.txt"
+    bench() {
+        python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds 64 1024 4096 16384 "$@" \
+            --output "$OUT/rod_manipulator_gpu.json" 2>&1 | tee -a "$OUT/rod_manipulator_gpu.txt"
+    }
+    set -o pipefail
+    bench || { echo "the CUDA-graph run failed: again with --no-capture"; bench --no-capture; }
     ;;
 launch)
     nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 >"$LOGS/nvidia_smi.csv" &

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -312,7 +313,8 @@ class RodManipulatorSim:
     Keyword Args:
         device: Warp device ("cpu", "cuda:0", ...).
         params: Scene parameters; defaults to the reference scene.
-        capture: Replay each action as a CUDA graph (``None``: on CUDA devices; ignored on the CPU).
+        capture: Replay each action as a CUDA graph (``None``: on CUDA devices, with a warning and kernel launches
+            if the capture fails; ``True``: a failed capture raises; ignored on the CPU).
 
     Example:
         >>> sim = RodManipulatorSim(1)
@@ -345,9 +347,7 @@ class RodManipulatorSim:
         self._graph = None
         self._geometry = None
         if (self.device.is_cuda if capture is None else capture) and self.device.is_cuda:
-            with wp.ScopedDevice(self.device), wp.ScopedCapture() as graph:
-                self._simulate_action()
-            self._graph = graph.graph
+            self._graph = self._capture_action(required=capture is True)
 
     # -- construction -------------------------------------------------------------------------------------------------
 
@@ -747,6 +747,20 @@ class RodManipulatorSim:
         return self._geometry
 
     # -- internals ----------------------------------------------------------------------------------------------------
+
+    def _capture_action(self, required: bool):
+        """Records one action as a CUDA graph (recorded, not run). A failed capture raises if it was asked for,
+        else warns and leaves the kernels launched one by one: slower, the same physics."""
+        try:
+            with wp.ScopedDevice(self.device), wp.ScopedCapture() as graph:
+                self._simulate_action()
+        except Exception as error:
+            if required:
+                raise
+            warnings.warn(f"RodManipulatorSim: CUDA graph capture failed ({type(error).__name__}: {error}); "
+                          "launching each substep's kernels instead", RuntimeWarning, stacklevel=3)
+            return None
+        return graph.graph
 
     def _simulate_action(self) -> None:
         """One action: the increments, the substeps, the measurements (the sequence a CUDA graph replays)."""
