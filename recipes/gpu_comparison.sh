@@ -11,12 +11,14 @@
 #   bash recipes/gpu_comparison.sh collect  # $OUT/gpu_runs.tar.gz (no checkpoints) and the logs
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
-# 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600).
+# 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
+# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
+RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -40,29 +42,39 @@ bench)
 launch)
     nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 >"$LOGS/nvidia_smi.csv" &
     disown
-    # CartStemContact: the README's main job on the GPU and, beside it, the same command on the host's CPU
-    start main_job_cuda timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
-        --logger.root "$ROOT/main_job_cuda" --logger.no-progress
-    start main_job_cpu timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py \
-        --logger.root "$ROOT/main_job_cpu" --logger.no-progress
-    # graph + QP at the paper's network sizes (3x512), one process per seed
-    start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 --frames graph-qp=100000 \
-        --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 --time-limit "$TIME_LIMIT" \
-        --root "$ROOT/cart_stem_contact"
-    # the project's SAC with Stable-Baselines3's defaults, five seeds stacked in one process
-    start cart_sac_sb3_defaults python recipes/compare.py run --methods sac-sb3-defaults --seeds 0 1 2 3 4 --stack 5 \
-        --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
-    # graph with SAC internal agents at 3x512 and 1 gradient step per env step per agent (the best SAC's ratio)
-    for seed in 0 1; do
-        start "cart_graph_upf1_$seed" timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --internal sac \
-            --external sac --seed "$seed" --collector.total-frames 100000 --network.num-cells 512 --network.depth 3 \
-            --optim.updates-per-frame 1 --env.device "$DEVICE" --logger.no-progress \
-            --logger.root "$ROOT/cart_stem_contact_upf1/graph/seed_$seed"
-    done
-    # RodManipulator: SAC with and without the distance term (five stacked seeds each), graph + expert options
-    start rod python recipes/compare.py run --task rod_manipulator --methods sac sac-no-distance graph-expert \
-        --seeds 0 1 2 3 4 --stack 5 --num-envs 32 --eval-interval 3000 --eval-episodes 50 --device "$DEVICE" \
-        --backend local --jobs 7 --time-limit "$TIME_LIMIT" --root "$ROOT/rod_manipulator"
+    chosen() { [[ " $RUNS " == *" $1 "* ]]; }
+    if chosen main; then  # CartStemContact: the README's main job on the GPU and the same command on the host's CPU
+        start main_job_cuda timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
+            --logger.root "$ROOT/main_job_cuda" --logger.no-progress
+        start main_job_cpu timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py \
+            --logger.root "$ROOT/main_job_cpu" --logger.no-progress
+    fi
+    if chosen graph_qp; then  # graph + QP at the paper's network sizes (3x512), one process per seed
+        start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 \
+            --frames graph-qp=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 \
+            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
+    fi
+    if chosen sac_sb3_defaults; then  # the project's SAC with Stable-Baselines3's defaults, five stacked seeds
+        start cart_sac_sb3_defaults python recipes/compare.py run --methods sac-sb3-defaults --seeds 0 1 2 3 4 \
+            --stack 5 --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" \
+            --root "$ROOT/cart_stem_contact"
+    fi
+    if chosen graph_upf1; then  # graph with SAC internal agents, 3x512, 1 gradient step per env step per agent
+        for seed in 0 1; do
+            start "cart_graph_upf1_$seed" timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --internal sac \
+                --external sac --seed "$seed" --collector.total-frames 100000 --network.num-cells 512 \
+                --network.depth 3 --optim.updates-per-frame 1 --env.device "$DEVICE" --logger.no-progress \
+                --logger.root "$ROOT/cart_stem_contact_upf1/graph/seed_$seed"
+        done
+    fi
+    rod=(--task rod_manipulator --seeds 0 1 2 3 4 --num-envs 32 --eval-interval 3000 --eval-episodes 50
+         --device "$DEVICE" --backend local --time-limit "$TIME_LIMIT" --root "$ROOT/rod_manipulator")
+    if chosen rod_sac; then  # RodManipulator SAC with and without the distance term, five stacked seeds each
+        start rod_sac python recipes/compare.py run --methods sac sac-no-distance --stack 5 --jobs 2 "${rod[@]}"
+    fi
+    if chosen rod_graph; then  # RodManipulator graph + expert options, one process per seed
+        start rod_graph python recipes/compare.py run --methods graph-expert --jobs 5 "${rod[@]}"
+    fi
     ;;
 tests)
     set -o pipefail
