@@ -40,8 +40,8 @@ bench)
     bench || { echo "the CUDA-graph run failed: again with --no-capture"; bench --no-capture; }
     ;;
 launch)
-    nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 >"$LOGS/nvidia_smi.csv" &
-    disown
+    setsid nohup nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 \
+        >"$LOGS/nvidia_smi.csv" 2>&1 </dev/null &
     chosen() { [[ " $RUNS " == *" $1 "* ]]; }
     if chosen main; then  # CartStemContact: the README's main job on the GPU and the same command on the host's CPU
         start main_job_cuda timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
