@@ -7,7 +7,7 @@
 #   bash recipes/gpu_comparison.sh bench    # RodManipulator env-steps/s against the number of worlds (card alone)
 #   bash recipes/gpu_comparison.sh launch   # the training runs, in the background (setsid: they outlive the shell)
 #   bash recipes/gpu_comparison.sh tests    # python -m pytest -m gpu, beside the runs
-#   bash recipes/gpu_comparison.sh wait     # until every run has stopped (or WAIT seconds passed)
+#   bash recipes/gpu_comparison.sh wait     # until every run `launch` started has stopped (or WAIT seconds passed)
 #   bash recipes/gpu_comparison.sh collect  # $OUT/gpu_runs.tar.gz (no checkpoints) and the logs
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
@@ -27,6 +27,7 @@ export PYTHONUNBUFFERED=1
 start() {  # start NAME COMMAND...: a run in its own session, single-threaded, logging to $LOGS/NAME.log
     local name=$1; shift
     OMP_NUM_THREADS=1 setsid nohup "$@" >"$LOGS/$name.log" 2>&1 </dev/null &
+    echo "$!" >>"$LOGS/pids"
     echo "started $name (pid $!)"
 }
 
@@ -82,9 +83,10 @@ tests)
         | tee "$OUT/gpu_tests.txt"
     ;;
 wait)
+    running() { local pid; for pid in $(cat "$LOGS/pids" 2>/dev/null); do kill -0 "$pid" 2>/dev/null && echo "$pid"; done; }
     deadline=$((SECONDS + ${WAIT:-600}))
-    while pgrep -f "recipes/(train_|compare)" >/dev/null && ((SECONDS < deadline)); do sleep 10; done
-    pgrep -fa "recipes/(train_|compare)" || echo "every run has stopped"
+    while [[ -n $(running) ]] && ((SECONDS < deadline)); do sleep 10; done
+    if [[ -n $(running) ]]; then echo "still running: $(running | tr '\n' ' ')"; else echo "every run has stopped"; fi
     ;;
 collect)
     tar -czf "$OUT/gpu_runs.tar.gz" --exclude=checkpoint.pt --exclude=out "$ROOT" || [ $? -eq 1 ]  # 1: a file grew
