@@ -527,7 +527,7 @@ def write_report(config: Report) -> None:
     task = load_task(config.task)
     name = f"{task.name}_{config.label}" if config.label else task.name
     heading = f"{title(task.name)} ({config.label})" if config.label else title(task.name)
-    root = Path(config.runs) if config.runs else default_root(name)
+    root = Path(config.runs) if config.runs else default_root(task.name)
     output = Path(config.output)
     results = collect(root)
     if not results:

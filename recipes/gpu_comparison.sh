@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Both comparisons on one GPU in one short lease: the runs start in the background, share the card and the host's
-# cores, stop at TIME_LIMIT seconds (checkpoints kept: running `launch` again resumes them), and `collect` packs
-# their folders, checkpoints left out, into one archive for `compare.py report`. docs/benchmarks.md and
+# cores, stop at TIME_LIMIT seconds (checkpoints kept: running `launch` again resumes the compare.py groups; the
+# direct train_graph.py runs, main and graph_upf1, start afresh and resume with `train_graph.py --resume <run>`), and
+# `collect` packs their folders, checkpoints left out, into one archive for `compare.py report`. docs/benchmarks.md and
 # docs/results.md give what each phase measured and on which card.
 #
 #   bash recipes/gpu_comparison.sh bench    # RodManipulator env-steps/s against the number of worlds (card alone)
@@ -37,7 +38,6 @@ bench)
         python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds 64 1024 4096 16384 "$@" \
             --output "$OUT/rod_manipulator_gpu.json" 2>&1 | tee -a "$OUT/rod_manipulator_gpu.txt"
     }
-    set -o pipefail
     bench || { echo "the CUDA-graph run failed: again with --no-capture"; bench --no-capture; }
     ;;
 launch)
@@ -78,7 +78,6 @@ launch)
     fi
     ;;
 tests)
-    set -o pipefail
     python -m pytest -m gpu -q -W ignore::DeprecationWarning --ignore=tests/test_ray_runner.py tests/ 2>&1 \
         | tee "$OUT/gpu_tests.txt"
     ;;

@@ -346,7 +346,7 @@ class RodManipulatorSim:
             self._settle()
         self._graph = None
         self._geometry = None
-        if (self.device.is_cuda if capture is None else capture) and self.device.is_cuda:
+        if self.device.is_cuda and capture is not False:
             self._graph = self._capture_action(required=capture is True)
 
     # -- construction -------------------------------------------------------------------------------------------------
