@@ -37,7 +37,7 @@ from .task import (
     sample_goal,
 )
 
-__all__ = ["DIVERGED_POLICIES", "NUM_NODES", "PIN_GOAL_KEY", "RodManipulatorEnv"]
+__all__ = ["DIVERGED_POLICIES", "NUM_NODES", "PIN_GOAL_KEY", "RodManipulatorEnv", "START_STATES"]
 
 NUM_NODES = 5
 """Contact-configuration nodes: 0 none / other, 1-4 the two-finger grasps (docs/envs/rod_manipulator.md)."""
@@ -45,6 +45,8 @@ PIN_GOAL_KEY = "pinned_goal"
 """Reset entry that pins the goal [deg] of the environments being reset (NaN = sample)."""
 DIVERGED_POLICIES: tuple[str, ...] = ("reset", "raise")
 """What a step does when the simulation of some environments diverges."""
+START_STATES: tuple[str, ...] = ("rest", "grasped")
+"""Where an episode starts: the settled rest state (the paper's task), or the fingers already holding the bar."""
 
 
 class RodManipulatorEnv(EnvBase):
@@ -79,6 +81,10 @@ class RodManipulatorEnv(EnvBase):
         distance_term: Whether the reward has the reference's distance term reward_dist / 4 (``False``: the reward
             is 3 reward_ang alone; :func:`~cgraph_envs.rod_manipulator.task.compute_reward`).
         clip_angle_reward: Whether reward_ang is clipped at -1, the untouched bar's value (not the reference's).
+        start: "rest" (default, the paper's task): every episode starts from the settled rest state; "grasped": from
+            the state the checks' squeeze grasp (``experts.SQUEEZE_GRASP``, 8 actions played once at construction)
+            leaves, both fingers pressing the bar's side faces, tot_ang counted from there. A curriculum and a
+            diagnosis (can an agent learn to turn once it holds the bar?), not the paper's task.
 
     Raises:
         ValueError: A bad argument (non-positive sizes, unknown policy).
@@ -101,6 +107,7 @@ class RodManipulatorEnv(EnvBase):
         capture: bool | None = None,
         distance_term: bool = True,
         clip_angle_reward: bool = False,
+        start: Literal["rest", "grasped"] = "rest",
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -108,6 +115,8 @@ class RodManipulatorEnv(EnvBase):
             raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
         if on_diverged not in DIVERGED_POLICIES:
             raise ValueError(f"on_diverged must be one of {DIVERGED_POLICIES}, got {on_diverged!r}")
+        if start not in START_STATES:
+            raise ValueError(f"start must be one of {START_STATES}, got {start!r}")
         device = torch.device(device)
         if device.type == "cuda" and device.index is None:
             device = torch.device("cuda", torch.cuda.current_device())
@@ -129,6 +138,8 @@ class RodManipulatorEnv(EnvBase):
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
         self._make_specs()
         self._set_seed(seed)
+        self.start = start
+        self._start_state = self._grasped_state() if start == "grasped" else None
         self.reset_tensors()
 
     # ----------------------------------------------------------------------------------------------- specs, seeding
@@ -241,9 +252,26 @@ class RodManipulatorEnv(EnvBase):
         if goal is not None:
             sampled = torch.where(torch.isnan(goal), sampled, goal)
         with self._warp.stream():
-            self.sim.reset(self._warp.mask(mask))
+            if self._start_state is None:
+                self.sim.reset(self._warp.mask(mask))
+            else:
+                self.sim.restore_state(self._start_state, self._warp.mask(mask))
         self._goal = torch.where(mask, sampled, self._goal)
         self._steps = torch.where(mask, 0, self._steps)
+
+    def _grasped_state(self):
+        """The simulator state after the squeeze grasp, played from rest in every world (they are identical)."""
+        from .experts import SQUEEZE_GRASP
+        from .sim import SimState
+
+        with self._warp.stream():
+            self.sim.reset()
+            for action in SQUEEZE_GRASP:
+                action = torch.tensor(action, dtype=torch.float32, device=self.device).expand(self.num_envs, -1)
+                self.sim.step(self._warp.to_warp(action_to_target(action, num_envs=self.num_envs)))
+            self.sim.bar_angle.zero_()  # the goal is a turn from the grasped pose
+            state: SimState = self.sim.save_state()
+        return state
 
     def _observation(self) -> torch.Tensor:
         observation = torch.empty(self.num_envs, OBSERVATION_DIM, dtype=torch.float32, device=self.device)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from typing import Literal
 
 import torch
 
@@ -53,11 +54,14 @@ class RodManipulatorOptions:
     clip_angle_reward: bool = False
     """reward_ang clipped at -1, the untouched bar's value (not the reference's: turning the bar the wrong way then
     costs no more than not touching it)"""
+    start: Literal["rest", "grasped"] = "rest"
+    """where episodes start: "rest" (the paper's task) or "grasped", the fingers already holding the bar after the
+    checks' squeeze grasp, tot_ang counted from there (a curriculum and a diagnosis, not the paper's task)"""
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
              features: frozenset[str] = frozenset(), reference_floor_grouping: bool = False,
-             distance_term: bool = True, clip_angle_reward: bool = False):
+             distance_term: bool = True, clip_angle_reward: bool = False, start: str = "rest"):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
     a diverged world inside the step."""
     from .env import RodManipulatorEnv
@@ -68,7 +72,7 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
     params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping)
     return RodManipulatorEnv(num_envs, device=device, seed=seed, params=params, on_diverged="reset",
-                             distance_term=distance_term, clip_angle_reward=clip_angle_reward)
+                             distance_term=distance_term, clip_angle_reward=clip_angle_reward, start=start)
 
 
 def contact_selector(env) -> LabelSelector:

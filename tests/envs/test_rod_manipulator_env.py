@@ -8,6 +8,7 @@ import pytest
 import torch
 from cgraph_envs import RodManipulatorEnv
 from cgraph_envs.rod_manipulator.env import PIN_GOAL_KEY
+from cgraph_envs.rod_manipulator.experts import CENTRED_PITCH, squeeze_action
 from torchrl.envs.utils import check_env_specs
 
 NUM_ENVS = 3
@@ -191,3 +192,23 @@ def test_render_returns_an_rgb_frame(env):
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 20
     with pytest.raises(ValueError, match="env_index"):
         env.render(NUM_ENVS)
+
+
+def test_a_grasped_start_holds_the_bar_and_resets_to_the_grasp():
+    """start="grasped": every episode begins in a grasp node with tot_ang 0; holding the grasp pose keeps the
+    contact, swinging it turns the bar, and a partial reset brings back the grasped state, not the rest state."""
+    env = RodManipulatorEnv(2, seed=0, start="grasped")
+    out = env.reset_tensors()
+    assert ((out["contact"] >= 1) & (out["contact"] <= 4)).all()
+    assert torch.equal(out["bar_angle"], torch.zeros(2, 1))
+    grasped = out["observation"].clone()
+    swing = [squeeze_action(0.33, 0.5, CENTRED_PITCH + s, lean=0.2) for s in (0.0, 0.1, 0.2, 0.3)]
+    for action in swing:
+        out = env.step_tensors(torch.tensor(action).expand(2, -1))
+        assert (out["contact"] >= 1).all()
+    assert (out["bar_angle"].abs() > 5.0).all()
+    out = env.reset_tensors(torch.tensor([True, False]))
+    assert torch.allclose(out["observation"][0, :22], grasped[0, :22], atol=1e-5)
+    assert out["bar_angle"][0].item() == 0.0 and out["bar_angle"][1].item() != 0.0
+    with pytest.raises(ValueError, match="start must be one of"):
+        RodManipulatorEnv(1, start="held")
