@@ -60,6 +60,8 @@ class SACSettings:
         tau: Polyak coefficient of the target critics.
         capacity: Replay capacity per node [transitions].
         batch_size: Transitions per node per gradient step.
+        observation_scale: Fixed multipliers of the first observation entries at every network's input (None: raw);
+            a task declares them (:attr:`cgraph_trl.task.GraphTask.observation_scale`).
     """
 
     num_cells: int = 512
@@ -71,6 +73,7 @@ class SACSettings:
     tau: float = 0.005
     capacity: int = 1_000_000
     batch_size: int = 128
+    observation_scale: tuple[float, ...] | None = None
 
 
 def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_dim: int, action_dim: int,
@@ -98,7 +101,8 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
     from cgraph_trl.modules.sac import GoalConditionedSACPolicy, NodeSACPolicy, StackedTanhGaussianActor, StackedTwinQ
 
     settings = SACSettings() if settings is None else settings
-    k, net = graph.num_nodes, {"num_cells": settings.num_cells, "depth": settings.depth}
+    k = graph.num_nodes
+    net = {"num_cells": settings.num_cells, "depth": settings.depth, "input_scale": settings.observation_scale}
     if name == "internal":
         actor = StackedTanhGaussianActor(k, obs_dim, action_dim, **net)
         critic = StackedTwinQ(k, obs_dim, action_dim, **net)

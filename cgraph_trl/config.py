@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from cgraph_trl.agents import SACSettings
@@ -113,6 +113,10 @@ class NetworkConfig:
     """dimension of the node identifiers h_i"""
     selector_num_cells: int = 256
     """hidden width of the learned Selector's encoder"""
+    scale_observation: bool = True
+    """multiply the observation by the task's fixed observation_scale at the SAC networks' and Evaluators' input
+    (RodManipulator: tot_ang and the goal, in degrees, by 1/180; docs/method.md#decision-7-observation-scale);
+    false: raw inputs, as the reference"""
 
 
 RECIPE_DEFAULTS = {"network": {"num_cells": 128, "depth": 2}, "optim": {"lr": 1e-4, "updates_per_frame": 1.0 / 6.0,
@@ -132,8 +136,10 @@ def fill_defaults(config: Any, defaults: Mapping[str, Mapping[str, Any]] = RECIP
     return dataclasses.replace(config, **groups)
 
 
-def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfig) -> SACSettings:
-    """The stacked SAC agents' settings from the recipe's groups (their None fields resolved first)."""
+def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfig, *,
+                 observation_scale: Sequence[float] | None = None) -> SACSettings:
+    """The stacked SAC agents' settings from the recipe's groups (their None fields resolved first); the task's
+    ``observation_scale`` is kept where ``network.scale_observation`` asks for it."""
     unresolved = [name for name, value in (("buffer.batch_size", buffer.batch_size), ("optim.lr", optim.lr),
                                            ("network.num_cells", network.num_cells), ("network.depth", network.depth))
                   if value is None]
@@ -141,7 +147,9 @@ def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfi
         raise ConfigError(f"{unresolved} are unresolved: the recipe must fill its defaults first (fill_defaults)")
     return SACSettings(num_cells=network.num_cells, depth=network.depth, actor_lr=optim.lr, critic_lr=optim.lr,
                        alpha_lr=optim.lr, gamma=optim.gamma, tau=optim.tau, capacity=buffer.capacity,
-                       batch_size=buffer.batch_size)
+                       batch_size=buffer.batch_size,
+                       observation_scale=tuple(observation_scale) if observation_scale is not None
+                       and network.scale_observation else None)
 
 
 def make_schedule(collector: CollectorConfig, logger: LoggerConfig, optim: OptimConfig) -> TrainerConfig:

@@ -151,6 +151,9 @@ class GraphTask:
         positions_label: The y-axis label of those positions (with its unit).
         env_options: A dataclass of the task-specific environment options (passed to ``make_env`` as keywords),
             or None; recipes take them as ``--env.options key=value``.
+        observation_scale: Fixed multipliers of the first observation entries at the learned networks' input
+            (None: raw), for entries whose units dwarf the rest (docs/method.md#decision-7-observation-scale); the
+            observation itself, which metrics and Selectors read, is unchanged.
         defaults: Recipe defaults of this task (e.g. ``{"internal": "qp", "total_frames": 60_000}``).
         gym_id: The Gymnasium id of the single-environment face (for off-the-shelf agents such as
             Stable-Baselines3), or None.
@@ -174,6 +177,7 @@ class GraphTask:
     episode_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None
     positions_label: str = "position"
     env_options: type | None = None
+    observation_scale: tuple[float, ...] | None = None
     defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     gym_id: str | None = None
     docs: str = ""

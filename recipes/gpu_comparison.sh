@@ -45,9 +45,9 @@ launch)
         >"$LOGS/nvidia_smi.csv" 2>&1 </dev/null &
     chosen() { [[ " $RUNS " == *" $1 "* ]]; }
     if chosen main; then  # CartStemContact: the README's main job on the GPU and the same command on the host's CPU
-        start main_job_cuda timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
+        start main_job_cuda timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
             --logger.root "$ROOT/main_job_cuda" --logger.no-progress
-        start main_job_cpu timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py \
+        start main_job_cpu timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py \
             --logger.root "$ROOT/main_job_cpu" --logger.no-progress
     fi
     if chosen graph_qp; then  # graph + QP at the paper's network sizes (3x512), one process per seed
@@ -62,7 +62,7 @@ launch)
     fi
     if chosen graph_upf1; then  # graph with SAC internal agents, 3x512, 1 gradient step per env step per agent
         for seed in 0 1; do
-            start "cart_graph_upf1_$seed" timeout -s INT "$TIME_LIMIT" python recipes/train_graph.py --internal sac \
+            start "cart_graph_upf1_$seed" timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py --internal sac \
                 --external sac --seed "$seed" --collector.total-frames 100000 --network.num-cells 512 \
                 --network.depth 3 --optim.updates-per-frame 1 --env.device "$DEVICE" --logger.no-progress \
                 --logger.root "$ROOT/cart_stem_contact_upf1/graph/seed_$seed"

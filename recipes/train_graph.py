@@ -180,7 +180,7 @@ def main(config: Config) -> dict:
     graph = ConfigurationGraph(task.neighbours, identifier_dim=config.network.identifier_dim, names=task.node_names)
     report: dict = {}
     selector = make_selector(config, task, graph, env, sizes.obs_dim, report)
-    settings = sac_settings(config.network, config.optim, config.buffer)
+    settings = sac_settings(config.network, config.optim, config.buffer, observation_scale=task.observation_scale)
     learned = [name for name in ("external", "internal", "evaluator") if getattr(config, name, "sac") == "sac"]
     kinds, policies = {}, {}
     for name in learned:  # in this order: the networks' initial draws follow it

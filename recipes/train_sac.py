@@ -129,7 +129,7 @@ def main(config: Config) -> dict:
     # one node per run, no edges: run g's environments stay in node g and train only agent g
     graph = ConfigurationGraph([[node] for node in range(runs)], identifier_dim=1,
                                names=tuple(f"run_{node}" for node in range(runs)) if runs > 1 else ("all",))
-    settings = sac_settings(config.network, config.optim, config.buffer)
+    settings = sac_settings(config.network, config.optim, config.buffer, observation_scale=task.observation_scale)
     kind, policy = make_sac_agent_kind("internal", graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                                        settings=settings, device=device)
     selector = BlockSelector(RuleSelector(single_node, in_keys=["observation"], num_nodes=1), groups=runs)

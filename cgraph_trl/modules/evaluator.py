@@ -10,7 +10,7 @@ serves nodes of any degree; a node of degree 1 always stays.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -43,6 +43,7 @@ class StackedEvaluatorActor(nn.Module):
         keys: One of :data:`EVALUATOR_KEY_MODES`.
         log_std_min: Lower clamp of log sigma.
         log_std_max: Upper clamp of log sigma.
+        input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
 
     Example:
         >>> graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
@@ -62,6 +63,7 @@ class StackedEvaluatorActor(nn.Module):
         keys: str = "identifiers",
         log_std_min: float = -20.0,
         log_std_max: float = 2.0,
+        input_scale: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         if keys not in EVALUATOR_KEY_MODES:
@@ -75,7 +77,8 @@ class StackedEvaluatorActor(nn.Module):
         self.log_std_max = log_std_max
         dim = graph.identifier_dim
         self.scale = 1.0 / math.sqrt(dim)
-        self.net = StackedMLP(graph.num_nodes, obs_dim, 2 * dim, num_cells=num_cells, depth=depth)
+        self.net = StackedMLP(graph.num_nodes, obs_dim, 2 * dim, num_cells=num_cells, depth=depth,
+                              input_scale=input_scale)
         if keys == "fixed_random":
             self.register_buffer("fixed_keys", torch.randn(graph.num_nodes, dim))
 
@@ -121,10 +124,13 @@ class StackedEvaluatorCritic(StackedTwinQ):
         obs_dim: Observation width.
         num_cells: Hidden width.
         depth: Hidden layers.
+        input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
     """
 
-    def __init__(self, graph: ConfigurationGraph, obs_dim: int, *, num_cells: int = 512, depth: int = 3) -> None:
-        super().__init__(graph.num_nodes, obs_dim, graph.max_degree, num_cells=num_cells, depth=depth)
+    def __init__(self, graph: ConfigurationGraph, obs_dim: int, *, num_cells: int = 512, depth: int = 3,
+                 input_scale: Sequence[float] | None = None) -> None:
+        super().__init__(graph.num_nodes, obs_dim, graph.max_degree, num_cells=num_cells, depth=depth,
+                         input_scale=input_scale)
 
 
 class EvaluatorPolicy(TensorDictModuleBase):

@@ -14,7 +14,7 @@ Actor interface (shared with :class:`~cgraph_trl.modules.evaluator.StackedEvalua
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -83,6 +83,7 @@ class StackedTanhGaussianActor(nn.Module):
         depth: Hidden layers.
         log_std_min: Lower clamp of log_std.
         log_std_max: Upper clamp of log_std.
+        input_scale: Fixed multipliers of the first input entries (``StackedMLP``).
 
     Example:
         >>> actor = StackedTanhGaussianActor(3, 8, 1, num_cells=16)
@@ -101,6 +102,7 @@ class StackedTanhGaussianActor(nn.Module):
         depth: int = 3,
         log_std_min: float = -20.0,
         log_std_max: float = 2.0,
+        input_scale: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         self.num_stacks = num_stacks
@@ -108,7 +110,8 @@ class StackedTanhGaussianActor(nn.Module):
         self.action_dim = action_dim
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
-        self.net = StackedMLP(num_stacks, in_features, 2 * action_dim, num_cells=num_cells, depth=depth)
+        self.net = StackedMLP(num_stacks, in_features, 2 * action_dim, num_cells=num_cells, depth=depth,
+                              input_scale=input_scale)
 
     def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gaussian parameters (mu, clamped log_std), each [K, B, action_dim], for x [K, B, in] or [B, in]."""
@@ -142,6 +145,7 @@ class StackedTwinQ(nn.Module):
         action_dim: Action width (max_degree for Evaluators, whose action is p on the padded simplex).
         num_cells: Hidden width.
         depth: Hidden layers.
+        input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
 
     Example:
         >>> critic = StackedTwinQ(3, 8, 1, num_cells=16)
@@ -150,13 +154,15 @@ class StackedTwinQ(nn.Module):
     """
 
     def __init__(
-        self, num_stacks: int, observation_dim: int, action_dim: int, *, num_cells: int = 512, depth: int = 3
+        self, num_stacks: int, observation_dim: int, action_dim: int, *, num_cells: int = 512, depth: int = 3,
+        input_scale: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         self.num_stacks = num_stacks
         self.observation_dim = observation_dim
         self.action_dim = action_dim
-        self.net = StackedMLP(2 * num_stacks, observation_dim + action_dim, 1, num_cells=num_cells, depth=depth)
+        self.net = StackedMLP(2 * num_stacks, observation_dim + action_dim, 1, num_cells=num_cells, depth=depth,
+                              input_scale=input_scale)
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q-values of shape [2, K, B].

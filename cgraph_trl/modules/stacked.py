@@ -29,6 +29,10 @@ class StackedMLP(nn.Module):
         num_cells: Hidden width h.
         depth: Number of hidden layers (3 in the reference: Linear-ReLU x 3, then the output Linear).
         activation: Hidden activation class, instantiated once.
+        input_scale: Fixed multipliers of the first ``len(input_scale)`` input entries (the rest are kept), applied
+            before the first layer: inputs in other units than the rest (angles in degrees beside positions of order
+            1) would otherwise dominate the first layer's pre-activations. Not trained, and not saved in the state
+            dict (the task that declares it gives it again), so checkpoints from before it still load.
 
     Example:
         >>> mlp = StackedMLP(3, 8, 2, num_cells=16)
@@ -47,6 +51,7 @@ class StackedMLP(nn.Module):
         num_cells: int = 512,
         depth: int = 3,
         activation: type[nn.Module] = nn.ReLU,
+        input_scale: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         for name, value in (("num_stacks", num_stacks), ("in_features", in_features), ("out_features", out_features),
@@ -63,6 +68,17 @@ class StackedMLP(nn.Module):
         self.weights = nn.ParameterList([nn.Parameter(torch.empty(num_stacks, a, b)) for a, b in shapes])
         self.biases = nn.ParameterList([nn.Parameter(torch.empty(num_stacks, 1, fan_out)) for fan_out in widths[1:]])
         self.activation = activation()
+        self.input_scale: torch.Tensor | None
+        if input_scale is None:
+            self.input_scale = None
+        else:
+            scale = torch.as_tensor(input_scale, dtype=torch.get_default_dtype()).flatten()
+            if scale.numel() > in_features or not bool(torch.isfinite(scale).all()) or bool((scale == 0).any()):
+                raise ValueError(f"StackedMLP: input_scale must hold at most in_features={in_features} finite, "
+                                 f"non-zero values, got {scale.tolist()}.")
+            padded = torch.ones(in_features)
+            padded[: scale.numel()] = scale
+            self.register_buffer("input_scale", padded, persistent=False)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -92,6 +108,8 @@ class StackedMLP(nn.Module):
             )
         if x.shape[-1] != self.in_features:
             raise ValueError(f"StackedMLP expects {self.in_features} input features, got {x.shape[-1]}.")
+        if self.input_scale is not None:
+            x = x * self.input_scale
         last = len(self.weights) - 1
         for layer, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.baddbmm(bias, x, weight)

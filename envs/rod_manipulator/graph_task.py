@@ -38,6 +38,9 @@ BAR_HALF_HEIGHT = 10.0
 """Half the bar's 20 mm height [mm]: its top face lies this far above the observed bar centre."""
 LIFT_CLEARANCE = 1.0
 """A finger is lifted when its tip effector is this far [mm] above the bar's top face."""
+OBSERVATION_SCALE = (1.0,) * 21 + (1.0 / 180.0, 1.0 / 180.0)
+"""What the learned networks multiply the observation by: the positions are of order 1 already, tot_ang and the goal
+(degrees, up to several hundred) come down to the same order (docs/method.md#decision-7-observation-scale)."""
 TURN_THRESHOLD = 10.0
 """A contact phase (between two lifts) turns the bar when tot_ang changes by at least this [deg] across it."""
 
@@ -203,6 +206,7 @@ def make_task() -> GraphTask:
         episode_positions=episode_positions,
         positions_label="angle [deg]",
         env_options=RodManipulatorOptions,
+        observation_scale=OBSERVATION_SCALE,
         defaults={"selector": "contact", "internal": "sac", "external": "expert", "total_frames": 200_000,
                   "sac_total_frames": 200_000},
         gym_id="cgraph/RodManipulator-v0",

@@ -50,3 +50,25 @@ def test_goal_classes_split_the_goal_range():
         "0-90": [True, False, False, False], "90-180": [False, True, False, False],
         "180-270": [False, False, True, False], "270-360": [False, False, False, True]}
     assert make_task().showcase_classes == ("270-360",)
+
+
+def test_the_networks_see_the_angles_scaled_unless_asked_for_raw_inputs():
+    """The rod task scales tot_ang and the goal (degrees) by 1/180 at the networks' input, nothing else; the recipes'
+    settings carry it to every learned network, and --no-network.scale-observation gives the reference's raw inputs."""
+    from cgraph_trl.agents import make_sac_agent_kind
+    from cgraph_trl.config import BufferConfig, NetworkConfig, OptimConfig, sac_settings
+    from cgraph_trl.graph import ConfigurationGraph
+
+    task = make_task()
+    assert task.observation_scale == (1.0,) * 21 + (1.0 / 180.0,) * 2
+    groups = (OptimConfig(lr=1e-4), BufferConfig(batch_size=8))
+    settings = sac_settings(NetworkConfig(num_cells=8, depth=1), *groups, observation_scale=task.observation_scale)
+    graph = ConfigurationGraph(task.neighbours, identifier_dim=4)
+    for name in ("internal", "evaluator", "external"):
+        kind, _ = make_sac_agent_kind(name, graph, obs_dim=23, action_dim=9, settings=settings)
+        for net in (kind.updater.loss.actor.net, kind.updater.loss.critic.net):
+            assert net.input_scale[21:23].tolist() == pytest.approx([1 / 180, 1 / 180])
+            assert bool((net.input_scale[:21] == 1).all()) and bool((net.input_scale[23:] == 1).all())
+    raw = sac_settings(NetworkConfig(num_cells=8, depth=1, scale_observation=False), *groups,
+                       observation_scale=task.observation_scale)
+    assert raw.observation_scale is None

@@ -67,3 +67,21 @@ def test_bad_input_shapes_raise():
         stacked(torch.randn(5, 3))
     with pytest.raises(ValueError, match="does not match"):
         gather_stacks(torch.randn(2, 5, 1), torch.zeros(4, dtype=torch.int64))
+
+
+def test_input_scale_multiplies_the_leading_inputs_and_stays_out_of_the_state_dict():
+    """input_scale = (a, b) on 4 inputs: the network on x equals the unscaled one on (a x0, b x1, x2, x3); the scale is
+    a fixed, unsaved buffer (an unscaled state dict loads), and zero or too many values are refused."""
+    torch.manual_seed(0)
+    scaled = StackedMLP(2, 4, 3, num_cells=8, depth=2, input_scale=(0.5, 1.0 / 180.0))
+    plain = StackedMLP(2, 4, 3, num_cells=8, depth=2)
+    plain.load_state_dict(scaled.state_dict())
+    assert "input_scale" not in scaled.state_dict()
+    x = torch.randn(2, 5, 4) * torch.tensor([1.0, 300.0, 1.0, 1.0])
+    expected = plain(x * torch.tensor([0.5, 1.0 / 180.0, 1.0, 1.0]))
+    torch.testing.assert_close(scaled(x), expected)
+    assert not torch.allclose(plain(x), expected)
+    with pytest.raises(ValueError, match="input_scale"):
+        StackedMLP(2, 4, 3, num_cells=8, input_scale=(1.0, 0.0))
+    with pytest.raises(ValueError, match="input_scale"):
+        StackedMLP(2, 4, 3, num_cells=8, input_scale=(1.0,) * 5)
