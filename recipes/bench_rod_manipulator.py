@@ -164,7 +164,11 @@ def machine() -> dict[str, str | int]:
 def main(config: BenchConfig) -> dict:
     if not config.worlds or min(config.worlds) < 1 or config.steps < 1 or config.warmup < 0:
         raise ValueError("need --worlds of at least 1, --steps >= 1 and --warmup >= 0")
-    rows = [bench_size(config, size) for size in config.worlds]
+    rows = []
+    for size in config.worlds:  # a line per size as it is measured: a run cut off by a time limit keeps what it got
+        rows.append(bench_size(config, size))
+        print(f"{size} worlds: simulator {rows[-1]['sim_env_steps_per_s']:,.0f}, TorchRL env "
+              f"{rows[-1]['torchrl_env_steps_per_s']:,.0f} env-steps/s", flush=True)
     info = machine()
     on_cpu = torch.device(config.device).type == "cpu"
     print(f"\nRodManipulator env-steps/s on {config.device} ({info.get('gpu', info.get('cpu_model', ''))})\n")

@@ -13,7 +13,8 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph).
+# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph), WORLDS (the bench's sizes, default
+# "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
@@ -35,7 +36,8 @@ start() {  # start NAME COMMAND...: a run in its own session, single-threaded, l
 case ${1:?phase: bench, launch, tests, wait or collect} in
 bench)
     bench() {
-        python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds 64 1024 4096 16384 "$@" \
+        # shellcheck disable=SC2086  # WORLDS is a list of numbers
+        python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds ${WORLDS:-64 1024 4096 16384} "$@" \
             --output "$OUT/rod_manipulator_gpu.json" 2>&1 | tee -a "$OUT/rod_manipulator_gpu.txt"
     }
     bench || { echo "the CUDA-graph run failed: again with --no-capture"; bench --no-capture; }
