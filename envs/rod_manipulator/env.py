@@ -138,7 +138,6 @@ class RodManipulatorEnv(EnvBase):
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
         self._make_specs()
         self._set_seed(seed)
-        self.start = start
         self._start_state = self._grasped_state() if start == "grasped" else None
         self.reset_tensors()
 
@@ -260,9 +259,9 @@ class RodManipulatorEnv(EnvBase):
         self._steps = torch.where(mask, 0, self._steps)
 
     def _grasped_state(self):
-        """The simulator state after the squeeze grasp, played from rest in every world (they are identical)."""
+        """The simulator state after the squeeze grasp, played from rest in every world (they are identical). It
+        drives the simulator directly, not through ``step_tensors``, whose divergence check draws goals."""
         from .experts import SQUEEZE_GRASP
-        from .sim import SimState
 
         with self._warp.stream():
             self.sim.reset()
@@ -270,8 +269,7 @@ class RodManipulatorEnv(EnvBase):
                 action = torch.tensor(action, dtype=torch.float32, device=self.device).expand(self.num_envs, -1)
                 self.sim.step(self._warp.to_warp(action_to_target(action, num_envs=self.num_envs)))
             self.sim.bar_angle.zero_()  # the goal is a turn from the grasped pose
-            state: SimState = self.sim.save_state()
-        return state
+            return self.sim.save_state()
 
     def _observation(self) -> torch.Tensor:
         observation = torch.empty(self.num_envs, OBSERVATION_DIM, dtype=torch.float32, device=self.device)

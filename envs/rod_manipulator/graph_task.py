@@ -20,7 +20,7 @@ from cgraph_trl.modules.selector import LabelSelector
 from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
-from .task import SUCCESS_TOLERANCE, Z_SCALE
+from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, Z_SCALE
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
            "turning_phases"]
@@ -38,7 +38,7 @@ BAR_HALF_HEIGHT = 10.0
 """Half the bar's 20 mm height [mm]: its top face lies this far above the observed bar centre."""
 LIFT_CLEARANCE = 1.0
 """A finger is lifted when its tip effector is this far [mm] above the bar's top face."""
-OBSERVATION_SCALE = (1.0,) * 21 + (1.0 / 180.0, 1.0 / 180.0)
+OBSERVATION_SCALE = (1.0,) * (OBSERVATION_DIM - 2) + (1.0 / 180.0, 1.0 / 180.0)
 """What the learned networks multiply the observation by: the positions are of order 1 already, tot_ang and the goal
 (degrees, up to several hundred) come down to the same order (docs/method.md#decision-7-observation-scale)."""
 TURN_THRESHOLD = 10.0
@@ -64,7 +64,8 @@ class RodManipulatorOptions:
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
              features: frozenset[str] = frozenset(), reference_floor_grouping: bool = False,
-             distance_term: bool = True, clip_angle_reward: bool = False, start: str = "rest"):
+             distance_term: bool = True, clip_angle_reward: bool = False,
+             start: Literal["rest", "grasped"] = "rest"):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
     a diverged world inside the step."""
     from .env import RodManipulatorEnv

@@ -42,3 +42,18 @@ def test_the_expert_option_reconfigures_the_grasp_and_the_bar_turns_on_to_280_de
     assert world["regrasp_bar_moved_mm"] < 5.0 and world["diverged_at_action"] is None
     assert world["solved_at_action"] is not None and world["solved_at_action"] <= 30
     assert abs(world["final_angle_deg"] - 280.0) < 5.0
+
+
+def test_first_layer_share_splits_the_goal_entry_from_the_positions():
+    """recipes/measure_rod_inputs.py's split on a known layer: goal row 0.1 and goal 300 give |pre-activation| 30 per
+    unit; positions all 1 and position rows 0.01 give 0.21 per unit."""
+    import torch
+
+    share = load_recipe("measure_rod_inputs.py").first_layer_share
+    weight = torch.full((23, 2), 0.01)
+    weight[21] = 5.0  # tot_ang's row is left out of both sums
+    weight[22] = 0.1
+    observation = torch.ones(4, 23)
+    observation[:, 22] = 300.0
+    goal, positions = share(weight, observation)
+    assert goal == pytest.approx(30.0) and positions == pytest.approx(0.21)
