@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from cgraph_trl.agents import SACSettings
 from cgraph_trl.errors import CheckpointError, ConfigError
@@ -55,6 +55,8 @@ class CollectorConfig:
     """collector steps per environment per batch [actions]"""
     warmup_frames: int = 500
     """env steps of uniform actions (and random Evaluator) at the start"""
+    warmup: Literal["uniform", "demonstrator"] = "uniform"
+    """the warm-up's actions: uniform, or the task's scripted demonstrator (its transitions fill the buffers)"""
     eval_interval: int = 600
     """env steps between evaluations"""
     stop_after_solved: int | None = 8

@@ -66,6 +66,22 @@ def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
     return task.make_env(num_envs, device=env.device, seed=seed, features=frozenset(features), **options)
 
 
+def make_warmup_policy(task: GraphTask, warmup: str, env: EnvBase):
+    """The controller's warm-up policy for ``--collector.warmup``: None (uniform actions) or the task's
+    demonstrator built for ``env``.
+
+    Raises:
+        ConfigError: ``"demonstrator"`` for a task that offers none, or an unknown choice.
+    """
+    if warmup == "uniform":
+        return None
+    if warmup != "demonstrator":
+        raise ConfigError(f"--collector.warmup must be 'uniform' or 'demonstrator', got {warmup!r}")
+    if task.demonstrator is None:
+        raise ConfigError(f"task {task.name!r} offers no demonstrator: use --collector.warmup uniform")
+    return task.demonstrator.make(env)
+
+
 def repository_runs(recipe_file: str, root: str | None) -> Path:
     """The folder of the run folders: ``root``, else the repository's ``runs/`` (beside ``recipes/``)."""
     return Path(root) if root else Path(recipe_file).resolve().parents[1] / "runs"

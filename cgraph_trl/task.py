@@ -139,6 +139,9 @@ class GraphTask:
         internal_agents: Non-learned internal agents, by name (``--internal``; "sac" is the kit's own and always
             available).
         external_agents: Non-learned external agents, by name (``--external``; "sac" is the kit's own).
+        demonstrator: A scripted policy of the whole task (``make(env)`` writing ``"action"`` from the env's
+            outputs, e.g. a hand-written grasp and turn) whose transitions fill the buffers during the warm-up
+            (``--collector.warmup demonstrator``); None: the task offers none.
         goal_classes: Splits evaluation episodes by their goal: ``observation at reset [E, obs_dim] -> {class: bool
             mask [E]}`` (success is reported per class).
         showcase_classes: Goal classes whose solved episodes are worth recording (the hard ones); the recipes
@@ -170,6 +173,7 @@ class GraphTask:
     exploration: ExplorationPolicy
     internal_agents: Mapping[str, AgentOffer] = dataclasses.field(default_factory=dict)
     external_agents: Mapping[str, AgentOffer] = dataclasses.field(default_factory=dict)
+    demonstrator: AgentOffer | None = None
     goal_classes: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None
     showcase_classes: tuple[str, ...] = ()
     episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None

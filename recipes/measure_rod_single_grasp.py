@@ -51,6 +51,8 @@ import numpy as np
 import torch
 import tyro
 import warp as wp
+from tensordict import TensorDict
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 wp.config.quiet = True
 
@@ -59,17 +61,20 @@ from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
     CENTRED_PITCH,
     EXPERT_HOLD,
     SQUEEZE_GRASP,
-    direction,
     expert_table,
     squeeze_action,
 )
+from cgraph_envs.rod_manipulator.scripted import BASE, LIFT, GraspAndTurn, fit_tip_map, turn_action  # noqa: E402
 from cgraph_envs.rod_manipulator.sim import MM  # noqa: E402
 from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
-LEAN = 0.2
-"""Tip roll back past vertical of the squeeze pose (as in ``SQUEEZE_GRASP``'s closing actions)."""
-BASE = 0.5
-"""Base action of the turn: -30 mm, the grasp's height."""
+from cgraph_trl.config import EnvConfig  # noqa: E402
+from cgraph_trl.evaluation import rollout  # noqa: E402
+from cgraph_trl.experiment import load_task, make_env  # noqa: E402
+from cgraph_trl.graph import ConfigurationGraph  # noqa: E402
+from cgraph_trl.modules.controller import HierarchicalController  # noqa: E402
+from cgraph_trl.modules.selector import RuleSelector  # noqa: E402
+from cgraph_trl.trainer import TrainerConfig  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -112,40 +117,11 @@ class Config:
     """with --regrasp: GIF of world --gif-world's episode (rendered by env.render)"""
     gif_world: int = 0
     """with --gif: the grid index of the world to replay"""
-
-
-def fit_tip_map(num_rolls: int = 5, num_pitches: int = 4) -> dict[str, float]:
-    """Fits x = 20 - k_x p, y = k_y r + y_0 [mm] of finger 0's tip effector to squeeze poses (mid roll r, pitch p,
-    lean 0.2, bases at -30 mm) in free space, the bar moved 500 mm away; pitches >= 0.3 are left out (the fingers
-    meet at the centre there)."""
-    rolls, pitches = np.linspace(-0.2, 0.6, num_rolls), np.linspace(-0.6, 0.2, num_pitches)
-    grid = [(r, p) for r in rolls for p in pitches]
-    env = RodManipulatorEnv(len(grid), seed=0, max_episode_steps=100)
-    env.reset_tensors(goal=torch.full((len(grid),), 90.0))
-    env.sim.place_bar(np.tile([500.0, 0.0, -142.5], (len(grid), 1)), np.zeros(len(grid)))
-    action = torch.tensor([squeeze_action(r, BASE, p, lean=LEAN) for r, p in grid], dtype=torch.float32)
-    for _ in range(6):
-        out = env.step_tensors(action)
-    tip = out["observation"][:, 0:2].double().numpy() * XY_SCALE
-    r, p = np.array(grid).T
-    k_x = float(np.linalg.lstsq(-p[:, None], tip[:, 0] - 20.0, rcond=None)[0][0])
-    (k_y, y_0), *_ = np.linalg.lstsq(np.stack([r, np.ones_like(r)], -1), tip[:, 1], rcond=None)
-    residual = np.abs(np.stack([20.0 - k_x * p, k_y * r + y_0], -1) - tip).max()
-    return {"k_x": k_x, "k_y": float(k_y), "y_0": float(y_0), "max_residual_mm": float(residual)}
-
-
-def turn_action(centre: torch.Tensor, angle: torch.Tensor, radius: torch.Tensor, tip_map: dict) -> torch.Tensor:
-    """Commands that put finger 0's lower end at centre + radius (sin a, cos a) and finger 1's at the opposite point
-    (the bar's +y face turned clockwise by a), bases at -30 mm. ``angle`` [rad], ``centre`` [N, 2] [mm]."""
-    k_x, k_y, y_0 = tip_map["k_x"], tip_map["k_y"], tip_map["y_0"]
-    offset = radius[:, None] * torch.stack([torch.sin(angle), torch.cos(angle)], -1)
-    columns = []
-    for target in (centre + offset, -(centre - offset)):  # finger 1's target, seen through the mirror of its pose
-        pitch, roll = (20.0 - target[:, 0]) / k_x, (target[:, 1] - y_0) / k_y
-        columns.append((roll, pitch))
-    (r0, p0), (r1, p1) = columns
-    action = torch.stack([-r0 - LEAN, -p0, r0, p0, r1 + LEAN, p1, -r1, -p1, torch.full_like(r0, BASE)], -1)
-    return action.clamp(-1.0, 1.0).float()
+    demonstrator: bool = False
+    """measure instead the task's demonstrator (``--collector.warmup demonstrator``) on the trainer's fixed
+    evaluation episodes"""
+    demonstrator_episodes: int = 100
+    """with --demonstrator: evaluation episodes (the trainer's seed; the recipes' default count)"""
 
 
 def measure(config: Config) -> dict:
@@ -227,71 +203,31 @@ def measure(config: Config) -> dict:
     }
 
 
-LIFT = (squeeze_action(0.33, 0.0, CENTRED_PITCH, lean=0.2), squeeze_action(0.33, -1.0, CENTRED_PITCH, lean=0.2))
-"""Back to the grasp's closed pose while the bases rise to -20 mm, then 0 mm: the one way of letting go after a turn
-that leaves the bar in place besides the expert option (opening the fingers at the bar releases the couple the turn
-built up and flings it, docs/envs/rod_manipulator.md#limitations)."""
-GOAL_LEAD = 20.0
-"""The regrasp episodes' turn leads the bar by at most this much [deg] past the goal, so that it stops there."""
-
-
-def regrasp_actions(kind: str, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
-    """The regrasp's actions per world [N, L, 9] for the nodes held at the release [N]."""
-    if kind == "expert":
-        return expert_table()[node, direction(observation)].repeat_interleave(EXPERT_HOLD, 1)
-    return torch.tensor(LIFT + SQUEEZE_GRASP, dtype=torch.float32).expand(len(node), -1, -1)
-
-
 def play_regrasp(env, goal: float, lead, radius, release, tip_map, regrasp: str = "expert",
                  frames: list | None = None) -> dict[str, torch.Tensor]:
-    """One episode per world toward ``goal`` [deg]: grasp, turn, regrasp (``Config.regrasp_by``) once tot_ang passes
-    ``release`` [deg], turn on (``lead`` [deg], ``radius`` [mm], ``release``: [N] float64). Returns per world the
-    angle and node after every action [N, T], the phase (0 grasp, 1 turn, 2 regrasp, 3 second turn) of every action,
-    and the actions of the first success and of the first divergence (the env resets a diverged world, with a new
-    goal: the bar was thrown out of the scene; -1: none)."""
+    """One episode per world toward ``goal`` [deg] played by the scripted ``GraspAndTurn`` (grasp, turn, regrasp
+    ``Config.regrasp_by`` once tot_ang passes ``release`` [deg], turn on; ``lead`` [deg], ``radius`` [mm],
+    ``release``: [N] float64). Returns per world the angle and node after every action [N, T], the phase (0 grasp,
+    1 turn, 2 regrasp, 3 second turn) of every action, and the actions of the first success and of the first
+    divergence (the env resets a diverged world, with a new goal: the bar was thrown out of the scene; -1: none)."""
     n = len(lead)
-    worlds = torch.arange(n)
+    script = GraspAndTurn(lead, radius, release, regrasp_by=regrasp, tip_map=tip_map)
     out = env.reset_tensors(goal=torch.full((n,), goal))
-    phase = torch.zeros(n, dtype=torch.long)
-    phase_step = torch.zeros(n, dtype=torch.long)
     first_success = torch.full((n,), -1, dtype=torch.long)
     first_diverged = torch.full((n,), -1, dtype=torch.long)
-    first_grasp = torch.tensor(SQUEEZE_GRASP, dtype=torch.float32)
-    regrasp_sequence = regrasp_actions(regrasp, torch.zeros(n, dtype=torch.long), out["observation"])
     angles, nodes, phases, centres = [], [], [], []
     for action_index in range(env.max_episode_steps):
-        observation = out["observation"].double()
-        centre = observation[:, 18:20] * XY_SCALE
-        half_turns = (phase == 3).double() * 180.0  # after the regrasp the fingers hold the other faces
-        # lead no further than GOAL_LEAD past the goal (the bar lags the fingers' target by about that much)
-        target_lead = torch.minimum(lead, (goal - observation[:, 21]).clamp(min=0.0) + GOAL_LEAD)
-        target = torch.deg2rad(observation[:, 21] - half_turns + target_lead)
-        turn = turn_action(centre, target, radius, tip_map)
-        grasping = (phase == 0) | (phase == 2)
-        grasp = torch.where((phase == 0)[:, None], first_grasp[phase_step.clamp(max=len(first_grasp) - 1)],
-                            regrasp_sequence[worlds, phase_step.clamp(max=regrasp_sequence.shape[1] - 1)])
-        action = torch.where(grasping[:, None], grasp, turn)
-        out = env.step_tensors(action)
+        decided = script(TensorDict({"observation": out["observation"], "contact": out["contact"]}, [n]))
+        out = env.step_tensors(decided["action"])
         if frames is not None:
             frames.append(env.render(0))
-        angle = out["bar_angle"].flatten().double()
-        angles.append(angle)
+        angles.append(out["bar_angle"].flatten().double())
         nodes.append(out["contact"].clone())
-        phases.append(phase.clone())
+        phases.append(decided["script", "phase"])
         centres.append(out["observation"][:, 18:20].double() * XY_SCALE)
         first_diverged = torch.where((first_diverged < 0) & out["diverged"].flatten(), action_index, first_diverged)
         solved = out["success"].flatten() & (first_diverged < 0)  # a diverged world was reset with a new goal
         first_success = torch.where((first_success < 0) & solved, action_index, first_success)
-        phase_step += 1
-        grasp_done = ((phase == 0) & (phase_step >= len(first_grasp))) | (
-            (phase == 2) & (phase_step >= regrasp_sequence.shape[1]))
-        released = (phase == 1) & (angle >= release)
-        regrasp_sequence = torch.where(released[:, None, None],
-                                       regrasp_actions(regrasp, out["contact"].flatten(), out["observation"]),
-                                       regrasp_sequence)
-        advance = grasp_done | released
-        phase = torch.where(advance, phase + 1, phase)
-        phase_step = torch.where(advance, 0, phase_step)
     return {"angle": torch.stack(angles, 1), "node": torch.stack(nodes, 1), "phase": torch.stack(phases, 1),
             "centre": torch.stack(centres, 1), "first_success": first_success, "first_diverged": first_diverged}
 
@@ -349,6 +285,28 @@ def measure_regrasp(config: Config) -> dict:
         "tip_map": tip_map, "goal_deg": config.regrasp_goal, "solved_worlds": len(solved), "worlds_run": len(worlds),
         "seconds": round(time.perf_counter() - started, 1), "worlds": worlds,
     }
+
+
+def measure_demonstrator(config: Config) -> dict:
+    """The task's demonstrator as the one internal agent of a one-node graph, on the trainer's fixed evaluation
+    episodes: success rate, per goal class and the task's episode metrics."""
+    started = time.perf_counter()
+    task = load_task("rod_manipulator")
+    base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
+    demonstrator = task.demonstrator.make(base)
+    selector = RuleSelector(lambda observation: torch.zeros(len(observation), dtype=torch.long),
+                            in_keys=["observation"], num_nodes=1)
+    controller = HierarchicalController(ConfigurationGraph([[0]], identifier_dim=1), selector, None, [demonstrator],
+                                        [None], action_spec=base.action_spec)
+    env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
+    scores, episodes, _ = rollout(controller, env, seed=TrainerConfig.eval_seed, max_steps=base.max_episode_steps)
+    by_class = {name: float(episodes["success"][mask].float().mean())
+                for name, mask in task.goal_classes(episodes["observation"][:, 0]).items() if bool(mask.any())}
+    return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
+            "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --demonstrator",
+            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed, **scores,
+            "success_by_goal": by_class, "metrics": task.episode_metrics(episodes),
+            "seconds": round(time.perf_counter() - started, 1)}
 
 
 RELEASES = {
@@ -413,6 +371,12 @@ def print_table(columns: list[str], rows: list[list]) -> None:
 
 
 def main(config: Config) -> dict:
+    if config.demonstrator:
+        result = measure_demonstrator(config)
+        print(json.dumps({k: v for k, v in result.items() if k != "metrics"}, indent=1))
+        print(json.dumps(result["metrics"], indent=1))
+        _write(result, config.output)
+        return result
     if config.release_study:
         result = measure_release(config)
         print_table(["turn actions", "node", "release:", "bar angle before -> after [deg]:",

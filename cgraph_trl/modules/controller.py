@@ -76,14 +76,17 @@ class HierarchicalController(TensorDictModuleBase):
         action_spec: the environment's action spec; its bounds give the uniform actions of the random phase.
         option_lengths: a fixed option length [actions] per node's external agent (0 for none: the option runs
             until the node changes). Defaults to each external agent's ``option_length`` attribute, else 0.
+        warmup_policy: a tensordict module writing ``"action"`` that replaces the uniform actions of the random
+            phase (a task's scripted demonstrator: the warm-up then fills the buffers with its transitions); None:
+            uniform actions.
 
     Sampling follows torchrl's ``set_exploration_type``: ``RANDOM`` (the collector's default) samples, any other type
     (or none set) is deterministic and passes the type on to the Selector, Evaluator and agents.
 
     Attributes:
         random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the Evaluator is replaced by
-            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform
-            (docs/method.md#control-loop).
+            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform, or the
+            ``warmup_policy``'s (docs/method.md#control-loop).
         track_counters: whether calls update the logging counters (the trainer turns it off for evaluation).
 
     Example:
@@ -103,6 +106,7 @@ class HierarchicalController(TensorDictModuleBase):
         *,
         action_spec: TensorSpec,
         option_lengths: Sequence[int] | None = None,
+        warmup_policy: nn.Module | None = None,
     ) -> None:
         super().__init__()
         neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long)
@@ -146,7 +150,9 @@ class HierarchicalController(TensorDictModuleBase):
         self._register_counters()
         self.random_phase = False
         self.track_counters = True
-        modules = (selector, *([] if evaluator is None else [evaluator]), *self.agents)
+        self.warmup_policy = warmup_policy
+        modules = (selector, *([] if evaluator is None else [evaluator]), *self.agents,
+                   *([] if warmup_policy is None else [warmup_policy]))
         agent_in_keys = {key for module in modules for key in getattr(module, "in_keys", [])}
         carried_next = (key for key in self._own_out_keys() if key[0] == "next")
         produced = {"node", "node_probs", "action", *_EVALUATOR_KEYS, *carried_next}
@@ -358,8 +364,12 @@ class HierarchicalController(TensorDictModuleBase):
         # The log-density is the fresh query's (meaningful where no option was running); losses recompute it.
         td.set(("evaluator", "log_prob"), choice["log_prob"])
 
-        # (4) actions: internal where staying, external where in an option, uniform in the random phase.
-        if random_phase:
+        # (4) actions: internal where staying, external where in an option, uniform (or the warm-up policy's) in
+        # the random phase.
+        if random_phase and self.warmup_policy is not None:
+            # on a selection: the policy's other outputs (its own bookkeeping) stay out of the collected steps
+            action = self.warmup_policy(td.select(*self.warmup_policy.in_keys, strict=False)).get("action")
+        elif random_phase:
             uniform = torch.rand(*batch, *self.action_shape, device=device)
             action = self.action_low + (self.action_high - self.action_low) * uniform
         else:

@@ -20,6 +20,7 @@ from cgraph_trl.modules.selector import LabelSelector
 from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
+from .scripted import make_demonstrator
 from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, Z_SCALE
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
@@ -200,6 +201,8 @@ def make_task() -> GraphTask:
         exploration=UniformExploration(),
         external_agents={"expert": AgentOffer(make=make_expert_agent,
                                               description="the reference's expert reconfiguration trajectories")},
+        demonstrator=AgentOffer(make=make_demonstrator, description="scripted squeeze grasp and turn, with one "
+                                "reconfiguration by the expert option toward goals beyond one grasp"),
         goal_classes=goal_classes,
         showcase_classes=("270-360",),
         episode_metrics=episode_metrics,

@@ -218,6 +218,33 @@ def test_random_phase_is_uniform_with_random_evaluator_and_off_in_deterministic_
     assert (out["action"] == -0.5).all() and not out["option", "active"].any()
 
 
+def test_a_warmup_policy_replaces_the_uniform_actions_and_only_its_action_reaches_the_step():
+    """With a warm-up policy the random phase plays its actions (the Evaluator stays random); its other outputs stay
+    out of the step, and outside the random phase, or when acting deterministically, it is not called."""
+    calls = []
+
+    def demonstrate(observation):
+        calls.append(len(observation))
+        return observation[:, 2:3] - 0.3, torch.ones(len(observation))
+
+    demonstrator = TensorDictModule(demonstrate, in_keys=["observation"], out_keys=["action", ("script", "phase")])
+    controller = _controller(warmup_policy=demonstrator)
+    controller.random_phase = True
+    td = _batch([0, 1, 2], [0, 1, 2], active=[False] * 3, start=[0, 1, 2], option_goal=[0, 1, 2], steps=[0] * 3)
+    td["observation"][:, 2] = torch.tensor([0.1, 0.2, 0.9])
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = controller(td.clone())
+    torch.testing.assert_close(out["action"].squeeze(-1), torch.tensor([-0.2, -0.1, 0.6]))
+    assert ("script", "phase") not in out.keys(True) and calls == [3]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = controller(td.clone())
+    assert (out["action"].squeeze(-1) == torch.tensor([-0.5, -0.25, -0.75])).all() and calls == [3]
+    controller.random_phase = False
+    with set_exploration_type(ExplorationType.RANDOM):
+        controller(td.clone())
+    assert calls == [3]
+
+
 def test_primer_declares_option_keys_and_spec_covers_every_output():
     """make_primer holds the five option keys; the collector spec lists every key the controller writes."""
     controller = _controller()

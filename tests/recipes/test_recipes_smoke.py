@@ -166,16 +166,34 @@ def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_pa
     assert {"eval/abs_error", "eval/angle_reached_max", "eval/options_per_episode"} <= tags
 
 
-def test_sac_recipe_on_rod_manipulator_without_the_distance_term(tmp_path):
-    """The one-node SAC baseline on RodManipulator with the reward's distance term switched off by an env option."""
-    result = _run("train_sac.py", *TINY, "--task", "rod_manipulator", "--env.options", "distance_term=false",
-                  "--logger.root", str(tmp_path))
+def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demonstrations(tmp_path):
+    """The one-node SAC baseline on RodManipulator with the reward's distance term switched off by an env option and
+    the task's demonstrator playing the warm-up (one 30-action episode per env): its grasp and turn are in the
+    buffer, the later (learned) actions are not its."""
+    from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP
+
+    warmup = TINY.index("--collector.warmup-frames") + 1
+    args = [*TINY[:warmup], "60", *TINY[warmup + 1:]]
+    result = _run("train_sac.py", *args, "--task", "rod_manipulator", "--env.options", "distance_term=false",
+                  "--collector.warmup", "demonstrator", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_sac")
     config = json.loads((run_dir / "config.json").read_text())
     assert config["task"] == "rod_manipulator" and config["env"]["options"] == ["distance_term=false"]
+    assert config["collector"]["warmup"] == "demonstrator" and config["collector"]["warmup_frames"] == 60
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 100 and (run_dir / "learning_curve.png").is_file()
+    data = torch.load(run_dir / "checkpoint.pt", weights_only=False)["agents"]["internal"]["buffers"]["nodes"][0]
+    action, tot_ang = data["data"]["action"], data["data"]["observation"][:, 21]
+    grasping = (action == torch.tensor(SQUEEZE_GRASP[0])).all(-1)
+    assert int(grasping[:60].sum()) >= 4 and not grasping[60:].any()  # its first action, twice in each env
+    assert float(tot_ang[:60].max()) > 90.0  # the scripted turn turned the bar
+
+
+def test_a_demonstrator_warmup_needs_a_task_that_offers_one():
+    """CartStemContact offers no demonstrator: the recipe stops with one line that says so."""
+    result = _run("train_sac.py", *TINY, "--collector.warmup", "demonstrator")
+    assert result.returncode == 2 and "offers no demonstrator" in result.stderr, result.stderr[-2000:]
 
 
 @pytest.mark.gpu

@@ -1,0 +1,191 @@
+"""A scripted RodManipulator controller: squeeze grasp, turn, and one reconfiguration by the reference's expert option.
+
+Not the reference's: the scripted internal agents of the simulator's checks (docs/envs/rod_manipulator.md,
+"Limitations"), kept as one batched module so that the measurement recipe (``recipes/measure_rod_single_grasp.py``)
+and the learners' demonstration warm-up (``--collector.warmup demonstrator``) play the same script.
+
+Per environment the script runs four phases:
+
+0. the checks' squeeze grasp (``experts.SQUEEZE_GRASP``, eight actions);
+1. the turn: each action commands both fingers' lower ends to the points of a circle of radius ``radius`` about the
+   observed bar centre, at the bar angle plus ``lead`` (at most ``GOAL_LEAD`` past the goal, so that the bar stops
+   there), finger 1 opposite finger 0, the bases at -30 mm;
+2. once tot_ang passes ``release`` and the goal lies beyond ``regrasp_above``: the reconfiguration, the reference's
+   expert option of the node held, toward the goal (``regrasp_by="expert"``), or ``LIFT`` then the squeeze grasp
+   again from the air (``"squeeze"``);
+3. the turn again, the bar angle less 180 degrees (the fingers hold the other faces).
+
+The turn's commands come from a linear map of the squeeze pose (finger 0's mid roll r and pitch p, the tip leaning
+back by ``LEAN``) to its tip position in free space, x = 20 - k_x p, y = k_y r + y_0 [mm] (:func:`fit_tip_map`).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from .experts import CENTRED_PITCH, EXPERT_HOLD, SQUEEZE_GRASP, direction, expert_table, squeeze_action
+from .task import OBSERVATION_DIM, XY_SCALE
+
+__all__ = ["BASE", "GOAL_LEAD", "LEAN", "LIFT", "TIP_MAP", "GraspAndTurn", "fit_tip_map", "make_demonstrator",
+           "turn_action"]
+
+LEAN = 0.2
+"""Tip roll back past vertical of the squeeze pose (as in ``SQUEEZE_GRASP``'s closing actions)."""
+BASE = 0.5
+"""Base action of the turn: -30 mm, the grasp's height."""
+GOAL_LEAD = 20.0
+"""The turn leads the bar by at most this much [deg] past the goal (the bar lags the fingers' target by about
+that much), so that it stops there."""
+LIFT = (squeeze_action(0.33, 0.0, CENTRED_PITCH, lean=LEAN), squeeze_action(0.33, -1.0, CENTRED_PITCH, lean=LEAN))
+"""Back to the grasp's closed pose while the bases rise to -20 mm, then 0 mm: the one way of letting go after a turn
+that leaves the bar in place besides the expert option (opening the fingers at the bar releases the couple the turn
+built up and flings it, docs/envs/rod_manipulator.md#limitations)."""
+TIP_MAP = {"k_x": 42.79046430541522, "k_y": 43.67895559407773, "y_0": -5.483715068548922}
+""":func:`fit_tip_map` on the CPU (2026-12-16, ``docs/bench/rod_manipulator_single_grasp.json``; max residual
+0.94 mm): the demonstrator's map, so that building one costs no simulation."""
+DEMONSTRATION = {"lead": 75.0, "radius": 21.0, "release": 130.0, "near_goal_lead": (90.0, 40.0)}
+"""The demonstrator's turn: the lead [deg] and radius [mm] of the largest single-grasp rotation (206.5 degrees) and
+a release angle [deg] at which that setting solved the 280-degree goal after one reconfiguration (action 24 of 30;
+``docs/bench/rod_manipulator_regrasp.json``), and toward goals below 90 degrees a goal lead of 40 degrees (the bar
+lags the fingers more early in a turn: with ``GOAL_LEAD`` it stalls 6-17 degrees short of such goals)."""
+SINGLE_GRASP_REACH = 200.0
+"""Goals [deg] above this are out of one grasp's reach (206.5 degrees at best, less the bar's lag): the
+demonstrator reconfigures for them and turns straight to the others."""
+
+
+def fit_tip_map(num_rolls: int = 5, num_pitches: int = 4) -> dict[str, float]:
+    """Fits x = 20 - k_x p, y = k_y r + y_0 [mm] of finger 0's tip effector to squeeze poses (mid roll r, pitch p,
+    lean ``LEAN``, bases at -30 mm) in free space, the bar moved 500 mm away; pitches >= 0.3 are left out (the fingers
+    meet at the centre there)."""
+    import numpy as np
+
+    from .env import RodManipulatorEnv
+
+    rolls, pitches = np.linspace(-0.2, 0.6, num_rolls), np.linspace(-0.6, 0.2, num_pitches)
+    grid = [(r, p) for r in rolls for p in pitches]
+    env = RodManipulatorEnv(len(grid), seed=0, max_episode_steps=100)
+    env.reset_tensors(goal=torch.full((len(grid),), 90.0))
+    env.sim.place_bar(np.tile([500.0, 0.0, -142.5], (len(grid), 1)), np.zeros(len(grid)))
+    action = torch.tensor([squeeze_action(r, BASE, p, lean=LEAN) for r, p in grid], dtype=torch.float32)
+    for _ in range(6):
+        out = env.step_tensors(action)
+    tip = out["observation"][:, 0:2].double().numpy() * XY_SCALE
+    r, p = np.array(grid).T
+    k_x = float(np.linalg.lstsq(-p[:, None], tip[:, 0] - 20.0, rcond=None)[0][0])
+    (k_y, y_0), *_ = np.linalg.lstsq(np.stack([r, np.ones_like(r)], -1), tip[:, 1], rcond=None)
+    residual = np.abs(np.stack([20.0 - k_x * p, k_y * r + y_0], -1) - tip).max()
+    return {"k_x": k_x, "k_y": float(k_y), "y_0": float(y_0), "max_residual_mm": float(residual)}
+
+
+def turn_action(centre: torch.Tensor, angle: torch.Tensor, radius: torch.Tensor, tip_map: dict) -> torch.Tensor:
+    """Commands that put finger 0's lower end at centre + radius (sin a, cos a) and finger 1's at the opposite point
+    (the bar's +y face turned clockwise by a), bases at -30 mm. ``angle`` [rad], ``centre`` [N, 2] [mm]."""
+    k_x, k_y, y_0 = tip_map["k_x"], tip_map["k_y"], tip_map["y_0"]
+    offset = radius[:, None] * torch.stack([torch.sin(angle), torch.cos(angle)], -1)
+    columns = []
+    for target in (centre + offset, -(centre - offset)):  # finger 1's target, seen through the mirror of its pose
+        pitch, roll = (20.0 - target[:, 0]) / k_x, (target[:, 1] - y_0) / k_y
+        columns.append((roll, pitch))
+    (r0, p0), (r1, p1) = columns
+    action = torch.stack([-r0 - LEAN, -p0, r0, p0, r1 + LEAN, p1, -r1, -p1, torch.full_like(r0, BASE)], -1)
+    return action.clamp(-1.0, 1.0).float()
+
+
+class GraspAndTurn(TensorDictModuleBase):
+    """The script of the module docstring for N environments at once, as a policy: reads ``observation`` [N, 23],
+    ``contact`` [N] (the node, at the release) and ``is_init`` [N, 1] (a new episode restarts the script), writes
+    ``action`` [N, 9] and ``("script", "phase")`` [N] (the phase of the action written).
+
+    The script's progress (phase, actions in it, the regrasp's actions) lives in the module, one row per
+    environment, so one instance follows one batch of environments; a batch of another size restarts it.
+
+    Args:
+        lead: Turn lead [deg], a float or one per environment [N].
+        radius: Radius [mm] of the commanded circle, float or [N].
+        release: tot_ang [deg] past which the first grasp lets go, float or [N].
+
+    Keyword Args:
+        regrasp_by: ``"expert"`` (the reference's expert option of the node held) or ``"squeeze"``.
+        regrasp_above: The script reconfigures only toward goals above this [deg] (0: always, once past release).
+        near_goal_lead: ``(below, lead)``: toward goals below ``below`` [deg] the turn leads the bar by at most
+            ``lead`` [deg] past the goal instead of ``GOAL_LEAD``; None: ``GOAL_LEAD`` for every goal.
+        tip_map: The squeeze pose's tip map (:func:`fit_tip_map`; default ``TIP_MAP``).
+    """
+
+    def __init__(self, lead: float | torch.Tensor, radius: float | torch.Tensor, release: float | torch.Tensor, *,
+                 regrasp_by: str = "expert", regrasp_above: float = 0.0,
+                 near_goal_lead: tuple[float, float] | None = None, tip_map: dict | None = None) -> None:
+        super().__init__()
+        if regrasp_by not in ("expert", "squeeze"):
+            raise ValueError(f"regrasp_by must be 'expert' or 'squeeze', got {regrasp_by!r}")
+        for name, value in (("lead", lead), ("radius", radius), ("release", release)):
+            if not bool(torch.isfinite(torch.as_tensor(value)).all()):
+                raise ValueError(f"{name} must be finite, got {value!r}")
+        self.lead, self.radius, self.release = (torch.as_tensor(value, dtype=torch.float64)
+                                                for value in (lead, radius, release))
+        self.regrasp_by, self.regrasp_above = regrasp_by, float(regrasp_above)
+        self.near_goal_lead = (0.0, GOAL_LEAD) if near_goal_lead is None else tuple(map(float, near_goal_lead))
+        self.tip_map = dict(tip_map or TIP_MAP)
+        self.in_keys = ["observation", "contact", "is_init"]
+        self.out_keys = ["action", ("script", "phase")]
+        self.register_buffer("grasp", torch.tensor(SQUEEZE_GRASP, dtype=torch.float32), persistent=False)
+        self.register_buffer("expert", expert_table().repeat_interleave(EXPERT_HOLD, 2), persistent=False)
+        self.register_buffer("lift_regrasp", torch.tensor(LIFT + SQUEEZE_GRASP, dtype=torch.float32), persistent=False)
+        self._phase = self._phase_step = self._regrasp = None
+
+    def _regrasp_sequence(self, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
+        """The reconfiguration's actions [N, L, 9] from the nodes held at the release [N]."""
+        if self.regrasp_by == "expert":
+            return self.expert[node, direction(observation)]
+        return self.lift_regrasp.expand(len(node), -1, -1)
+
+    def _per_env(self, value: torch.Tensor, n: int, device) -> torch.Tensor:
+        return value.to(device).expand(n) if value.ndim == 0 else value.to(device)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get("observation")
+        if observation.ndim != 2 or observation.shape[-1] != OBSERVATION_DIM:
+            raise ValueError(f"GraspAndTurn expects observations [N, {OBSERVATION_DIM}], got {list(observation.shape)}")
+        n, device = observation.shape[0], observation.device
+        node = tensordict.get("contact").reshape(n).long()
+        if self._phase is None or len(self._phase) != n or self._phase.device != device:
+            self._phase = torch.zeros(n, dtype=torch.long, device=device)
+            self._phase_step = torch.zeros(n, dtype=torch.long, device=device)
+            self._regrasp = self._regrasp_sequence(node, observation).clone()
+            restart = torch.ones(n, dtype=torch.bool, device=device)
+        else:
+            restart = tensordict.get("is_init", torch.zeros(n, 1, dtype=torch.bool, device=device)).reshape(n).bool()
+        phase, phase_step = torch.where(restart, 0, self._phase), torch.where(restart, 0, self._phase_step)
+        lead, radius, release = (self._per_env(v, n, device) for v in (self.lead, self.radius, self.release))
+        state = observation.double()
+        angle, goal = state[:, 21], state[:, 22]
+
+        # phase changes, read on the state the last action led to
+        grasp_done = ((phase == 0) & (phase_step >= len(self.grasp))) | (
+            (phase == 2) & (phase_step >= self._regrasp.shape[1]))
+        released = (phase == 1) & (angle >= release) & (goal > self.regrasp_above)
+        self._regrasp = torch.where(released[:, None, None], self._regrasp_sequence(node, observation), self._regrasp)
+        advance = grasp_done | released
+        phase, phase_step = torch.where(advance, phase + 1, phase), torch.where(advance, 0, phase_step)
+
+        half_turns = (phase == 3).double() * 180.0  # after the regrasp the fingers hold the other faces
+        below, near_lead = self.near_goal_lead
+        goal_lead = torch.where(goal < below, near_lead, GOAL_LEAD)
+        target_lead = torch.minimum(lead, (goal - angle).clamp(min=0.0) + goal_lead)
+        turn = turn_action(state[:, 18:20] * XY_SCALE, torch.deg2rad(angle - half_turns + target_lead), radius,
+                           self.tip_map)
+        rows = torch.arange(n, device=device)
+        scripted = torch.where((phase == 0)[:, None], self.grasp[phase_step.clamp(max=len(self.grasp) - 1)],
+                               self._regrasp[rows, phase_step.clamp(max=self._regrasp.shape[1] - 1)])
+        action = torch.where(((phase == 0) | (phase == 2))[:, None], scripted, turn)
+        self._phase, self._phase_step = phase, phase_step + 1
+        tensordict.set("action", action)
+        tensordict.set(("script", "phase"), phase)
+        return tensordict
+
+
+def make_demonstrator(env) -> GraspAndTurn:
+    """The task's demonstrator (``DEMONSTRATION``'s turn; a reconfiguration toward goals beyond one grasp)."""
+    return GraspAndTurn(**DEMONSTRATION, regrasp_above=SINGLE_GRASP_REACH).to(env.device)
