@@ -15,9 +15,9 @@ import torch
 
 from cgraph_trl.data.buffers import NodeReplayBuffers
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
+from cgraph_trl.objectives.sac import StackedAdam, StackedSACLoss, StackedSACUpdater
 
-__all__ = ["AGENT_KIND_NAMES", "AgentKind", "AgentKindName", "SACSettings", "make_sac_agent_kind"]
+__all__ = ["AGENT_KIND_NAMES", "AgentKind", "AgentKindName", "SACSettings", "clone_behaviour", "make_sac_agent_kind"]
 
 AgentKindName = Literal["internal", "evaluator", "external"]
 AGENT_KIND_NAMES: tuple[str, ...] = ("internal", "evaluator", "external")
@@ -125,3 +125,34 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
                                 alpha_lr=settings.alpha_lr, tau=settings.tau)
     buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)
     return AgentKind(name, buffers, updater), policy
+
+
+def clone_behaviour(kind: AgentKind, steps: int, *, lr: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fits the kind's actors to the actions in their own buffers: ``steps`` Adam steps (a fresh optimiser, dropped
+    after) on :meth:`StackedSACLoss.cloning_loss`, each on a new batch per node. The critics are untouched. Used
+    once, when a demonstrator's warm-up ends (docs/method.md#decision-8-demonstration-warm-up).
+
+    Returns:
+        The per-agent cloning loss of the first and of the last step, each [K] (zero for a node whose buffer is not
+        ready: it is left unchanged).
+
+    Raises:
+        ValueError: ``steps`` is not a positive integer, or the kind is not "internal" or "external" (the
+            Evaluators' actions are choice probabilities, not demonstrated moves).
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"clone_behaviour: steps must be a positive integer, got {steps!r}")
+    if kind.name not in ("internal", "external"):
+        raise ValueError(f"clone_behaviour: the {kind.name!r} kind has no demonstrated actions to clone")
+    loss = kind.updater.loss
+    optimizer = StackedAdam(loss.actor.policy_parameters(), loss.num_stacks, lr=lr)
+    first = last = None
+    for _ in range(steps):
+        batch, ready = kind.buffers.sample()
+        cloning = loss.cloning_loss(batch, ready)
+        optimizer.zero_grad()
+        cloning.sum().backward()
+        optimizer.step(ready)
+        last = cloning.detach()
+        first = last if first is None else first
+    return first, last

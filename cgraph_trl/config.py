@@ -97,6 +97,9 @@ class OptimConfig:
     episode; the SAC recipe's preset)"""
     learning_starts: int | None = None
     """no gradient step before this many env steps (None: the recipe's default, 0; the SAC recipe's preset)"""
+    cloning_steps: int = 0
+    """behaviour-cloning steps of the internal actors on their buffers when the warm-up ends (with
+    --collector.warmup demonstrator: an imitation of the demonstrator before SAC takes over; 0: none)"""
     selector_lr: float = 1e-4
     """Adam learning rate of the learned Selector"""
     selector_epochs: int = 30
@@ -165,7 +168,7 @@ def make_schedule(collector: CollectorConfig, logger: LoggerConfig, optim: Optim
                              warmup_frames=collector.warmup_frames, learning_starts=optim.learning_starts,
                              updates_per_frame=optim.updates_per_frame, eval_interval=collector.eval_interval,
                              stop_after_solved=collector.stop_after_solved,
-                             checkpoint_interval=logger.checkpoint_interval)
+                             checkpoint_interval=logger.checkpoint_interval, cloning_steps=optim.cloning_steps)
     except (TypeError, ValueError) as error:
         raise ConfigError(str(error)) from None
 

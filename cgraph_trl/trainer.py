@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
-from cgraph_trl.agents import AgentKind
+from cgraph_trl.agents import AgentKind, clone_behaviour
 from cgraph_trl.checkpoint import (
     collector_carrier,
     host_copy,
@@ -82,6 +82,9 @@ class TrainerConfig:
         solve_window: Rolling window [evaluations] (docs/method.md#decision-6-evaluation: 8).
         stop_after_solved: Stop once solved and this many more evaluations have run (None: run to total_frames).
         checkpoint_interval: Env steps between checkpoints (0: only at the end).
+        cloning_steps: Behaviour-cloning steps of the internal agents' actors on their buffers, once, when the
+            warm-up ends (0: none). After a demonstrator's warm-up the buffers hold its transitions only, so the
+            actors start SAC from an imitation of it (docs/method.md#decision-8-demonstration-warm-up).
     """
 
     total_frames: int = 250_000
@@ -95,13 +98,14 @@ class TrainerConfig:
     solve_window: int = 8
     stop_after_solved: int | None = None
     checkpoint_interval: int = 0
+    cloning_steps: int = 0
 
     def __post_init__(self) -> None:
         for name in ("total_frames", "steps_per_batch", "eval_interval", "solve_window"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"TrainerConfig.{name} must be a positive integer, got {value!r}")
-        for name in ("warmup_frames", "learning_starts", "checkpoint_interval"):
+        for name in ("warmup_frames", "learning_starts", "checkpoint_interval", "cloning_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"TrainerConfig.{name} must be a non-negative integer, got {value!r}")
@@ -220,6 +224,7 @@ class GraphTrainer:
         controller.reset_counters()
         self._iterator = None
         self.frames = 0
+        self.cloned = False
         self.update_credit = 0.0
         self.next_eval = config.eval_interval
         self.next_checkpoint = config.checkpoint_interval or None
@@ -329,6 +334,19 @@ class GraphTrainer:
                     scalars[f"loss/{name}/node_{node}/{metric}"] = value[node]
         self._log(scalars)
 
+    def _clone_warmup(self) -> None:
+        """``cloning_steps`` of behaviour cloning of the internal actors on what the warm-up stored (logged as
+        ``loss/internal/node_<k>/cloning_first`` and ``cloning_last``)."""
+        scalars = {}
+        for kind in self.agents:
+            if kind.name == "internal" and len(kind.buffers):
+                first, last = clone_behaviour(kind, self.config.cloning_steps, lr=kind.updater.actor_optimizer.lr)
+                for node in kind.buffers.ready().nonzero().flatten().tolist():
+                    scalars[f"loss/internal/node_{node}/cloning_first"] = first[node]
+                    scalars[f"loss/internal/node_{node}/cloning_last"] = last[node]
+        self.cloned = True
+        self._log(scalars)
+
     def _updater(self, kind: AgentKind, batch: TensorDictBase):
         """The kind's updater, or its CUDA-graph replay (captured on the first batch; the networks, optimiser states
         and buffers it reads are updated in place, so checkpoints see the replayed steps)."""
@@ -431,6 +449,8 @@ class GraphTrainer:
             self._iterator = iter(self.collector)
         while self.frames < self.config.total_frames and not self.stopped:
             self.controller.random_phase = self.frames < self.config.warmup_frames
+            if not self.controller.random_phase and self.config.cloning_steps and not self.cloned:
+                self._clone_warmup()
             start = time.perf_counter()
             batch = next(self._iterator)
             collected = time.perf_counter()
@@ -507,6 +527,7 @@ class GraphTrainer:
             "evaluator_choices": self.evaluator_choices.clone(),
             "controller": self.controller.state_dict(),
             "random_phase": self.controller.random_phase,
+            "cloned": self.cloned,
             "agents": {kind.name: {"loss": kind.updater.loss.state_dict(), "optimisers": kind.updater.state_dict(),
                                    "buffers": kind.buffers.state_dict()} for kind in self.agents},
             "router": self.router.state_dict(),
@@ -539,6 +560,7 @@ class GraphTrainer:
         self.evaluator_choices = state["evaluator_choices"].clone()
         self.controller.load_state_dict(state["controller"])
         self.controller.random_phase = state["random_phase"]
+        self.cloned = state.get("cloned", self.frames >= self.config.warmup_frames)  # older checkpoints: by frames
         for kind in self.agents:
             saved = state["agents"][kind.name]
             kind.updater.loss.load_state_dict(saved["loss"])

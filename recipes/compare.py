@@ -14,6 +14,8 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
+| ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
+| ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
 Every run is one recipe process with its own folder ``<root>/<method>/seed_<k>/`` (``stack_<k>x<G>/`` for G stacked
 SAC seeds), where the recipe writes ``<recipe>/<timestamp>/`` (TensorBoard events, checkpoint.pt, summary.json):
@@ -76,6 +78,8 @@ class Method:
     needs: tuple[str, str] | None = None
     """(role, agent) the task must offer: ("internal", "qp"), ("external", "expert"); or ("env_option", name): an
     env option the task must have"""
+    demonstrator: bool = False
+    """the warm-up plays the task's demonstrator (the task must offer one)"""
 
     @property
     def recipe(self) -> str:
@@ -87,6 +91,9 @@ class Method:
         return self.recipe == "train_sac"
 
 
+DEMO_FRAMES = 9_600
+"""Warm-up env steps of the demonstration methods: 1,200 actions per training env (8), 40 or more episodes each."""
+DEMO_FLAGS = ("--collector.warmup", "demonstrator", "--collector.warmup-frames", str(DEMO_FRAMES))
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
     "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
@@ -102,9 +109,14 @@ METHODS = {
     "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
+    "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
+                                    "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
+    "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
+                                "graph + expert (demonstrations)", "graph", ("external", "expert"),
+                                demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-qp", "graph-expert"]
+                     "graph-qp", "graph-expert", "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a
@@ -148,6 +160,8 @@ def available_methods(task) -> dict[str, str | None]:
                 reason = f"{method.script} is not in this checkout"
             elif task.gym_id is None:
                 reason = f"task {task.name!r} has no Gymnasium face (GraphTask.gym_id)"
+        if reason is None and method.demonstrator and getattr(task, "demonstrator", None) is None:
+            reason = f"task {task.name!r} offers no demonstrator (GraphTask.demonstrator)"
         why[name] = reason
     return why
 

@@ -252,6 +252,15 @@ class StackedSACLoss(nn.Module):
         zero = torch.zeros_like(loss_actor)
         return torch.where(ready, loss_actor, zero), torch.where(ready, loss_alpha, zero), -log_prob.detach().mean(-1)
 
+    def cloning_loss(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-agent behaviour-cloning loss [K]: the mean squared distance between the actor's deterministic action
+        tanh(mu) and the stored action (zero where not ready). Only the mean is fitted: the actor's spread, and so
+        its exploration, is SAC's to set."""
+        self._check_batch(batch)
+        action, _ = self.actor(batch.get(self.tensor_keys.observation), deterministic=True)
+        loss = (action - batch.get(self.tensor_keys.action)).pow(2).sum(-1).mean(-1)
+        return torch.where(self.ready_mask(ready, loss), loss, torch.zeros_like(loss))
+
     def forward(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> TensorDict:
         """All per-agent losses at the current parameters (torchrl's SACLoss convention), as a TensorDict [K].
 

@@ -485,3 +485,47 @@ def test_stacks_learn_their_own_bandit_optimum(single_thread):
     greedy, _ = actor(torch.zeros(1, 1), deterministic=True)
     print(f"bandit: greedy actions {greedy[:, 0, 0].tolist()}, optima {optimum.tolist()}")
     assert torch.allclose(greedy[:, 0, 0], optimum, atol=0.05), greedy[:, 0, 0]
+
+
+def test_behaviour_cloning_fits_each_nodes_actor_to_its_demonstrated_actions_and_leaves_the_rest():
+    """Node 0's buffer holds a = clip(0.8 s_0, -1, 1) in both action entries, node 1's a = -0.5; node 2's too few to be
+    ready. After cloning, each ready node's deterministic action is within 0.05 of its demonstrations on new states;
+    node 2's actor and every critic are bitwise unchanged; the Evaluator kind is refused."""
+    from cgraph_trl.agents import SACSettings, clone_behaviour, make_sac_agent_kind
+
+    torch.manual_seed(0)
+    graph = ConfigurationGraph([[0], [1], [2]], identifier_dim=2)
+    settings = SACSettings(num_cells=64, depth=2, batch_size=64)
+    kind, _ = make_sac_agent_kind("internal", graph, obs_dim=OBS, action_dim=ACT, settings=settings)
+
+    def demonstrations(node: int, count: int) -> TensorDict:
+        observation = torch.rand(count, OBS) * 2 - 1
+        action = (0.8 * observation[:, :1]).clamp(-1, 1).expand(-1, ACT) if node == 0 else \
+            torch.full((count, ACT), -0.5)
+        return TensorDict({"observation": observation, "action": action, "reward": torch.zeros(count, 1),
+                           "node": torch.full((count,), node),
+                           "next": {"observation": observation, "done": torch.zeros(count, 1, dtype=torch.bool),
+                                    "node": torch.full((count,), node)}}, [count])
+
+    for node, count in ((0, 2000), (1, 2000), (2, 10)):
+        kind.buffers.extend(demonstrations(node, count))
+    actor, critic = kind.updater.loss.actor, kind.updater.loss.critic
+    before_actor = [p.detach().clone() for p in actor.parameters()]
+    before_critic = [p.detach().clone() for p in critic.parameters()]
+    first, last = clone_behaviour(kind, 600, lr=3e-3)
+    assert (last[:2] < 0.1 * first[:2]).all() and last[2] == 0
+    states = torch.rand(200, OBS) * 2 - 1
+    with torch.no_grad():
+        action, _ = actor(states.expand(3, -1, -1), deterministic=True)
+    assert (action[0] - (0.8 * states[:, :1]).expand(-1, ACT)).abs().mean() < 0.05
+    assert (action[1] + 0.5).abs().mean() < 0.05
+    for old, new in zip(before_actor, actor.parameters(), strict=True):  # leading dimension: the node
+        assert torch.equal(old[2], new.detach()[2]) and not torch.equal(old[0], new.detach()[0])
+    for old, new in zip(before_critic, critic.parameters(), strict=True):
+        assert torch.equal(old, new)
+    evaluator, _ = make_sac_agent_kind("evaluator", ConfigurationGraph([[0, 1], [1]], identifier_dim=2),
+                                       obs_dim=OBS, action_dim=ACT, settings=settings)
+    with pytest.raises(ValueError, match="evaluator"):
+        clone_behaviour(evaluator, 1, lr=1e-3)
+    with pytest.raises(ValueError, match="positive integer"):
+        clone_behaviour(kind, 0, lr=1e-3)

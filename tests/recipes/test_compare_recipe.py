@@ -171,6 +171,7 @@ def test_method_availability_follows_the_task_offers():
     class Task:
         name = "fake"
         internal_agents: dict = {}
+        demonstrator = None
         external_agents = {"expert": None}
         env_options = None
         gym_id = None
@@ -181,6 +182,10 @@ def test_method_availability_follows_the_task_offers():
 
     why = compare.available_methods(Task)
     assert why["graph-qp"] and why["graph-expert"] is None and why["sb3"]
+    assert "offers no demonstrator" in why["sac-sb3-defaults-demo"] and why["graph-expert-demo"]
+    Task.demonstrator = object()
+    why = compare.available_methods(Task)
+    assert why["sac-sb3-defaults-demo"] is None and why["graph-expert-demo"] is None
     assert compare.default_methods(Task) == ["sac", "graph", "graph-expert"]
     caps = compare.default_frames(Task)
     assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000

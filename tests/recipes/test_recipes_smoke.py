@@ -134,12 +134,16 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
         assert -30.0 <= entry["mean_return"] <= 0.0 and 0.0 <= entry["success_rate"] <= 1.0
 
 
-def _scalar_tags(run_dir: Path) -> set[str]:
+def _events(run_dir: Path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     accumulator.Reload()
-    return set(accumulator.Tags()["scalars"])
+    return accumulator
+
+
+def _scalar_tags(run_dir: Path) -> set[str]:
+    return set(_events(run_dir).Tags()["scalars"])
 
 
 def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_path):
@@ -169,13 +173,16 @@ def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_pa
 def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demonstrations(tmp_path):
     """The one-node SAC baseline on RodManipulator with the reward's distance term switched off by an env option and
     the task's demonstrator playing the warm-up (one 30-action episode per env): its grasp and turn are in the
-    buffer, the later (learned) actions are not its."""
+    buffer, the later (learned) actions are not its, and the actor's cloning of them at the warm-up's end lowered
+    the cloning loss."""
     from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP
 
     warmup = TINY.index("--collector.warmup-frames") + 1
     args = [*TINY[:warmup], "60", *TINY[warmup + 1:]]
     result = _run("train_sac.py", *args, "--task", "rod_manipulator", "--env.options", "distance_term=false",
-                  "--collector.warmup", "demonstrator", "--logger.root", str(tmp_path))
+                  "--collector.warmup", "demonstrator", "--optim.cloning-steps", "200", "--optim.lr", "1e-3",
+                  "--buffer.batch-size", "16",
+                  "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_sac")
     config = json.loads((run_dir / "config.json").read_text())
@@ -188,6 +195,9 @@ def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demons
     grasping = (action == torch.tensor(SQUEEZE_GRASP[0])).all(-1)
     assert int(grasping[:60].sum()) >= 4 and not grasping[60:].any()  # its first action, twice in each env
     assert float(tot_ang[:60].max()) > 90.0  # the scripted turn turned the bar
+    events = _events(run_dir)
+    (first,), (last,) = (events.Scalars(f"loss/internal/node_0/cloning_{end}") for end in ("first", "last"))
+    assert first.step == last.step == 60 and last.value < 0.5 * first.value, (first, last)
 
 
 def test_a_demonstrator_warmup_needs_a_task_that_offers_one():
