@@ -13,14 +13,14 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph), WORLDS (the bench's sizes, default
+# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo), WORLDS (the bench's sizes, default
 # "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
-RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph}
+RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -77,6 +77,9 @@ launch)
     fi
     if chosen rod_graph; then  # RodManipulator graph + expert options, one process per seed
         start rod_graph python recipes/compare.py run --methods graph-expert --jobs 5 "${rod[@]}"
+    fi
+    if chosen rod_demo; then  # RodManipulator with the demonstrator's warm-up: SAC (SB3 defaults, five stacked seeds)
+        start rod_demo python recipes/compare.py run --methods sac-sb3-defaults-demo --stack 5 --jobs 1 "${rod[@]}"
     fi
     ;;
 tests)
