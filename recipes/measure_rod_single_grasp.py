@@ -71,9 +71,7 @@ from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 from cgraph_trl.config import EnvConfig  # noqa: E402
 from cgraph_trl.evaluation import rollout  # noqa: E402
 from cgraph_trl.experiment import load_task, make_env  # noqa: E402
-from cgraph_trl.graph import ConfigurationGraph  # noqa: E402
-from cgraph_trl.modules.controller import HierarchicalController  # noqa: E402
-from cgraph_trl.modules.selector import RuleSelector  # noqa: E402
+from cgraph_trl.modules.controller import one_node_controller  # noqa: E402
 from cgraph_trl.trainer import TrainerConfig  # noqa: E402
 
 
@@ -293,11 +291,7 @@ def measure_demonstrator(config: Config) -> dict:
     started = time.perf_counter()
     task = load_task("rod_manipulator")
     base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
-    demonstrator = task.demonstrator.make(base)
-    selector = RuleSelector(lambda observation: torch.zeros(len(observation), dtype=torch.long),
-                            in_keys=["observation"], num_nodes=1)
-    controller = HierarchicalController(ConfigurationGraph([[0]], identifier_dim=1), selector, None, [demonstrator],
-                                        [None], action_spec=base.action_spec)
+    controller = one_node_controller(task.demonstrator.make(base), action_spec=base.action_spec)
     env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
     scores, episodes, _ = rollout(controller, env, seed=TrainerConfig.eval_seed, max_steps=base.max_episode_steps)
     by_class = {name: float(episodes["success"][mask].float().mean())

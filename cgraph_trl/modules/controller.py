@@ -31,7 +31,7 @@ from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["HierarchicalController", "OPTION_KEYS"]
+__all__ = ["HierarchicalController", "OPTION_KEYS", "one_node_controller"]
 
 OPTION_KEYS: tuple[tuple[str, str], ...] = (
     ("option", "active"),
@@ -390,3 +390,17 @@ class HierarchicalController(TensorDictModuleBase):
             self._count(node, queried, chosen_goal, started, ended, reached & ~is_init, left & ~is_init,
                         timed_out & ~left & ~is_init, is_init, steps, start)
         return td
+
+
+def one_node_controller(agent: nn.Module, *, action_spec: TensorSpec) -> HierarchicalController:
+    """The controller of a one-node graph [[0]] whose only agent acts at every step (a SAC baseline's policy, a
+    scripted demonstrator), for evaluating a single policy with the kit's rollout and metrics."""
+    from cgraph_trl.graph import ConfigurationGraph
+    from cgraph_trl.modules.selector import RuleSelector
+
+    def everywhere_node_0(observation: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(observation.shape[:-1], dtype=torch.long, device=observation.device)
+
+    selector = RuleSelector(everywhere_node_0, in_keys=["observation"], num_nodes=1)
+    return HierarchicalController(ConfigurationGraph([[0]], identifier_dim=1), selector, None, [agent], [None],
+                                  action_spec=action_spec)
