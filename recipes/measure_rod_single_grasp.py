@@ -35,7 +35,11 @@ Run:
         --output docs/bench/rod_manipulator_regrasp_squeeze.json
     OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --release-study \
         --output docs/bench/rod_manipulator_release.json
-``--release-study`` compares ways of letting go of the bar right after the grasp and after a few turn actions.
+    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --demonstrator \
+        --output docs/bench/rod_manipulator_demonstrator.json
+``--release-study`` compares ways of letting go of the bar right after the grasp and after a few turn actions;
+``--demonstrator`` plays the task's demonstrator (the same script, ``envs/rod_manipulator/scripted.py``) on the
+trainer's fixed evaluation episodes.
 """
 
 from __future__ import annotations
