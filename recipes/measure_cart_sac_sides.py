@@ -3,7 +3,8 @@
 For each run folder given (a ``train_sac.py`` run with one stack), its checkpoint's policy acts deterministically on
 the trainer's 100 fixed evaluation episodes; per goal class (behind the left obstacle, behind the right one, free)
 the success rate, the share of episodes in which the cart passes the paper's rule margin of the left / right
-obstacle (rule label 0 / 2), the final |tip - goal| [cm] and the cart's mean lowest and highest x [cm]. Then, over
+obstacle (rule label 0 / 2), the final |tip - goal| [cm] and the cart's mean lowest and highest x [cm]; and the share
+of the run's replay buffer (its first 20,000 transitions, and all) past each margin. Then, over
 100,000 resets of the env, how often the start is clamped to 3 cm from the right obstacle and the mean distances to
 the two obstacles (docs/results.md, the SAC with SB3's defaults).
 
@@ -75,7 +76,12 @@ def sides(run: Path) -> dict:
             "final_tip_error_cm": float(error[mask].mean()),
             "lowest_x_cart_cm": float(torch.where(valid[mask], x_cart[mask], float("inf")).amin(1).mean()),
             "highest_x_cart_cm": float(torch.where(valid[mask], x_cart[mask], float("-inf")).amax(1).mean())}
-    return {"run": str(run), "frames": state["frames"], "success": scores["success_rate"], "classes": rows}
+    stored = state["agents"]["internal"]["buffers"]["nodes"][0]["data"]["observation"]  # in the order collected
+    buffer = {f"{part}_{side}": float((config_rule(states) == node).float().mean())
+              for part, states in (("first_20k", stored[:20_000]), ("all", stored))
+              for side, node in (("past_left_margin", 0), ("past_right_margin", 2))}
+    return {"run": str(run), "frames": state["frames"], "success": scores["success_rate"], "classes": rows,
+            "buffer": buffer}
 
 
 def start_distribution(resets: int) -> dict:
@@ -94,6 +100,7 @@ def main(config: Config) -> None:
         for name, row in result["classes"].items():
             print(f"  {name:13s} " + " ".join(f"{key} {value:.2f}" if isinstance(value, float) else f"{key} {value}"
                                               for key, value in row.items()))
+        print("  replay buffer: " + " ".join(f"{key} {value:.4f}" for key, value in result["buffer"].items()))
     print(json.dumps(start_distribution(config.resets)))
 
 
