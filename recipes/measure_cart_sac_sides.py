@@ -50,6 +50,9 @@ class Config:
 def sides(run: Path) -> dict:
     """The run's policy on the 100 fixed evaluation episodes, per goal class."""
     config = json.loads((run / "config.json").read_text())
+    if config.get("stack", 1) != 1 or config.get("task") != "cart_stem_contact":
+        raise ValueError(f"{run}: needs a one-stack CartStemContact train_sac.py run, got task {config.get('task')!r} "
+                         f"with stack {config.get('stack')}")
     state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
     task = load_task(config["task"])
     base = make_env(task, EnvConfig(), 100, seed=0)
