@@ -123,8 +123,8 @@ class GraspAndTurn(TensorDictModuleBase):
         for name, value in (("lead", lead), ("radius", radius), ("release", release)):
             if not bool(torch.isfinite(torch.as_tensor(value)).all()):
                 raise ValueError(f"{name} must be finite, got {value!r}")
-        self.lead, self.radius, self.release = (torch.as_tensor(value, dtype=torch.float64)
-                                                for value in (lead, radius, release))
+        for name, value in (("lead", lead), ("radius", radius), ("release", release)):
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64), persistent=False)
         self.regrasp_by, self.regrasp_above = regrasp_by, float(regrasp_above)
         self.near_goal_lead = (0.0, GOAL_LEAD) if near_goal_lead is None else tuple(map(float, near_goal_lead))
         self.tip_map = dict(tip_map or TIP_MAP)
@@ -141,9 +141,6 @@ class GraspAndTurn(TensorDictModuleBase):
             return self.expert[node, direction(observation)]
         return self.lift_regrasp.expand(len(node), -1, -1)
 
-    def _per_env(self, value: torch.Tensor, n: int, device) -> torch.Tensor:
-        return value.to(device).expand(n) if value.ndim == 0 else value.to(device)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get("observation")
         if observation.ndim != 2 or observation.shape[-1] != OBSERVATION_DIM:
@@ -158,7 +155,7 @@ class GraspAndTurn(TensorDictModuleBase):
         else:
             restart = tensordict.get("is_init", torch.zeros(n, 1, dtype=torch.bool, device=device)).reshape(n).bool()
         phase, phase_step = torch.where(restart, 0, self._phase), torch.where(restart, 0, self._phase_step)
-        lead, radius, release = (self._per_env(v, n, device) for v in (self.lead, self.radius, self.release))
+        lead, radius, release = (value.expand(n) for value in (self.lead, self.radius, self.release))
         state = observation.double()
         angle, goal = state[:, 21], state[:, 22]
 
