@@ -14,6 +14,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
+| ``graph-turn`` | ``train_graph.py --internal turn --optim.updates-per-frame 1`` (Evaluators learn) | ``turn`` |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -109,6 +110,9 @@ METHODS = {
     "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
+    "graph-turn": Method("recipes/train_graph.py", ("--internal", "turn", "--external", "expert",
+                                                    "--optim.updates-per-frame", "1"),
+                         "graph + scripted turn", "graph", ("internal", "turn")),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -116,7 +120,7 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-qp", "graph-expert", "sac-sb3-defaults-demo", "graph-expert-demo"]
+                     "graph-qp", "graph-expert", "graph-turn", "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

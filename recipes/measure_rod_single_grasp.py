@@ -37,9 +37,12 @@ Run:
         --output docs/bench/rod_manipulator_release.json
     OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --demonstrator \
         --output docs/bench/rod_manipulator_demonstrator.json
+    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --turn-rule \
+        --output docs/bench/rod_manipulator_turn_rule.json
 ``--release-study`` compares ways of letting go of the bar right after the grasp and after a few turn actions;
 ``--demonstrator`` plays the task's demonstrator (the same script, ``envs/rod_manipulator/scripted.py``) on the
-trainer's fixed evaluation episodes.
+trainer's fixed evaluation episodes; ``--turn-rule`` the graph agent of ``--internal turn`` (the script's turn in every
+node, the expert options) with a hand-set rule choosing the options, on the same episodes.
 """
 
 from __future__ import annotations
@@ -68,14 +71,22 @@ from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
     expert_table,
     squeeze_action,
 )
-from cgraph_envs.rod_manipulator.scripted import BASE, LIFT, GraspAndTurn, fit_tip_map, turn_action  # noqa: E402
+from cgraph_envs.rod_manipulator.scripted import (  # noqa: E402
+    BASE,
+    LIFT,
+    GraspAndTurn,
+    ReconfigureOnce,
+    fit_tip_map,
+    turn_action,
+)
 from cgraph_envs.rod_manipulator.sim import MM  # noqa: E402
 from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
 from cgraph_trl.config import EnvConfig  # noqa: E402
 from cgraph_trl.evaluation import rollout  # noqa: E402
 from cgraph_trl.experiment import load_task, make_env  # noqa: E402
-from cgraph_trl.modules.controller import one_node_controller  # noqa: E402
+from cgraph_trl.graph import ConfigurationGraph  # noqa: E402
+from cgraph_trl.modules.controller import HierarchicalController, one_node_controller  # noqa: E402
 from cgraph_trl.trainer import TrainerConfig  # noqa: E402
 
 
@@ -123,7 +134,12 @@ class Config:
     """measure instead the task's demonstrator (``--collector.warmup demonstrator``) on the trainer's fixed
     evaluation episodes"""
     demonstrator_episodes: int = 100
-    """with --demonstrator: evaluation episodes (the trainer's seed; the recipes' default count)"""
+    """with --demonstrator or --turn-rule: evaluation episodes (the trainer's seed; the recipes' default count)"""
+    turn_rule: bool = False
+    """measure instead the graph agent of ``--internal turn`` with the hand-set Evaluator rule ``ReconfigureOnce``
+    on the trainer's fixed evaluation episodes, one row per --turn-rule-releases angle"""
+    turn_rule_releases: tuple[float, ...] = (130.0, 150.0, 170.0)
+    """with --turn-rule: the rule's release angles [deg]"""
 
 
 def measure(config: Config) -> dict:
@@ -289,6 +305,16 @@ def measure_regrasp(config: Config) -> dict:
     }
 
 
+def _evaluate(controller, base, task) -> dict:
+    """``controller`` on the trainer's fixed evaluation episodes of ``base``: scores, success per goal class and the
+    task's episode metrics."""
+    env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
+    scores, episodes, _ = rollout(controller, env, seed=TrainerConfig.eval_seed, max_steps=base.max_episode_steps)
+    by_class = {name: float(episodes["success"][mask].float().mean())
+                for name, mask in task.goal_classes(episodes["observation"][:, 0]).items() if bool(mask.any())}
+    return {**scores, "success_by_goal": by_class, "metrics": task.episode_metrics(episodes)}
+
+
 def measure_demonstrator(config: Config) -> dict:
     """The task's demonstrator as the one internal agent of a one-node graph, on the trainer's fixed evaluation
     episodes: success rate, per goal class and the task's episode metrics."""
@@ -296,14 +322,31 @@ def measure_demonstrator(config: Config) -> dict:
     task = load_task("rod_manipulator")
     base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
     controller = one_node_controller(task.demonstrator.make(base), action_spec=base.action_spec)
-    env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
-    scores, episodes, _ = rollout(controller, env, seed=TrainerConfig.eval_seed, max_steps=base.max_episode_steps)
-    by_class = {name: float(episodes["success"][mask].float().mean())
-                for name, mask in task.goal_classes(episodes["observation"][:, 0]).items() if bool(mask.any())}
     return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
             "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --demonstrator",
-            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed, **scores,
-            "success_by_goal": by_class, "metrics": task.episode_metrics(episodes),
+            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
+            **_evaluate(controller, base, task), "seconds": round(time.perf_counter() - started, 1)}
+
+
+def measure_turn_rule(config: Config) -> dict:
+    """The graph agent of ``--internal turn`` with a hand-set rule in the Evaluators' place (``ReconfigureOnce``: the
+    approach from node 0, one reconfiguration from a turned grasp past each ``--turn-rule-releases`` angle), on the
+    trainer's fixed evaluation episodes: what a learned Evaluator can reach with these agents."""
+    started = time.perf_counter()
+    task = load_task("rod_manipulator")
+    rows = []
+    for release in config.turn_rule_releases:
+        base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
+        graph = ConfigurationGraph(task.neighbours, identifier_dim=1, names=task.node_names)
+        rule = ReconfigureOnce(graph.neighbour_index, graph.neighbour_mask, release)
+        controller = HierarchicalController(graph, task.selectors["contact"](base), rule,
+                                            [task.internal_agents["turn"].make(base)] * graph.num_nodes,
+                                            [task.external_agents["expert"].make(base)] * graph.num_nodes,
+                                            action_spec=base.action_spec)
+        rows.append({"release_deg": release, **_evaluate(controller, base, task)})
+    return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
+            "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --turn-rule",
+            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed, "rows": rows,
             "seconds": round(time.perf_counter() - started, 1)}
 
 
@@ -369,6 +412,17 @@ def print_table(columns: list[str], rows: list[list]) -> None:
 
 
 def main(config: Config) -> dict:
+    if config.turn_rule:
+        result = measure_turn_rule(config)
+        print_table(["release [deg]", "success", *result["rows"][0]["success_by_goal"], "beyond one grasp",
+                     "reconfigurations per solved episode"],
+                    [[f"{row['release_deg']:.0f}", f"{row['success_rate']:.2f}",
+                      *(f"{v:.2f}" for v in row["success_by_goal"].values()),
+                      f"{row['metrics']['success_beyond_single_grasp']:.2f}",
+                      f"{row['metrics'].get('reconfigurations_per_solved_episode', 0.0):.2f}"]
+                     for row in result["rows"]])
+        _write(result, config.output)
+        return result
     if config.demonstrator:
         result = measure_demonstrator(config)
         print(json.dumps({k: v for k, v in result.items() if k != "metrics"}, indent=1))

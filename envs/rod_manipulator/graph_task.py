@@ -20,7 +20,7 @@ from cgraph_trl.modules.selector import LabelSelector
 from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
-from .scripted import make_demonstrator
+from .scripted import make_demonstrator, make_turn_agent
 from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, Z_SCALE
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
@@ -199,6 +199,8 @@ def make_task() -> GraphTask:
         label_keys={"accuracy": "contact"},
         selector_label_key="contact",
         exploration=UniformExploration(),
+        internal_agents={"turn": AgentOffer(make=make_turn_agent, description="the demonstrator's scripted turn "
+                                            "(the fingers led round the bar toward the goal), stateless")},
         external_agents={"expert": AgentOffer(make=make_expert_agent,
                                               description="the reference's expert reconfiguration trajectories")},
         demonstrator=AgentOffer(make=make_demonstrator, description="scripted squeeze grasp and turn, with one "

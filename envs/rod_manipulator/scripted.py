@@ -15,6 +15,11 @@ Per environment the script runs four phases:
    again from the air (``"squeeze"``);
 3. the turn again, the bar angle less 180 degrees (the fingers hold the other faces).
 
+:class:`ScriptedTurn` is the turn alone, with the faces held read from the observation instead of the phase: the
+graph's internal agent ``--internal turn``, so that the graph agent's Evaluator learns when to approach and when to
+reconfigure by the expert options; :class:`ReconfigureOnce` is the hand-set rule such an Evaluator is measured
+against.
+
 The turn's commands come from a linear map of the squeeze pose (finger 0's mid roll r and pitch p, the tip leaning
 back by ``LEAN``) to its tip position in free space, x = 20 - k_x p, y = k_y r + y_0 [mm] (:func:`fit_tip_map`).
 """
@@ -28,8 +33,8 @@ from tensordict.nn import TensorDictModuleBase
 from .experts import CENTRED_PITCH, EXPERT_HOLD, SQUEEZE_GRASP, direction, expert_table, squeeze_action
 from .task import OBSERVATION_DIM, XY_SCALE
 
-__all__ = ["BASE", "GOAL_LEAD", "LEAN", "LIFT", "TIP_MAP", "GraspAndTurn", "fit_tip_map", "make_demonstrator",
-           "turn_action"]
+__all__ = ["BASE", "GOAL_LEAD", "LEAN", "LIFT", "TIP_MAP", "GraspAndTurn", "ReconfigureOnce", "ScriptedTurn",
+           "fit_tip_map", "held_faces", "make_demonstrator", "make_turn_agent", "turn_action", "turn_toward_goal"]
 
 LEAN = 0.2
 """Tip roll back past vertical of the squeeze pose (as in ``SQUEEZE_GRASP``'s closing actions)."""
@@ -91,6 +96,112 @@ def turn_action(centre: torch.Tensor, angle: torch.Tensor, radius: torch.Tensor,
     (r0, p0), (r1, p1) = columns
     action = torch.stack([-r0 - LEAN, -p0, r0, p0, r1 + LEAN, p1, -r1, -p1, torch.full_like(r0, BASE)], -1)
     return action.clamp(-1.0, 1.0).float()
+
+
+def turn_toward_goal(state: torch.Tensor, half_turns: torch.Tensor, lead: torch.Tensor, radius: torch.Tensor,
+                     near_goal_lead: tuple[float, float], tip_map: dict, *, settle: bool = False) -> torch.Tensor:
+    """The turn's commands [N, 9] from observations ``state`` [N, 23] (float64): the fingers at tot_ang less
+    ``half_turns`` [deg] plus the lead, at most the goal lead past the goal (``near_goal_lead``: (below, lead), the
+    goal lead toward goals below ``below``; ``GOAL_LEAD`` for the others). Past the goal the fingers keep that lead
+    ahead of the bar, or with ``settle`` come back toward the goal (the lead shrinks, then turns negative)."""
+    angle, goal = state[:, 21], state[:, 22]
+    below, near_lead = near_goal_lead
+    goal_lead = torch.where(goal < below, near_lead, GOAL_LEAD)
+    to_goal = goal - angle if settle else (goal - angle).clamp(min=0.0)
+    target_lead = torch.minimum(lead, to_goal + goal_lead)
+    return turn_action(state[:, 18:20] * XY_SCALE, torch.deg2rad(angle - half_turns + target_lead), radius, tip_map)
+
+
+def held_faces(state: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+    """Which faces finger 0 holds, read from the observation [N, 23] (float64): 0 where its lower end stands within
+    90 degrees of the bar's +y face turned by tot_ang (the turn's ``angle - half_turns``), else 180 [deg] [N]. The
+    window is centred half a ``lead`` ahead of the face, where the turn holds the finger."""
+    angle = state[:, 21]
+    offset = (state[:, 0:2] - state[:, 18:20]) * XY_SCALE
+    bearing = torch.rad2deg(torch.atan2(offset[:, 0], offset[:, 1]))  # the convention of turn_action: (sin, cos)
+    ahead = torch.remainder(bearing - angle - lead / 2 + 180.0, 360.0) - 180.0
+    return torch.where(ahead.abs() > 90.0, 180.0, 0.0).double()
+
+
+class ScriptedTurn(TensorDictModuleBase):
+    """The script's turn alone, as an internal agent for every node of the graph: reads ``observation`` [N, 23],
+    writes ``action`` [N, 9], keeps no state (the faces held come from :func:`held_faces`).
+
+    Where the fingers hold the bar it turns it toward the goal and settles there (past the goal the fingers come
+    back to it: an agent that cannot tell how many actions are left must not overshoot small goals); in free space
+    (node 0, the fingers clear of the bar) its commands stay clear of the bar, so staying there waits: the Evaluator
+    must choose the approach option to make contact, and the reconfiguration option in a turned grasp, which is what
+    the graph agent then learns.
+
+    Args:
+        lead: Turn lead [deg], a float or one per environment [N].
+        radius: Radius [mm] of the commanded circle, float or [N].
+
+    Keyword Args:
+        near_goal_lead: As :class:`GraspAndTurn`'s.
+        tip_map: The squeeze pose's tip map (default ``TIP_MAP``).
+    """
+
+    def __init__(self, lead: float | torch.Tensor, radius: float | torch.Tensor, *,
+                 near_goal_lead: tuple[float, float] | None = None, tip_map: dict | None = None) -> None:
+        super().__init__()
+        for name, value in (("lead", lead), ("radius", radius)):
+            if not bool(torch.isfinite(torch.as_tensor(value)).all()):
+                raise ValueError(f"{name} must be finite, got {value!r}")
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64), persistent=False)
+        self.near_goal_lead = (0.0, GOAL_LEAD) if near_goal_lead is None else tuple(map(float, near_goal_lead))
+        self.tip_map = dict(tip_map or TIP_MAP)
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get("observation")
+        if observation.ndim != 2 or observation.shape[-1] != OBSERVATION_DIM:
+            raise ValueError(f"ScriptedTurn expects observations [N, {OBSERVATION_DIM}], got {list(observation.shape)}")
+        n, state = observation.shape[0], observation.double()
+        lead, radius = self.lead.expand(n), self.radius.expand(n)
+        action = turn_toward_goal(state, held_faces(state, lead), lead, radius, self.near_goal_lead, self.tip_map,
+                                  settle=True)
+        tensordict.set("action", action)
+        return tensordict
+
+
+class ReconfigureOnce(TensorDictModuleBase):
+    """A rule in the Evaluator's place, the hand-set reference for a learned one: from node 0 take the approach
+    option; from a node whose edge reconfigures (1 and 3) take it where the goal lies beyond ``regrasp_above`` and
+    tot_ang is between ``release`` and ``regrasp_above`` (so a second grasp that reads node 3 again past it keeps
+    turning); elsewhere stay. Reads ``node`` and ``observation``; writes the Evaluator's keys as a one-hot choice.
+
+    Args:
+        neighbour_index: The graph's slots [num_nodes, max_degree] (``ConfigurationGraph.neighbour_index``); slot 0
+            is the node itself, slot 1 its edge out where it has one.
+        neighbour_mask: Its real slots [num_nodes, max_degree].
+        release: tot_ang [deg] from which a turned grasp is reconfigured.
+        regrasp_above: Goals [deg] above this are reconfigured for (default: one grasp's reach).
+    """
+
+    def __init__(self, neighbour_index: torch.Tensor, neighbour_mask: torch.Tensor, release: float, *,
+                 regrasp_above: float = SINGLE_GRASP_REACH) -> None:
+        super().__init__()
+        if not regrasp_above > release:
+            raise ValueError(f"release ({release}) must lie below regrasp_above ({regrasp_above})")
+        self.register_buffer("neighbour_index", neighbour_index.clone(), persistent=False)
+        self.register_buffer("neighbour_mask", neighbour_mask.clone(), persistent=False)
+        self.release, self.regrasp_above = float(release), float(regrasp_above)
+        self.in_keys = ["node", "observation"]
+        self.out_keys = [("evaluator", name) for name in ("probs", "slot", "goal", "log_prob")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        node, observation = tensordict.get("node").long(), tensordict.get("observation")
+        angle, goal = observation[:, 21], observation[:, 22]
+        turned = (angle >= self.release) & (angle < self.regrasp_above) & (goal > self.regrasp_above)
+        move = self.neighbour_mask[node, 1] & ((node == 0) | turned)
+        slot = move.long()
+        probs = torch.nn.functional.one_hot(slot, self.neighbour_index.shape[1]).to(observation.dtype)
+        tensordict.set(("evaluator", "probs"), probs)
+        tensordict.set(("evaluator", "slot"), slot)
+        tensordict.set(("evaluator", "goal"), self.neighbour_index[node, slot])
+        tensordict.set(("evaluator", "log_prob"), torch.zeros_like(angle))
+        return tensordict
 
 
 class GraspAndTurn(TensorDictModuleBase):
@@ -168,11 +279,7 @@ class GraspAndTurn(TensorDictModuleBase):
         phase, phase_step = torch.where(advance, phase + 1, phase), torch.where(advance, 0, phase_step)
 
         half_turns = (phase == 3).double() * 180.0  # after the regrasp the fingers hold the other faces
-        below, near_lead = self.near_goal_lead
-        goal_lead = torch.where(goal < below, near_lead, GOAL_LEAD)
-        target_lead = torch.minimum(lead, (goal - angle).clamp(min=0.0) + goal_lead)
-        turn = turn_action(state[:, 18:20] * XY_SCALE, torch.deg2rad(angle - half_turns + target_lead), radius,
-                           self.tip_map)
+        turn = turn_toward_goal(state, half_turns, lead, radius, self.near_goal_lead, self.tip_map)
         rows = torch.arange(n, device=device)
         scripted = torch.where((phase == 0)[:, None], self.grasp[phase_step.clamp(max=len(self.grasp) - 1)],
                                self._regrasp[rows, phase_step.clamp(max=self._regrasp.shape[1] - 1)])
@@ -181,6 +288,13 @@ class GraspAndTurn(TensorDictModuleBase):
         tensordict.set("action", action)
         tensordict.set(("script", "phase"), phase)
         return tensordict
+
+
+def make_turn_agent(env) -> ScriptedTurn:
+    """The demonstrator's turn as the graph's internal agent (``--internal turn``), with ``GOAL_LEAD`` toward every
+    goal: after the approach option the bar follows the fingers closely (the demonstrator's 40 degrees toward small
+    goals, set for its squeeze grasp, overshoots them there; docs/envs/rod_manipulator.md)."""
+    return ScriptedTurn(DEMONSTRATION["lead"], DEMONSTRATION["radius"]).to(env.device)
 
 
 def make_demonstrator(env) -> GraspAndTurn:

@@ -19,6 +19,7 @@ from cgraph_envs.rod_manipulator.graph_task import (
     make_task,
     turning_phases,
 )
+from cgraph_envs.rod_manipulator.scripted import ReconfigureOnce
 from cgraph_envs.rod_manipulator.task import XY_SCALE
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -158,6 +159,40 @@ def test_expert_options_change_the_node_as_the_graph_says():
         active_nodes = [r["node"][world].item() for r in records if r["active"][world]]
         assert 0 in active_nodes[1:], active_nodes
     assert controller.options_reached_goal.item() >= 3  # (a world that loses its grasp later may start another)
+
+
+@pytest.mark.slow
+def test_turn_agent_and_expert_options_solve_one_grasp_and_one_reconfiguration():
+    """The task's ``turn`` internal agent (the demonstrator's turn, stateless) in every node, the expert options, the
+    collision Selector, and the hand-set rule ``ReconfigureOnce`` in the Evaluators' place: approach from node 0,
+    reconfigure once from node 3 past 150 degrees toward a goal beyond one grasp. A 150-degree goal is solved with the
+    approach alone; 280 degrees (beyond the 206.5 of one grasp) by the approach, the turn, the option 3 -> 2 (lifting
+    through node 0) and the turn on the other faces, within the episode's 30 actions."""
+    task = make_task()
+    base = task.make_env(2, seed=0)
+    graph = ConfigurationGraph(task.neighbours, identifier_dim=4, names=task.node_names)
+    controller = HierarchicalController(graph, task.selectors["contact"](base),
+                                        ReconfigureOnce(graph.neighbour_index, graph.neighbour_mask, 150.0),
+                                        [task.internal_agents["turn"].make(base)] * 5,
+                                        [task.external_agents["expert"].make(base)] * 5, action_spec=base.action_spec)
+    env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer()))
+    td = env.reset()
+    for key, value in base.reset_tensors(goal=torch.tensor([150.0, 280.0])).items():
+        td.set(key, value)
+    records, solved_at = [], [None, None]
+    for step in range(base.max_episode_steps):
+        td, record = _step(controller, env, td)
+        records.append(record)
+        for world in range(2):
+            if solved_at[world] is None and bool(td["success"][world]):
+                solved_at[world] = step
+    assert solved_at[0] is not None and solved_at[1] is not None, solved_at
+    option_starts = [[r["start"][w].item() for r in records[:solved_at[w] + 1] if r["active"][w]] for w in range(2)]
+    assert set(option_starts[0]) == {0}, option_starts  # the approach only
+    assert set(option_starts[1]) == {0, 3}, option_starts  # the approach, then the reconfiguration 3 -> 2
+    in_regrasp = [(r["node"][1].item(), r["goal"][1].item()) for r in records if r["active"][1] and r["start"][1] == 3]
+    assert (0, 2) in in_regrasp, in_regrasp  # it lifts through node 0 toward node 2
+    assert records[solved_at[1]]["node"][1].item() in (2, 3), "the second grasp, on the other faces"
 
 
 def _trace(angles: list[float], lifted: list[bool], goal: float = 280.0) -> dict[str, torch.Tensor]:
