@@ -21,7 +21,7 @@ from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
 from .scripted import make_demonstrator, make_turn_agent
-from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, Z_SCALE
+from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, fingers_lifted
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
            "turning_phases"]
@@ -35,10 +35,6 @@ SINGLE_GRASP_ROTATION = 206.5
 (the fingers' lower ends led round a circle about the bar centre) until the bar stopped following, over a grid of 30
 leads and radii (``python recipes/measure_rod_single_grasp.py``, 2026-12-17, CPU; ``docs/bench/
 rod_manipulator_single_grasp.json``). Goals from this plus the 5-degree tolerance up need more than one grasp."""
-BAR_HALF_HEIGHT = 10.0
-"""Half the bar's 20 mm height [mm]: its top face lies this far above the observed bar centre."""
-LIFT_CLEARANCE = 1.0
-"""A finger is lifted when its tip effector is this far [mm] above the bar's top face."""
 OBSERVATION_SCALE = (1.0,) * (OBSERVATION_DIM - 2) + (1.0 / 180.0, 1.0 / 180.0)
 """What the learned networks multiply the observation by: the positions are of order 1 already, tot_ang and the goal
 (degrees, up to several hundred) come down to the same order (docs/method.md#decision-7-observation-scale)."""
@@ -121,9 +117,7 @@ def turning_phases(states: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         states: Observations [E, S, 23] (``_episode_states``).
         valid: The episode's states [E, S] (a prefix).
     """
-    z = states[..., [2, 11]] * Z_SCALE
-    top = states[..., 20:21] * Z_SCALE + BAR_HALF_HEIGHT
-    lifted = (z > top + LIFT_CLEARANCE).all(-1) | ~valid
+    lifted = fingers_lifted(states) | ~valid
     angle = states[..., 21]
     count = torch.zeros(states.shape[0], dtype=torch.long)
     last = valid.sum(-1) - 1

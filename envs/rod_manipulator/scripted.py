@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .experts import CENTRED_PITCH, EXPERT_HOLD, SQUEEZE_GRASP, direction, expert_table, squeeze_action
-from .task import OBSERVATION_DIM, XY_SCALE
+from .task import OBSERVATION_DIM, XY_SCALE, fingers_lifted
 
 __all__ = ["BASE", "GOAL_LEAD", "LEAN", "LIFT", "TIP_MAP", "GraspAndTurn", "ReconfigureOnce", "ScriptedTurn",
            "fit_tip_map", "held_faces", "make_demonstrator", "make_turn_agent", "turn_action", "turn_toward_goal"]
@@ -127,11 +127,12 @@ class ScriptedTurn(TensorDictModuleBase):
     """The script's turn alone, as an internal agent for every node of the graph: reads ``observation`` [N, 23],
     writes ``action`` [N, 9], keeps no state (the faces held come from :func:`held_faces`).
 
-    Where the fingers hold the bar it turns it toward the goal and settles there (past the goal the fingers come
-    back to it: an agent that cannot tell how many actions are left must not overshoot small goals); in free space
-    (node 0, the fingers clear of the bar) its commands stay clear of the bar, so staying there waits: the Evaluator
-    must choose the approach option to make contact, and the reconfiguration option in a turned grasp, which is what
-    the graph agent then learns.
+    Where the fingers stand beside the bar it turns it toward the goal and settles there (past the goal the fingers
+    come back to it: an agent that cannot tell how many actions are left must not overshoot small goals). Where both
+    are lifted clear of it (:func:`task.fingers_lifted`: at rest, after a lift) it holds the rest pose, straight
+    fingers at the top: the turn's lowered fingers would land on the bar's top face and press it into the floor. So
+    staying in node 0 waits, and the Evaluator must choose the approach option to make contact, and the
+    reconfiguration option in a turned grasp, which is what the graph agent then learns.
 
     Args:
         lead: Turn lead [deg], a float or one per environment [N].
@@ -152,6 +153,7 @@ class ScriptedTurn(TensorDictModuleBase):
         self.near_goal_lead = (0.0, GOAL_LEAD) if near_goal_lead is None else tuple(map(float, near_goal_lead))
         self.tip_map = dict(tip_map or TIP_MAP)
         self.in_keys, self.out_keys = ["observation"], ["action"]
+        self.register_buffer("rest", torch.tensor([0.0] * 8 + [-1.0]), persistent=False)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get("observation")
@@ -161,6 +163,7 @@ class ScriptedTurn(TensorDictModuleBase):
         lead, radius = self.lead.expand(n), self.radius.expand(n)
         action = turn_toward_goal(state, held_faces(state, lead), lead, radius, self.near_goal_lead, self.tip_map,
                                   settle=True)
+        action = torch.where(fingers_lifted(observation)[:, None], self.rest, action)
         tensordict.set("action", action)
         return tensordict
 

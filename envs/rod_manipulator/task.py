@@ -18,8 +18,10 @@ import torch
 
 __all__ = [
     "ACTION_DIM",
+    "BAR_HALF_HEIGHT",
     "BASE_HALF_RANGE",
     "GOAL_RANGE",
+    "LIFT_CLEARANCE",
     "MAX_FRAME_ANGLE",
     "OBSERVATION_DIM",
     "SENSOR_REACH",
@@ -27,6 +29,7 @@ __all__ = [
     "XY_SCALE",
     "Z_SCALE",
     "action_to_target",
+    "fingers_lifted",
     "check_action",
     "compute_reward",
     "compute_success",
@@ -43,12 +46,24 @@ BASE_HALF_RANGE = 20.0
 XY_SCALE = 100.0
 Z_SCALE = 150.0
 """Observation scaling of positions: x / 100, y / 100, z / 150 [mm]."""
+BAR_HALF_HEIGHT = 10.0
+"""Half the bar's 20 mm height [mm]: its top face lies this far above the observed bar centre."""
+LIFT_CLEARANCE = 1.0
+"""A finger is lifted when its tip effector is this far [mm] above the bar's top face."""
 SENSOR_REACH = 30.0
 """Sensor-to-bar-axis distance [mm] beyond which reward_dist turns negative."""
 SUCCESS_TOLERANCE = 5.0
 """Success when |goal - round(tot_ang, 1)| < 5 [deg]."""
 GOAL_RANGE = (1, 359)
 """Goals are integers in [1, 359] degrees."""
+
+
+def fingers_lifted(observation: torch.Tensor) -> torch.Tensor:
+    """Whether both fingers' tip effectors are more than ``LIFT_CLEARANCE`` above the bar's top face, from
+    observations [..., 23] (bool [...]): the fingers are clear of the bar (at rest, in an expert trajectory's lift)."""
+    z = observation[..., [2, 11]] * Z_SCALE
+    top = observation[..., 20:21] * Z_SCALE + BAR_HALF_HEIGHT
+    return (z > top + LIFT_CLEARANCE).all(-1)
 
 
 def check_action(action: torch.Tensor, num_envs: int, *, key: str = "action") -> torch.Tensor:

@@ -98,6 +98,23 @@ def test_the_turn_agent_leads_the_held_faces_and_rejects_bad_input():
         ScriptedTurn(75.0, 21.0)(TensorDict({"observation": torch.zeros(2, 9)}, [2]))
 
 
+def test_the_turn_agent_waits_with_lifted_fingers_on_the_simulator():
+    """At rest (both fingers clear of the bar) the turn agent holds the rest pose: five actions leave the state as
+    it was, without a diverged world (the turn's lowered fingers would land on the bar's top face and press it into
+    the floor, which the simulator flags as diverged and resets)."""
+    from cgraph_envs import RodManipulatorEnv
+
+    env = RodManipulatorEnv(2, seed=0)
+    out = env.reset_tensors(goal=torch.tensor([30.0, 300.0]))
+    rest = out["observation"].clone()
+    turn = ScriptedTurn(75.0, 21.0)
+    for _ in range(5):
+        out = env.step_tensors(turn(TensorDict({"observation": out["observation"]}, [2]))["action"])
+        assert not bool(out["diverged"].any())
+    torch.testing.assert_close(out["observation"], rest, atol=1e-4, rtol=0.0)
+    assert out["reward"].flatten().tolist() == pytest.approx([-3.0, -3.0], abs=1e-4)
+
+
 def test_the_recorded_tip_map_is_the_simulators():
     """The demonstrator's hard-coded tip map agrees with a fresh fit on the simulator (within 1 % and 0.2 mm)."""
     fitted = fit_tip_map()
