@@ -55,8 +55,9 @@ class CollectorConfig:
     """collector steps per environment per batch [actions]"""
     warmup_frames: int = 500
     """env steps of uniform actions (and random Evaluator) at the start"""
-    warmup: Literal["uniform", "demonstrator"] = "uniform"
-    """the warm-up's actions: uniform, or the task's scripted demonstrator (its transitions fill the buffers)"""
+    warmup: Literal["uniform", "demonstrator", "agents"] = "uniform"
+    """the warm-up's actions: uniform, the task's scripted demonstrator (its transitions fill the buffers), or the
+    agents' own with only the Evaluator random (its transitions are stored: exploration for non-learned agents)"""
     eval_interval: int = 600
     """env steps between evaluations"""
     stop_after_solved: int | None = 8

@@ -67,16 +67,16 @@ def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
 
 
 def make_warmup_policy(task: GraphTask, warmup: str, env: EnvBase):
-    """The controller's warm-up policy for ``--collector.warmup``: None (uniform actions) or the task's
-    demonstrator built for ``env``.
+    """The controller's warm-up policy for ``--collector.warmup``: None (uniform actions, or the agents' own with
+    ``"agents"``: the controller's ``warmup_agents``) or the task's demonstrator built for ``env``.
 
     Raises:
         ConfigError: ``"demonstrator"`` for a task that offers none, or an unknown choice.
     """
-    if warmup == "uniform":
+    if warmup in ("uniform", "agents"):
         return None
     if warmup != "demonstrator":
-        raise ConfigError(f"--collector.warmup must be 'uniform' or 'demonstrator', got {warmup!r}")
+        raise ConfigError(f"--collector.warmup must be 'uniform', 'demonstrator' or 'agents', got {warmup!r}")
     if task.demonstrator is None:
         raise ConfigError(f"task {task.name!r} offers no demonstrator: use --collector.warmup uniform")
     return task.demonstrator.make(env)

@@ -72,7 +72,8 @@ class TrainerConfig:
         total_frames: Training env steps of the whole run (the reference's N_EPOCH: 250k).
         steps_per_batch: Collector steps per environment per batch (T); a batch holds num_envs * T env steps.
         warmup_frames: Env steps of uniform actions and random Evaluator at the start (reference: 500); Evaluator
-            transitions are stored only after it. Rounded up to whole batches.
+            transitions are stored only after it, unless the agents act in it (the controller's ``warmup_agents``).
+            Rounded up to whole batches.
         learning_starts: No gradient step before this many env steps (0: only the buffers' ready masks gate updates,
             as the reference; the SB3 baseline uses 500).
         updates_per_frame: Gradient steps per env step per agent (reference: 5 per 30-step episode = 1/6; SB3: 5).
@@ -362,7 +363,7 @@ class GraphTrainer:
         start = time.perf_counter()
         frames = batch.numel() // self.groups
         steps = self._label_next(batch)
-        store_evaluator = not self.controller.random_phase
+        store_evaluator = not self.controller.random_phase or self.controller.warmup_agents
         self.frames += frames
         counts = self._route(steps, store_evaluator=store_evaluator)
         routed_time = time.perf_counter()

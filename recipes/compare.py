@@ -14,7 +14,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
-| ``graph-turn`` | ``train_graph.py --internal turn --optim.updates-per-frame 1`` (Evaluators learn) | ``turn`` |
+| ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``EXPLORE_FLAGS``) | ``turn`` |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -95,6 +95,8 @@ class Method:
 DEMO_FRAMES = 9_600
 """Warm-up env steps of the demonstration methods: 1,200 actions per training env (8), 40 or more episodes each."""
 DEMO_FLAGS = ("--collector.warmup", "demonstrator", "--collector.warmup-frames", str(DEMO_FRAMES))
+EXPLORE_FLAGS = ("--collector.warmup", "agents", "--collector.warmup-frames", str(DEMO_FRAMES))
+"""The same warm-up length played by the agents with a random Evaluator, whose transitions are stored."""
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
     "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
@@ -111,7 +113,7 @@ METHODS = {
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
     "graph-turn": Method("recipes/train_graph.py", ("--internal", "turn", "--external", "expert",
-                                                    "--optim.updates-per-frame", "1"),
+                                                    "--optim.updates-per-frame", "1", *EXPLORE_FLAGS),
                          "graph + scripted turn", "graph", ("internal", "turn")),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),

@@ -135,7 +135,8 @@ def main(config: Config) -> dict:
     selector = BlockSelector(RuleSelector(single_node, in_keys=["observation"], num_nodes=1), groups=runs)
     controller = HierarchicalController(graph, selector, None, [policy] * runs, [None] * runs,
                                         action_spec=env.action_spec,
-                                        warmup_policy=make_warmup_policy(task, config.collector.warmup, env))
+                                        warmup_policy=make_warmup_policy(task, config.collector.warmup, env),
+                                        warmup_agents=config.collector.warmup == "agents")
     controller.to(device)
     router = TransitionRouter(graph, env.batch_size[0], obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, gamma=config.optim.gamma,

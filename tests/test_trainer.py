@@ -79,6 +79,17 @@ def test_schedule_warmup_updates_and_evaluation(tmp_path):
     assert any(tag.startswith("loss/internal/node_") for tag in history)
 
 
+def test_a_warmup_where_the_agents_act_stores_the_evaluators_transitions(tmp_path):
+    """With the controller's warmup_agents the random Evaluator's transitions are stored in the warm-up (without it,
+    none: test_schedule_warmup_updates_and_evaluation)."""
+    config = TrainerConfig(total_frames=40, steps_per_batch=10, warmup_frames=40, eval_interval=40)
+    trainer = _graph_trainer(tmp_path, seed=0, config=config)
+    trainer.controller.warmup_agents = True
+    trainer.train()
+    evaluator_counts = [value for _, value in trainer.logger.history["train/evaluator_transitions"]]
+    assert len(evaluator_counts) == 2 and sum(evaluator_counts) > 0, evaluator_counts
+
+
 def test_evaluation_is_reproducible_and_leaves_training_rng_untouched(tmp_path):
     """Two evaluations of the same policy give identical numbers and do not move torch's global RNG."""
     trainer = _graph_trainer(tmp_path, seed=0, config=TrainerConfig(total_frames=20, steps_per_batch=10),

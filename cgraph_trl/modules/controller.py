@@ -79,6 +79,10 @@ class HierarchicalController(TensorDictModuleBase):
         warmup_policy: a tensordict module writing ``"action"`` that replaces the uniform actions of the random
             phase (a task's scripted demonstrator: the warm-up then fills the buffers with its transitions); None:
             uniform actions.
+        warmup_agents: in the random phase the agents act (internal agents where staying, options where one runs)
+            and only the Evaluator is random: its random choices then cause the moves that follow, and the trainer
+            stores its transitions (an exploration phase for the Evaluators of non-learned agents). Excludes
+            ``warmup_policy``.
 
     Sampling follows torchrl's ``set_exploration_type``: ``RANDOM`` (the collector's default) samples, any other type
     (or none set) is deterministic and passes the type on to the Selector, Evaluator and agents.
@@ -86,7 +90,7 @@ class HierarchicalController(TensorDictModuleBase):
     Attributes:
         random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the Evaluator is replaced by
             ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform, or the
-            ``warmup_policy``'s (docs/method.md#control-loop).
+            ``warmup_policy``'s, or (``warmup_agents``) the agents' (docs/method.md#control-loop).
         track_counters: whether calls update the logging counters (the trainer turns it off for evaluation).
 
     Example:
@@ -107,8 +111,11 @@ class HierarchicalController(TensorDictModuleBase):
         action_spec: TensorSpec,
         option_lengths: Sequence[int] | None = None,
         warmup_policy: nn.Module | None = None,
+        warmup_agents: bool = False,
     ) -> None:
         super().__init__()
+        if warmup_agents and warmup_policy is not None:
+            raise ValueError("warmup_agents (the agents act in the random phase) excludes a warmup_policy")
         neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long)
         neighbour_mask = torch.as_tensor(graph.neighbour_mask, dtype=torch.bool)
         num_nodes, max_degree = neighbour_index.shape
@@ -151,6 +158,7 @@ class HierarchicalController(TensorDictModuleBase):
         self.random_phase = False
         self.track_counters = True
         self.warmup_policy = warmup_policy
+        self.warmup_agents = bool(warmup_agents)
         modules = (selector, *([] if evaluator is None else [evaluator]), *self.agents,
                    *([] if warmup_policy is None else [warmup_policy]))
         agent_in_keys = {key for module in modules for key in getattr(module, "in_keys", [])}
@@ -369,7 +377,7 @@ class HierarchicalController(TensorDictModuleBase):
         if random_phase and self.warmup_policy is not None:
             # on a selection: the policy's other outputs (its own bookkeeping) stay out of the collected steps
             action = self.warmup_policy(td.select(*self.warmup_policy.in_keys, strict=False)).get("action")
-        elif random_phase:
+        elif random_phase and not self.warmup_agents:
             uniform = torch.rand(*batch, *self.action_shape, device=device)
             action = self.action_low + (self.action_high - self.action_low) * uniform
         else:

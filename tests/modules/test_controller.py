@@ -245,6 +245,25 @@ def test_a_warmup_policy_replaces_the_uniform_actions_and_only_its_action_reache
     assert calls == [3]
 
 
+def test_warmup_agents_keeps_the_agents_actions_with_a_random_evaluator():
+    """With warmup_agents the random phase's Evaluator is random (about half of node 0's draws start the option to
+    node 1) while the agents act: the internal agent where the env stays, the option's external agent where one
+    starts; it cannot be combined with a warm-up policy."""
+    torch.manual_seed(0)
+    controller = _controller(warmup_agents=True)
+    controller.random_phase = True
+    n = 2000
+    td = _batch([0] * n, [0] * n, active=[False] * n, start=[0] * n, option_goal=[0] * n, steps=[0] * n)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = controller(td.clone())
+    started = out["option", "active"]
+    assert 0.45 < started.float().mean().item() < 0.55
+    expected = torch.where(started, 0.1, -0.5)  # node 0's external agent toward node 1: 0 + 1/10
+    torch.testing.assert_close(out["action"].squeeze(-1), expected)
+    with pytest.raises(ValueError, match="excludes a warmup_policy"):
+        _controller(warmup_agents=True, warmup_policy=_constant_agent(0.3))
+
+
 def test_primer_declares_option_keys_and_spec_covers_every_output():
     """make_primer holds the five option keys; the collector spec lists every key the controller writes."""
     controller = _controller()
