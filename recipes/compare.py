@@ -568,8 +568,10 @@ def write_report(config: Report) -> None:
             with warnings.catch_warnings():  # windows before the first full one are all NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, spread = np.nanmean(curves, 0), np.nanstd(curves, 0)
-            axis.plot(steps, mean, label=f"{METHODS[method].label} ({len(runs)} seeds)")
+            line, = axis.plot(steps, mean, label=f"{METHODS[method].label} ({len(runs)} seeds)")
             axis.fill_between(steps, mean - spread, mean + spread, alpha=0.2)
+            # each evaluation's mean over seeds, faint: the curve of a run shorter than a window has no line
+            axis.plot(steps, np.mean(np.array(padded, dtype=float), 0), ".", color=line.get_color(), alpha=0.35)
         solved, median = steps_to_reach(runs, THRESHOLD)
         reached, lower_median = steps_to_reach(runs, LOWER_BAR)
         cap = max(run["steps"][-1] for run in runs)
@@ -578,8 +580,8 @@ def write_report(config: Report) -> None:
                                  "final": final_rolling(runs)}
         rows.append((method, runs, solved, median, reached, lower_median))
     axes[0].axhline(THRESHOLD, color="grey", lw=0.8, ls="--")
-    axes[0].set_ylabel(f"success rate (rolling {WINDOW})")
-    axes[1].set_ylabel(f"return (rolling {WINDOW})")
+    axes[0].set_ylabel(f"success rate (line: rolling {WINDOW}; dots: each evaluation)")
+    axes[1].set_ylabel(f"return (rolling {WINDOW}; dots: each evaluation)")
     axes[1].set_xlabel("training env steps")
     axes[0].set_title(f"{heading}: method comparison")
     axes[0].legend(fontsize=8)
