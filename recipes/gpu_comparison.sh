@@ -13,14 +13,14 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo), WORLDS (the bench's sizes, default
-# "64 1024 4096 16384").
+# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo rod_turn), WORLDS (the bench's
+# sizes, default "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
-RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo}
+RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo rod_turn}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -80,6 +80,9 @@ launch)
     fi
     if chosen rod_demo; then  # RodManipulator with the demonstrator's warm-up: SAC (SB3 defaults, five stacked seeds)
         start rod_demo python recipes/compare.py run --methods sac-sb3-defaults-demo --stack 5 --jobs 1 "${rod[@]}"
+    fi
+    if chosen rod_turn; then  # RodManipulator, the Evaluators alone over the scripted turn, one process per seed
+        start rod_turn python recipes/compare.py run --methods graph-turn --jobs 5 "${rod[@]}"
     fi
     ;;
 tests)

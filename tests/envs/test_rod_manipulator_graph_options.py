@@ -19,7 +19,7 @@ from cgraph_envs.rod_manipulator.graph_task import (
     make_task,
     turning_phases,
 )
-from cgraph_envs.rod_manipulator.scripted import ReconfigureOnce
+from cgraph_envs.rod_manipulator.scripted import TIP_MAP, ReconfigureOnce, turn_action
 from cgraph_envs.rod_manipulator.task import XY_SCALE
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -30,8 +30,6 @@ from cgraph_trl.modules.controller import HierarchicalController
 
 TURN_LEAD, TURN_RADIUS = 60.0, 18.0
 """The scripted turn (recipes/measure_rod_single_grasp.py's best lead [deg] and radius [mm])."""
-TIP_MAP = {"k_x": 42.79, "k_y": 43.68, "y_0": -5.48}
-"""Its fitted squeeze-pose map (finger 0's tip x = 20 - k_x pitch, y = k_y roll + y_0 [mm])."""
 
 
 class MoveWhenTold(TensorDictModuleBase):
@@ -69,16 +67,9 @@ class ScriptedInternal(TensorDictModuleBase):
     def forward(self, td):
         observation = td.get("observation").double()
         grasp = torch.tensor(SQUEEZE_GRASP[min(self.calls, len(SQUEEZE_GRASP) - 1)]).expand(len(observation), 9)
-        centre = observation[:, 18:20] * XY_SCALE
-        angle = torch.deg2rad(observation[:, 21] + TURN_LEAD)
-        offset = TURN_RADIUS * torch.stack([torch.sin(angle), torch.cos(angle)], -1)
-        columns = []
-        for target in (centre + offset, -(centre - offset)):
-            columns.append(((target[:, 1] - TIP_MAP["y_0"]) / TIP_MAP["k_y"], (20.0 - target[:, 0]) / TIP_MAP["k_x"]))
-        (r0, p0), (r1, p1) = columns
-        turn = torch.stack([-r0 - 0.2, -p0, r0, p0, r1 + 0.2, p1, -r1, -p1, torch.full_like(r0, 0.5)], -1)
-        action = torch.where(self.turn[:, None] & (self.calls >= len(SQUEEZE_GRASP)), turn.clamp(-1, 1).float(),
-                             grasp.float())
+        turn = turn_action(observation[:, 18:20] * XY_SCALE, torch.deg2rad(observation[:, 21] + TURN_LEAD),
+                           torch.full((len(observation),), TURN_RADIUS, dtype=torch.float64), TIP_MAP)
+        action = torch.where(self.turn[:, None] & (self.calls >= len(SQUEEZE_GRASP)), turn, grasp.float())
         td.set("action", action)
         self.calls += 1
         return td
