@@ -17,7 +17,8 @@ from cgraph_trl.task import GraphTask, check_agent_choice, check_selector_choice
 from cgraph_trl.trainer import GraphTrainer
 from cgraph_trl.views import episode_nodes_figure, write_episode
 
-__all__ = ["check_choices", "load_task", "make_env", "record_episode", "repository_runs", "train_with_progress"]
+__all__ = ["check_choices", "load_task", "make_env", "make_warmup", "record_episode", "repository_runs",
+           "train_with_progress"]
 
 
 def load_task(name: str) -> GraphTask:
@@ -66,20 +67,19 @@ def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
     return task.make_env(num_envs, device=env.device, seed=seed, features=frozenset(features), **options)
 
 
-def make_warmup_policy(task: GraphTask, warmup: str, env: EnvBase):
-    """The controller's warm-up policy for ``--collector.warmup``: None (uniform actions, or the agents' own with
-    ``"agents"``: the controller's ``warmup_agents``) or the task's demonstrator built for ``env``.
+def make_warmup(task: GraphTask, warmup: str, env: EnvBase) -> dict[str, Any]:
+    """The controller's warm-up keywords for ``--collector.warmup``: ``warmup_policy`` (None: uniform actions, or the
+    task's demonstrator built for ``env``) and ``warmup_agents`` (the agents act, only the Evaluator is random).
 
     Raises:
         ConfigError: ``"demonstrator"`` for a task that offers none, or an unknown choice.
     """
-    if warmup in ("uniform", "agents"):
-        return None
-    if warmup != "demonstrator":
+    if warmup not in ("uniform", "demonstrator", "agents"):
         raise ConfigError(f"--collector.warmup must be 'uniform', 'demonstrator' or 'agents', got {warmup!r}")
-    if task.demonstrator is None:
+    if warmup == "demonstrator" and task.demonstrator is None:
         raise ConfigError(f"task {task.name!r} offers no demonstrator: use --collector.warmup uniform")
-    return task.demonstrator.make(env)
+    policy = task.demonstrator.make(env) if warmup == "demonstrator" else None
+    return {"warmup_policy": policy, "warmup_agents": warmup == "agents"}
 
 
 def repository_runs(recipe_file: str, root: str | None) -> Path:

@@ -305,6 +305,14 @@ def measure_regrasp(config: Config) -> dict:
     }
 
 
+def _evaluation_header(config: Config, flag: str, started: float) -> dict:
+    """What every fixed-episode measurement records about itself (``flag``: its command-line switch)."""
+    return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
+            "command": f"OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py {flag}",
+            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
+            "seconds": round(time.perf_counter() - started, 1)}
+
+
 def _evaluate(controller, base, task) -> dict:
     """``controller`` on the trainer's fixed evaluation episodes of ``base``: scores, success per goal class and the
     task's episode metrics."""
@@ -322,10 +330,8 @@ def measure_demonstrator(config: Config) -> dict:
     task = load_task("rod_manipulator")
     base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
     controller = one_node_controller(task.demonstrator.make(base), action_spec=base.action_spec)
-    return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
-            "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --demonstrator",
-            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
-            **_evaluate(controller, base, task), "seconds": round(time.perf_counter() - started, 1)}
+    scores = _evaluate(controller, base, task)
+    return {**_evaluation_header(config, "--demonstrator", started), **scores}
 
 
 def measure_turn_rule(config: Config) -> dict:
@@ -344,10 +350,7 @@ def measure_turn_rule(config: Config) -> dict:
                                             [task.external_agents["expert"].make(base)] * graph.num_nodes,
                                             action_spec=base.action_spec)
         rows.append({"release_deg": release, **_evaluate(controller, base, task)})
-    return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
-            "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --turn-rule",
-            "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed, "rows": rows,
-            "seconds": round(time.perf_counter() - started, 1)}
+    return {**_evaluation_header(config, "--turn-rule", started), "rows": rows}
 
 
 RELEASES = {

@@ -47,7 +47,7 @@ from cgraph_trl.experiment import (
     check_choices,
     load_task,
     make_env,
-    make_warmup_policy,
+    make_warmup,
     record_episode,
     repository_runs,
     train_with_progress,
@@ -194,8 +194,7 @@ def main(config: Config) -> dict:
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,
                                         [external] * graph.num_nodes, action_spec=env.action_spec,
-                                        warmup_policy=make_warmup_policy(task, config.collector.warmup, env),
-                                        warmup_agents=config.collector.warmup == "agents")
+                                        **make_warmup(task, config.collector.warmup, env))
     controller.to(device)
     router = TransitionRouter(graph, config.env.num_envs, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,

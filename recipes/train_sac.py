@@ -47,7 +47,7 @@ from cgraph_trl.config import (
     sac_settings,
 )
 from cgraph_trl.data.router import TransitionRouter
-from cgraph_trl.experiment import load_task, make_env, make_warmup_policy, repository_runs, train_with_progress
+from cgraph_trl.experiment import load_task, make_env, make_warmup, repository_runs, train_with_progress
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs, write_summary
 from cgraph_trl.modules.controller import HierarchicalController
@@ -135,8 +135,7 @@ def main(config: Config) -> dict:
     selector = BlockSelector(RuleSelector(single_node, in_keys=["observation"], num_nodes=1), groups=runs)
     controller = HierarchicalController(graph, selector, None, [policy] * runs, [None] * runs,
                                         action_spec=env.action_spec,
-                                        warmup_policy=make_warmup_policy(task, config.collector.warmup, env),
-                                        warmup_agents=config.collector.warmup == "agents")
+                                        **make_warmup(task, config.collector.warmup, env))
     controller.to(device)
     router = TransitionRouter(graph, env.batch_size[0], obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, gamma=config.optim.gamma,

@@ -98,6 +98,22 @@ def turn_action(centre: torch.Tensor, angle: torch.Tensor, radius: torch.Tensor,
     return action.clamp(-1.0, 1.0).float()
 
 
+def _register_settings(module: torch.nn.Module, **settings: float | torch.Tensor) -> None:
+    """Checks that each setting is finite and keeps it as a float64 non-persistent buffer (it moves with the module)."""
+    for name, value in settings.items():
+        if not bool(torch.isfinite(torch.as_tensor(value)).all()):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+        module.register_buffer(name, torch.as_tensor(value, dtype=torch.float64), persistent=False)
+
+
+def _checked_observation(module: str, tensordict: TensorDictBase) -> torch.Tensor:
+    """The ``observation`` entry [N, 23], or a ValueError naming the module and the shape it got."""
+    observation = tensordict.get("observation")
+    if observation.ndim != 2 or observation.shape[-1] != OBSERVATION_DIM:
+        raise ValueError(f"{module} expects observations [N, {OBSERVATION_DIM}], got {list(observation.shape)}")
+    return observation
+
+
 def turn_toward_goal(state: torch.Tensor, half_turns: torch.Tensor, lead: torch.Tensor, radius: torch.Tensor,
                      near_goal_lead: tuple[float, float], tip_map: dict, *, settle: bool = False) -> torch.Tensor:
     """The turn's commands [N, 9] from observations ``state`` [N, 23] (float64): the fingers at tot_ang less
@@ -146,19 +162,14 @@ class ScriptedTurn(TensorDictModuleBase):
     def __init__(self, lead: float | torch.Tensor, radius: float | torch.Tensor, *,
                  near_goal_lead: tuple[float, float] | None = None, tip_map: dict | None = None) -> None:
         super().__init__()
-        for name, value in (("lead", lead), ("radius", radius)):
-            if not bool(torch.isfinite(torch.as_tensor(value)).all()):
-                raise ValueError(f"{name} must be finite, got {value!r}")
-            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64), persistent=False)
+        _register_settings(self, lead=lead, radius=radius)
         self.near_goal_lead = (0.0, GOAL_LEAD) if near_goal_lead is None else tuple(map(float, near_goal_lead))
         self.tip_map = dict(tip_map or TIP_MAP)
         self.in_keys, self.out_keys = ["observation"], ["action"]
         self.register_buffer("rest", torch.tensor([0.0] * 8 + [-1.0]), persistent=False)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        observation = tensordict.get("observation")
-        if observation.ndim != 2 or observation.shape[-1] != OBSERVATION_DIM:
-            raise ValueError(f"ScriptedTurn expects observations [N, {OBSERVATION_DIM}], got {list(observation.shape)}")
+        observation = _checked_observation("ScriptedTurn", tensordict)
         n, state = observation.shape[0], observation.double()
         lead, radius = self.lead.expand(n), self.radius.expand(n)
         action = turn_toward_goal(state, held_faces(state, lead), lead, radius, self.near_goal_lead, self.tip_map,
@@ -234,11 +245,7 @@ class GraspAndTurn(TensorDictModuleBase):
         super().__init__()
         if regrasp_by not in ("expert", "squeeze"):
             raise ValueError(f"regrasp_by must be 'expert' or 'squeeze', got {regrasp_by!r}")
-        for name, value in (("lead", lead), ("radius", radius), ("release", release)):
-            if not bool(torch.isfinite(torch.as_tensor(value)).all()):
-                raise ValueError(f"{name} must be finite, got {value!r}")
-        for name, value in (("lead", lead), ("radius", radius), ("release", release)):
-            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64), persistent=False)
+        _register_settings(self, lead=lead, radius=radius, release=release)
         self.regrasp_by, self.regrasp_above = regrasp_by, float(regrasp_above)
         self.near_goal_lead = (0.0, GOAL_LEAD) if near_goal_lead is None else tuple(map(float, near_goal_lead))
         self.tip_map = dict(tip_map or TIP_MAP)
@@ -256,9 +263,7 @@ class GraspAndTurn(TensorDictModuleBase):
         return self.lift_regrasp.expand(len(node), -1, -1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        observation = tensordict.get("observation")
-        if observation.ndim != 2 or observation.shape[-1] != OBSERVATION_DIM:
-            raise ValueError(f"GraspAndTurn expects observations [N, {OBSERVATION_DIM}], got {list(observation.shape)}")
+        observation = _checked_observation("GraspAndTurn", tensordict)
         n, device = observation.shape[0], observation.device
         node = tensordict.get("contact").reshape(n).long()
         if self._phase is None or len(self._phase) != n or self._phase.device != device:

@@ -29,10 +29,10 @@ __all__ = [
     "XY_SCALE",
     "Z_SCALE",
     "action_to_target",
-    "fingers_lifted",
     "check_action",
     "compute_reward",
     "compute_success",
+    "fingers_lifted",
     "sample_goal",
 ]
 

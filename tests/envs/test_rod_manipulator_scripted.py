@@ -136,8 +136,8 @@ def test_the_demonstrator_solves_most_evaluation_goals_and_reconfigures_for_the_
 
 def test_the_turn_agent_with_the_hand_set_rule_solves_most_evaluation_goals_through_options():
     """The graph agent of ``--internal turn`` with ``ReconfigureOnce`` (release 150 degrees) in the Evaluators' place,
-    on the same 24 episodes: at least 60 % solved (0.81 on 100 episodes, docs/results.md), every episode starts with
-    the approach option, and the far goals are solved by reconfiguring."""
+    on the same 24 episodes: at least 60 % solved (0.81 on 100 episodes, docs/results.md), at least one option per
+    episode on average (the approach), and the far goals solved by reconfiguring."""
     recipe = load_recipe("measure_rod_single_grasp.py")
     result = recipe.measure_turn_rule(recipe.Config(turn_rule=True, turn_rule_releases=(150.0,),
                                                     demonstrator_episodes=24))
