@@ -15,7 +15,7 @@ import torch
 
 from cgraph_trl.data.buffers import NodeReplayBuffers
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.objectives.sac import StackedAdam, StackedSACLoss, StackedSACUpdater
+from cgraph_trl.objectives.sac import StackedAdam, StackedCategoricalSACLoss, StackedSACLoss, StackedSACUpdater
 
 __all__ = ["AGENT_KIND_NAMES", "AgentKind", "AgentKindName", "SACSettings", "clone_behaviour", "make_sac_agent_kind"]
 
@@ -77,7 +77,8 @@ class SACSettings:
 
 
 def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_dim: int, action_dim: int,
-                        settings: SACSettings | None = None,
+                        settings: SACSettings | None = None, evaluator_policy: str = "reference",
+                        evaluator_entropy_fraction: float = 0.5,
                         device: torch.device | str | None = None) -> tuple[AgentKind, torch.nn.Module]:
     """Builds one learned agent kind of ``graph`` and its collection policy, networks, optimiser states and replay
     buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
@@ -86,21 +87,34 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
     ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (when the
     graph has edges, docs/method.md#neighbour-bootstrapping);
     ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (docs/method.md#her-relabelling);
-    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes.
+    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes: the reference's
+    p = softmax(tanh z) with SAC, or categorical choices with discrete SAC (``evaluator_policy``).
 
     Keyword Args:
         obs_dim: Observation width (read it from the env, :func:`cgraph_trl.task.env_sizes`).
         action_dim: Action width (idem).
         settings: Network, optimiser and buffer sizes.
+        evaluator_policy: For ``"evaluator"``: one of ``EVALUATOR_POLICIES`` ("reference" or "categorical",
+            docs/method.md#decision-10-categorical-evaluator).
+        evaluator_entropy_fraction: For the categorical Evaluators: node i's target entropy as a fraction of
+            log |N_i|.
         device: Where everything is built.
 
     Returns:
         The :class:`AgentKind` (buffers and updater) and the policy module to give the controller.
     """
-    from cgraph_trl.modules.evaluator import EvaluatorPolicy, StackedEvaluatorActor, StackedEvaluatorCritic
+    from cgraph_trl.modules.evaluator import (
+        EVALUATOR_POLICIES,
+        EvaluatorPolicy,
+        StackedCategoricalEvaluatorActor,
+        StackedCategoricalEvaluatorCritic,
+        StackedEvaluatorActor,
+        StackedEvaluatorCritic,
+    )
     from cgraph_trl.modules.sac import GoalConditionedSACPolicy, NodeSACPolicy, StackedTanhGaussianActor, StackedTwinQ
 
     settings = SACSettings() if settings is None else settings
+    loss_class = StackedSACLoss
     k = graph.num_nodes
     net = {"num_cells": settings.num_cells, "depth": settings.depth, "input_scale": settings.observation_scale}
     if name == "internal":
@@ -112,15 +126,23 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
         actor = StackedTanhGaussianActor(k, width, action_dim, **net)
         critic = StackedTwinQ(k, width, action_dim, **net)
         policy = GoalConditionedSACPolicy(actor, graph)
-    elif name == "evaluator":
+    elif name == "evaluator" and evaluator_policy == "reference":
         actor = StackedEvaluatorActor(graph, obs_dim, **net)
         critic = StackedEvaluatorCritic(graph, obs_dim, **net)
         policy = EvaluatorPolicy(actor)
+    elif name == "evaluator" and evaluator_policy == "categorical":
+        actor = StackedCategoricalEvaluatorActor(graph, obs_dim, target_entropy_fraction=evaluator_entropy_fraction,
+                                                 **net)
+        critic = StackedCategoricalEvaluatorCritic(graph, obs_dim, **net)
+        policy = EvaluatorPolicy(actor)
+        loss_class = StackedCategoricalSACLoss
+    elif name == "evaluator":
+        raise ValueError(f"unknown evaluator_policy {evaluator_policy!r}: expected one of {EVALUATOR_POLICIES}")
     else:
         raise ValueError(f"unknown agent kind {name!r}: expected one of {AGENT_KIND_NAMES}")
     # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.
     bootstrap = name != "external" and graph.max_degree > 1
-    loss = StackedSACLoss(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap).to(device)
+    loss = loss_class(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap).to(device)
     updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
                                 alpha_lr=settings.alpha_lr, tau=settings.tau)
     buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)

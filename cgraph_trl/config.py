@@ -89,6 +89,9 @@ class OptimConfig:
     preset)"""
     evaluator_alpha_lr: float = 3e-4
     """Adam learning rate of the Evaluators' temperatures (reference: 3e-4)"""
+    evaluator_entropy_fraction: float = 0.5
+    """with categorical Evaluators: node i's target entropy as a fraction of log |N_i|, the entropy of a uniform
+    choice"""
     gamma: float = 0.99
     """discount"""
     tau: float = 0.005

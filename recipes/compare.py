@@ -14,7 +14,8 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
-| ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``EXPLORE_FLAGS``) | ``turn`` |
+| ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
+| ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -97,6 +98,8 @@ DEMO_FRAMES = 9_600
 DEMO_FLAGS = ("--collector.warmup", "demonstrator", "--collector.warmup-frames", str(DEMO_FRAMES))
 EXPLORE_FLAGS = ("--collector.warmup", "agents", "--collector.warmup-frames", str(DEMO_FRAMES))
 """The same warm-up length played by the agents with a random Evaluator, whose transitions are stored."""
+TURN_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", *EXPLORE_FLAGS)
+"""The learned Evaluators over the task's scripted turn and expert options."""
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
     "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
@@ -112,9 +115,9 @@ METHODS = {
     "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
-    "graph-turn": Method("recipes/train_graph.py", ("--internal", "turn", "--external", "expert",
-                                                    "--optim.updates-per-frame", "1", *EXPLORE_FLAGS),
-                         "graph + scripted turn", "graph", ("internal", "turn")),
+    "graph-turn": Method("recipes/train_graph.py", TURN_FLAGS, "graph + scripted turn", "graph", ("internal", "turn")),
+    "graph-turn-categorical": Method("recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical"),
+                                     "graph + scripted turn (categorical Evaluators)", "graph", ("internal", "turn")),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -122,7 +125,8 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-qp", "graph-expert", "graph-turn", "sac-sb3-defaults-demo", "graph-expert-demo"]
+                     "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical", "sac-sb3-defaults-demo",
+                     "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

@@ -12,6 +12,7 @@ Run:
     python recipes/train_graph.py --internal sac                   # SAC internal agents
     python recipes/train_graph.py --selector learned               # learned Selector (data collection first)
     python recipes/train_graph.py --task rod_manipulator           # collision Selector, SAC internal, expert options
+    python recipes/train_graph.py --evaluator categorical          # Evaluators choose slots by discrete SAC
     python recipes/train_graph.py --resume runs/train_graph/<timestamp>
 Outputs in runs/train_graph/<timestamp>/: config.json, TensorBoard events, checkpoint.pt, learning_curve.png,
 summary.json (also printed), episode.gif and episode_nodes.png (a solved evaluation episode of a hard goal class).
@@ -23,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Literal
 
 import torch
 from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -31,6 +33,7 @@ from cgraph_trl.agents import make_sac_agent_kind
 from cgraph_trl.config import (
     BufferConfig,
     CollectorConfig,
+    ConfigError,
     EnvConfig,
     LoggerConfig,
     NetworkConfig,
@@ -84,6 +87,9 @@ class Config:
     external: str | None = None
     """external agents: 'sac' (goal-conditioned, HER) or one the task offers (rod_manipulator: expert)
     (None: the task's default)"""
+    evaluator: Literal["reference", "categorical"] = "reference"
+    """Evaluators: 'reference' (p = softmax(tanh z), SAC, as the paper) or 'categorical' (the slot sampled from the
+    softmax of the attention logits, discrete SAC; docs/method.md#decision-10-categorical-evaluator)"""
     transfer_episodes: int = 1000
     """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents and
     with each agent the task offers swapped into some nodes (the paper's transfer experiment; 0 skips)"""
@@ -116,6 +122,9 @@ def resolve(config: Config, task: GraphTask) -> Config:
     )
     config = fill_defaults(config)
     check_choices(task, selector=config.selector, internal=config.internal, external=config.external)
+    if not 0.0 <= config.optim.evaluator_entropy_fraction < 1.0:
+        raise ConfigError(f"optim.evaluator_entropy_fraction must lie in [0, 1) (a fraction of log |N_i|), got "
+                          f"{config.optim.evaluator_entropy_fraction}")
     return config
 
 
@@ -182,14 +191,15 @@ def main(config: Config) -> dict:
     report: dict = {}
     selector = make_selector(config, task, graph, env, sizes.obs_dim, report)
     settings = sac_settings(config.network, config.optim, config.buffer, observation_scale=task.observation_scale)
-    learned = [name for name in ("external", "internal", "evaluator") if getattr(config, name, "sac") == "sac"]
+    learned = [name for name in ("external", "internal") if getattr(config, name) == "sac"] + ["evaluator"]
     kinds, policies = {}, {}
     for name in learned:  # in this order: the networks' initial draws follow it
         kind_settings = dataclasses.replace(settings, alpha_lr=config.optim.evaluator_alpha_lr) \
             if name == "evaluator" else settings
-        kinds[name], policies[name] = make_sac_agent_kind(name, graph, obs_dim=sizes.obs_dim,
-                                                          action_dim=sizes.action_dim, settings=kind_settings,
-                                                          device=device)
+        kinds[name], policies[name] = make_sac_agent_kind(
+            name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
+            evaluator_policy=config.evaluator, evaluator_entropy_fraction=config.optim.evaluator_entropy_fraction,
+            device=device)
     internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,

@@ -1,10 +1,18 @@
-"""The Evaluator: per node i, a tanh-Gaussian policy over N_i built by attention on the neighbours' keys.
+"""The Evaluator: per node i, a choice among the slots N_i, built by attention on the neighbours' keys.
 
-Node i's network maps s to (Q_mu, Q_sigma) in R^d each; with the keys H_i [max_degree, d] of its neighbours,
-mu = Q_mu H_i^T / sqrt(d) and log sigma = clamp(Q_sigma H_i^T, -20, 2) (unscaled, as in the reference). The sample
-u = tanh(z), z ~ N(mu, sigma^2), becomes p = softmax(u) over the real slots; the choice is argmax p (the
-deterministic p is softmax(mu)). Padded slots get p = 0 and stay out of the log-density, so one stacked Evaluator
-serves nodes of any degree; a node of degree 1 always stays.
+Node i's network maps s to queries in R^d; with the keys H_i [max_degree, d] of its neighbours, a query Q gives one
+logit per slot, Q H_i^T / sqrt(d). Two policies are built on these logits:
+
+* :class:`StackedEvaluatorActor`, the reference's: queries (Q_mu, Q_sigma) give mu = Q_mu H_i^T / sqrt(d) and
+  log sigma = clamp(Q_sigma H_i^T, -20, 2) (unscaled, as in the reference). The sample u = tanh(z), z ~ N(mu, sigma^2),
+  becomes p = softmax(u) over the real slots; the choice is argmax p (the deterministic p is softmax(mu)). Its
+  log-density is that of u, unbounded as u saturates.
+* :class:`StackedCategoricalEvaluatorActor`: one query gives logits l; the slot is sampled from softmax(l) and the
+  action is its one-hot vector (discrete SAC: entropy and critic on the choice itself, the entropy bounded by
+  log |N_i|; docs/method.md#decision-10-categorical-evaluator).
+
+Padded slots get p = 0 and stay out of the log-densities, so one stacked Evaluator serves nodes of any degree; a node
+of degree 1 always stays.
 """
 
 from __future__ import annotations
@@ -23,14 +31,72 @@ from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.sac import StackedTwinQ, is_deterministic_exploration, tanh_gaussian_sample
 from cgraph_trl.modules.stacked import StackedMLP, gather_stacks
 
-__all__ = ["EVALUATOR_KEY_MODES", "EvaluatorPolicy", "StackedEvaluatorActor", "StackedEvaluatorCritic"]
+__all__ = [
+    "EVALUATOR_KEY_MODES",
+    "EVALUATOR_POLICIES",
+    "EvaluatorPolicy",
+    "StackedCategoricalEvaluatorActor",
+    "StackedCategoricalEvaluatorCritic",
+    "StackedEvaluatorActor",
+    "StackedEvaluatorCritic",
+]
 
 EVALUATOR_KEY_MODES = ("identifiers", "fixed_random")
 """Evaluator keys: "identifiers" attends over the graph's identifiers h_j (detached; the paper), "fixed_random" over
 fixed N(0, I) vectors drawn at construction (the reference code's artefact), saved in the state dict."""
 
+EVALUATOR_POLICIES = ("reference", "categorical")
+"""Evaluator policies: "reference" (p = softmax(tanh z), :class:`StackedEvaluatorActor`, the paper's) or
+"categorical" (the slot sampled from softmax of the logits, :class:`StackedCategoricalEvaluatorActor`)."""
 
-class StackedEvaluatorActor(nn.Module):
+
+class _NeighbourAttention(nn.Module):
+    """Per-node queries from s and the neighbours' keys: what both Evaluator policies compute their logits from.
+
+    Args:
+        graph: The configuration graph (one stack per node).
+        obs_dim: Observation width.
+        queries: Queries per node (each of width ``graph.identifier_dim``).
+        num_cells: Hidden width of the per-node MLP obs -> queries x d.
+        depth: Hidden layers.
+        keys: One of :data:`EVALUATOR_KEY_MODES`.
+        input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
+    """
+
+    def __init__(self, graph: ConfigurationGraph, obs_dim: int, *, queries: int, num_cells: int, depth: int,
+                 keys: str, input_scale: Sequence[float] | None) -> None:
+        super().__init__()
+        if keys not in EVALUATOR_KEY_MODES:
+            raise ValueError(f"keys must be one of {EVALUATOR_KEY_MODES}, got {keys!r}.")
+        self.graph = graph
+        self.keys = keys
+        self.num_stacks = graph.num_nodes
+        self.in_features = obs_dim
+        self.action_dim = graph.max_degree
+        self.queries = queries
+        dim = graph.identifier_dim
+        self.scale = 1.0 / math.sqrt(dim)
+        self.net = StackedMLP(graph.num_nodes, obs_dim, queries * dim, num_cells=num_cells, depth=depth,
+                              input_scale=input_scale)
+        if keys == "fixed_random":
+            self.register_buffer("fixed_keys", torch.randn(graph.num_nodes, dim))
+
+    def neighbour_keys(self) -> torch.Tensor:
+        """H_i for every node: the keys of its slots, detached, shape [K, max_degree, d]."""
+        keys = self.fixed_keys if self.keys == "fixed_random" else self.graph.identifiers.detach()
+        return keys[self.graph.neighbour_index]
+
+    def slot_scores(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Q H_i^T for each query (unscaled), each [K, B, max_degree], for x [K, B, obs] or [B, obs]."""
+        keys_t = self.neighbour_keys().transpose(1, 2)
+        return tuple(torch.bmm(query, keys_t) for query in self.net(x).chunk(self.queries, dim=-1))
+
+    def policy_parameters(self) -> Iterator[nn.Parameter]:
+        """The parameters the SAC actor loss trains: the per-node MLP (the keys are not trained here)."""
+        return self.net.parameters()
+
+
+class StackedEvaluatorActor(_NeighbourAttention):
     """The Evaluators of every node, stacked; follows the stacked actor interface of :mod:`cgraph_trl.modules.sac`.
 
     Its "action" is p [K, B, max_degree] on each node's simplex (zero on padded slots).
@@ -65,35 +131,15 @@ class StackedEvaluatorActor(nn.Module):
         log_std_max: float = 2.0,
         input_scale: Sequence[float] | None = None,
     ) -> None:
-        super().__init__()
-        if keys not in EVALUATOR_KEY_MODES:
-            raise ValueError(f"keys must be one of {EVALUATOR_KEY_MODES}, got {keys!r}.")
-        self.graph = graph
-        self.keys = keys
-        self.num_stacks = graph.num_nodes
-        self.in_features = obs_dim
-        self.action_dim = graph.max_degree
+        super().__init__(graph, obs_dim, queries=2, num_cells=num_cells, depth=depth, keys=keys,
+                         input_scale=input_scale)
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
-        dim = graph.identifier_dim
-        self.scale = 1.0 / math.sqrt(dim)
-        self.net = StackedMLP(graph.num_nodes, obs_dim, 2 * dim, num_cells=num_cells, depth=depth,
-                              input_scale=input_scale)
-        if keys == "fixed_random":
-            self.register_buffer("fixed_keys", torch.randn(graph.num_nodes, dim))
-
-    def neighbour_keys(self) -> torch.Tensor:
-        """H_i for every node: the keys of its slots, detached, shape [K, max_degree, d]."""
-        keys = self.fixed_keys if self.keys == "fixed_random" else self.graph.identifiers.detach()
-        return keys[self.graph.neighbour_index]
 
     def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Slot logits (mu, clamped log sigma), each [K, B, max_degree], for x [K, B, obs] or [B, obs]."""
-        q_mu, q_sigma = self.net(x).chunk(2, dim=-1)
-        keys_t = self.neighbour_keys().transpose(1, 2)
-        mu = torch.bmm(q_mu, keys_t) * self.scale
-        log_std = torch.bmm(q_sigma, keys_t).clamp(self.log_std_min, self.log_std_max)
-        return mu, log_std
+        mu, log_std = self.slot_scores(x)
+        return mu * self.scale, log_std.clamp(self.log_std_min, self.log_std_max)
 
     def forward(self, x: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Return (p [K, B, max_degree], log_prob [K, B]); p = softmax(tanh z) sampled, or softmax(mu) if deterministic.
@@ -106,10 +152,6 @@ class StackedEvaluatorActor(nn.Module):
         logits = mu if deterministic else squashed
         probs = torch.softmax(logits.masked_fill(~mask, -math.inf), dim=-1)
         return probs, log_prob
-
-    def policy_parameters(self) -> Iterator[nn.Parameter]:
-        """The parameters the SAC actor loss trains: the per-node MLP (the keys are not trained here)."""
-        return self.net.parameters()
 
     def default_target_entropy(self) -> torch.Tensor:
         """The reference's target entropy -|N_i| per node, shape [K]."""
@@ -133,25 +175,139 @@ class StackedEvaluatorCritic(StackedTwinQ):
                          input_scale=input_scale)
 
 
+class StackedCategoricalEvaluatorActor(_NeighbourAttention):
+    """The categorical Evaluators of every node, stacked: pi_i(slot | s) = softmax(Q H_i^T / sqrt(d)) over N_i.
+
+    Its "action" is the one-hot vector of the chosen slot [K, B, max_degree]; its log-probability is that of the
+    choice, so the entropy lies in [0, log |N_i|] (docs/method.md#decision-10-categorical-evaluator). The stacked
+    actor interface holds (``forward``, ``policy_parameters``, ``default_target_entropy``), and
+    :meth:`distribution` gives the whole choice distribution the discrete SAC loss takes expectations over.
+
+    Args:
+        graph: The configuration graph (one stack per node).
+        obs_dim: Observation width.
+        num_cells: Hidden width of the per-node MLP obs -> d.
+        depth: Hidden layers.
+        keys: One of :data:`EVALUATOR_KEY_MODES`.
+        target_entropy_fraction: Default target entropy of node i as a fraction of log |N_i| (the uniform
+            choice's entropy), in [0, 1).
+        input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
+
+    Example:
+        >>> graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
+        >>> evaluator = StackedCategoricalEvaluatorActor(graph, 8, num_cells=16)
+        >>> choice, log_prob = evaluator(torch.randn(5, 8))
+        >>> choice.sum(-1).unique().tolist(), bool((choice[0, :, 2] == 0).all())  # one-hot, never on the padding
+        ([1.0], True)
+    """
+
+    def __init__(
+        self,
+        graph: ConfigurationGraph,
+        obs_dim: int,
+        *,
+        num_cells: int = 512,
+        depth: int = 3,
+        keys: str = "identifiers",
+        target_entropy_fraction: float = 0.5,
+        input_scale: Sequence[float] | None = None,
+    ) -> None:
+        if not 0.0 <= target_entropy_fraction < 1.0:
+            raise ValueError(f"target_entropy_fraction must lie in [0, 1), got {target_entropy_fraction}.")
+        super().__init__(graph, obs_dim, queries=1, num_cells=num_cells, depth=depth, keys=keys,
+                         input_scale=input_scale)
+        self.target_entropy_fraction = target_entropy_fraction
+
+    def distribution(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pi, log pi) over the slots, each [K, B, max_degree], for x [K, B, obs] or [B, obs]; both are 0 on the
+        padded slots (so sums of pi log pi need no mask)."""
+        logits = self.slot_scores(x)[0] * self.scale
+        mask = self.graph.neighbour_mask[:, None, :]
+        log_probs = torch.log_softmax(logits.masked_fill(~mask, -math.inf), dim=-1)
+        log_probs = torch.where(mask, log_probs, torch.zeros_like(log_probs))
+        return log_probs.exp() * mask, log_probs
+
+    def forward(self, x: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (one-hot choice [K, B, max_degree], log pi(choice) [K, B]): the slot is sampled (Gumbel-max, no host
+        sync), or the most probable one if deterministic."""
+        probs, log_probs = self.distribution(x)
+        if deterministic:
+            slot = probs.argmax(dim=-1)
+        else:
+            uniform = torch.rand_like(log_probs).clamp_min(torch.finfo(log_probs.dtype).tiny)
+            scores = (log_probs - torch.log(-torch.log(uniform))).masked_fill(probs == 0, -math.inf)
+            slot = scores.argmax(dim=-1)
+        choice = nn.functional.one_hot(slot, self.action_dim).to(log_probs.dtype)
+        return choice, log_probs.gather(-1, slot.unsqueeze(-1)).squeeze(-1)
+
+    def default_target_entropy(self) -> torch.Tensor:
+        """target_entropy_fraction x log |N_i| per node, shape [K] (0 for a node of degree 1)."""
+        return self.target_entropy_fraction * self.graph.degree.to(torch.get_default_dtype()).log()
+
+
+class StackedCategoricalEvaluatorCritic(nn.Module):
+    """Twin critics of every node's categorical Evaluator: Q_{m,i}(s, .), one value per slot, 2K stacks as
+    :class:`~cgraph_trl.modules.sac.StackedTwinQ` (stack m K + k is critic m of node k).
+
+    ``forward(observation, action)`` is Q at the slot argmax(action): the choice made, whether the action is the
+    categorical Evaluator's one-hot vector or the warm-up's random p (whose argmax was the choice).
+
+    Args:
+        graph: The configuration graph (one stack per node).
+        obs_dim: Observation width.
+        num_cells: Hidden width.
+        depth: Hidden layers.
+        input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
+
+    Example:
+        >>> graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
+        >>> critic = StackedCategoricalEvaluatorCritic(graph, 8, num_cells=16)
+        >>> critic.slot_values(torch.randn(5, 8)).shape, critic(torch.randn(3, 5, 8), torch.rand(3, 5, 3)).shape
+        (torch.Size([2, 3, 5, 3]), torch.Size([2, 3, 5]))
+    """
+
+    def __init__(self, graph: ConfigurationGraph, obs_dim: int, *, num_cells: int = 512, depth: int = 3,
+                 input_scale: Sequence[float] | None = None) -> None:
+        super().__init__()
+        self.num_stacks = graph.num_nodes
+        self.observation_dim = obs_dim
+        self.action_dim = graph.max_degree
+        self.net = StackedMLP(2 * graph.num_nodes, obs_dim, graph.max_degree, num_cells=num_cells, depth=depth,
+                              input_scale=input_scale)
+
+    def slot_values(self, observation: torch.Tensor) -> torch.Tensor:
+        """Q-values of every slot, [2, K, B, max_degree], for observation [K, B, obs] or [B, obs] (shared)."""
+        x = observation if observation.dim() == 2 else observation.expand(self.num_stacks, -1, -1).repeat(2, 1, 1)
+        return self.net(x).view(2, self.num_stacks, x.shape[-2], self.action_dim)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q-values of the chosen slots, [2, K, B], for observation [K, B, obs] or [B, obs], action [K, B, A] or
+        [B, A]."""
+        values = self.slot_values(observation)
+        slot = action.argmax(dim=-1).expand(values.shape[1:3])
+        return values.gather(-1, slot.expand(2, -1, -1).unsqueeze(-1)).squeeze(-1)
+
+
 class EvaluatorPolicy(TensorDictModuleBase):
     """Collection module of the Evaluator: each environment's node chooses a slot of its neighbourhood.
 
-    ``ExplorationType.RANDOM`` samples p; every other type uses softmax(mu) (argmax mu, as the reference evaluation).
+    ``ExplorationType.RANDOM`` samples the actor's action; every other type takes its deterministic one (the reference
+    Evaluator's softmax(mu), the categorical one's most probable slot): either way the choice is argmax mu.
 
     Args:
-        actor: The StackedEvaluatorActor.
+        actor: A StackedEvaluatorActor or StackedCategoricalEvaluatorActor.
         observation_key: Input observation [N, obs].
         node_key: Input current node [N] int64.
-        probs_key: Output p [N, max_degree] (zero on padding).
+        probs_key: Output p [N, max_degree] (zero on padding; the categorical Evaluator's one-hot choice).
         slot_key: Output chosen local slot [N] int64 (argmax p; ties go to the lowest slot, i.e. "stay" first).
         goal_key: Output chosen global node [N] int64 (``neighbour_index[node, slot]``).
-        log_prob_key: Output log-density of p [N].
+        log_prob_key: Output log-density of p (log-probability of the categorical choice) [N].
         default_exploration_type: Behaviour outside any ``set_exploration_type`` context.
     """
 
     def __init__(
         self,
-        actor: StackedEvaluatorActor,
+        actor: StackedEvaluatorActor | StackedCategoricalEvaluatorActor,
         *,
         observation_key: NestedKey = "observation",
         node_key: NestedKey = "node",

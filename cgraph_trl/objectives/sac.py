@@ -20,7 +20,14 @@ from torch import nn
 from cgraph_trl.modules.sac import StackedTwinQ
 from cgraph_trl.modules.stacked import gather_stacks
 
-__all__ = ["BOOTSTRAP_PATHS", "StackedAdam", "StackedSACLoss", "StackedSACUpdater", "soft_update"]
+__all__ = [
+    "BOOTSTRAP_PATHS",
+    "StackedAdam",
+    "StackedCategoricalSACLoss",
+    "StackedSACLoss",
+    "StackedSACUpdater",
+    "soft_update",
+]
 
 BOOTSTRAP_PATHS = ("auto", "dense", "sparse")
 """How the neighbour-bootstrapped target is computed. "dense": every stack on all K B next states, then a gather
@@ -49,7 +56,8 @@ class StackedSACLoss(nn.Module):
     losses (hence the gradients) of agents whose buffer is not ready.
 
     Args:
-        actor: A stacked actor (StackedTanhGaussianActor or StackedEvaluatorActor).
+        actor: A stacked actor (StackedTanhGaussianActor or StackedEvaluatorActor; the categorical Evaluators
+            take :class:`StackedCategoricalSACLoss`).
         critic: The matching StackedTwinQ (observation_dim = actor input, action_dim = actor action_dim).
         target_entropy: Per-agent target entropy [K] or one float; "auto" takes ``actor.default_target_entropy()``
             (-action_dim, or -|N_i| for Evaluators).
@@ -170,18 +178,20 @@ class StackedSACLoss(nn.Module):
         elif path == "sparse":
             q_value, log_prob = self._sparse_neighbour_value(next_observation, batch.get(self.tensor_keys.next_node))
         else:
-            action, log_prob = self.actor(next_observation)
-            q_value = self.target_critic(next_observation, action).amin(dim=0)
+            q_value, log_prob = self.next_value_terms(next_observation)
         return q_value - self.log_alpha.exp()[:, None] * log_prob
+
+    def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(min_m Qbar_m(s', a'), log pi(a'|s')) of each stack on its input, each [K, B']: a' ~ pi(s'), one draw."""
+        action, log_prob = self.actor(next_observation)
+        return self.target_critic(next_observation, action).amin(dim=0), log_prob
 
     def _dense_neighbour_value(
         self, next_observation: torch.Tensor, next_node: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(min_m Qbar_{m,j}(s', a'), log pi_j(a'|s')), each [K, B]: every stack on all K B samples, then a gather."""
         num_stacks, batch_size = next_node.shape
-        flat = next_observation.reshape(num_stacks * batch_size, -1)
-        action, log_prob = self.actor(flat)
-        q_value = self.target_critic(flat, action).amin(dim=0)
+        q_value, log_prob = self.next_value_terms(next_observation.reshape(num_stacks * batch_size, -1))
         next_node = next_node.reshape(num_stacks * batch_size)
         q_value = gather_stacks(q_value, next_node).view(num_stacks, batch_size)
         return q_value, gather_stacks(log_prob, next_node).view(num_stacks, batch_size)
@@ -209,9 +219,7 @@ class StackedSACLoss(nn.Module):
         width = int(counts.max()) if stack.numel() else 0
         boundary = next_observation.new_zeros(num_stacks, width, next_observation.shape[-1])
         boundary[stack, slot] = next_observation[rows, cols]
-        inputs = torch.cat([next_observation, boundary], dim=1)
-        action, log_prob = self.actor(inputs)
-        q_value = self.target_critic(inputs, action).amin(dim=0)
+        q_value, log_prob = self.next_value_terms(torch.cat([next_observation, boundary], dim=1))
         index, boundary_index = (rows, cols), (stack, batch_size + slot)
         q_value = q_value[:, :batch_size].index_put(index, q_value[boundary_index])
         return q_value, log_prob[:, :batch_size].index_put(index, log_prob[boundary_index])
@@ -238,19 +246,23 @@ class StackedSACLoss(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-agent actor and temperature losses and entropy estimates, each [K] (losses zero where not ready).
 
-        The critics are evaluated with detached parameters, so the actor loss gives no critic gradient.
+        The actor loss gives the critics no gradient (:meth:`actor_loss_terms`).
         """
         self._check_batch(batch)
-        observation = batch.get(self.tensor_keys.observation)
-        action, log_prob = self.actor(observation)
-        frozen = {name: param.detach() for name, param in self.critic.named_parameters()}
-        q_value = torch.func.functional_call(self.critic, frozen, (observation, action)).amin(dim=0)
-        alpha = self.log_alpha.exp().detach()[:, None]
-        loss_actor = (alpha * log_prob - q_value).mean(dim=-1)
+        loss_actor, log_prob = self.actor_loss_terms(batch.get(self.tensor_keys.observation))
+        loss_actor = loss_actor.mean(dim=-1)
         loss_alpha = -(self.log_alpha[:, None] * (log_prob.detach() + self.target_entropy[:, None])).mean(dim=-1)
         ready = self.ready_mask(ready, loss_actor)
         zero = torch.zeros_like(loss_actor)
         return torch.where(ready, loss_actor, zero), torch.where(ready, loss_alpha, zero), -log_prob.detach().mean(-1)
+
+    def actor_loss_terms(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample actor loss alpha log pi(a~|s) - min_m Q_m(s, a~), a~ ~ pi(s) reparameterised, and log pi(a~|s),
+        each [K, B]. The critics are evaluated with detached parameters, so the loss gives them no gradient."""
+        action, log_prob = self.actor(observation)
+        frozen = {name: param.detach() for name, param in self.critic.named_parameters()}
+        q_value = torch.func.functional_call(self.critic, frozen, (observation, action)).amin(dim=0)
+        return self.log_alpha.exp().detach()[:, None] * log_prob - q_value, log_prob
 
     def cloning_loss(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> torch.Tensor:
         """Per-agent behaviour-cloning loss [K]: the mean squared distance between the actor's deterministic action
@@ -279,6 +291,50 @@ class StackedSACLoss(nn.Module):
             },
             batch_size=[self.num_stacks],
         )
+
+
+class StackedCategoricalSACLoss(StackedSACLoss):
+    """Discrete SAC (Christodoulou 2019) for the categorical Evaluators, with the same neighbour bootstrapping.
+
+    The choice distribution is known, so the loss takes expectations where :class:`StackedSACLoss` draws samples:
+    V_j(s') = sum_a pi_j(a|s') (min_m Qbar_{m,j}(s', a) - alpha_i log pi_j(a|s')) in the critic target, and the actor
+    loss sum_a pi_i(a|s) (alpha_i log pi_i(a|s) - min_m Q_{m,i}(s, a)), whose gradient reaches the actor through pi
+    alone. The entropy -sum_a pi log pi is bounded by log |N_i|, so the temperature terms stay on the scale of the
+    rewards (docs/method.md#decision-10-categorical-evaluator). The critic loss is the parent's, on Q at the stored
+    choice. Arguments are :class:`StackedSACLoss`'s, with a ``StackedCategoricalEvaluatorActor`` and a
+    ``StackedCategoricalEvaluatorCritic``.
+
+    Example:
+        >>> from cgraph_trl.graph import ConfigurationGraph
+        >>> from cgraph_trl.modules.evaluator import (
+        ...     StackedCategoricalEvaluatorActor, StackedCategoricalEvaluatorCritic)
+        >>> graph = ConfigurationGraph([[0, 1], [1]], identifier_dim=8)
+        >>> loss = StackedCategoricalSACLoss(StackedCategoricalEvaluatorActor(graph, 4, num_cells=16),
+        ...                                  StackedCategoricalEvaluatorCritic(graph, 4, num_cells=16),
+        ...                                  neighbour_bootstrap=True)
+        >>> [round(value, 4) for value in loss.target_entropy.tolist()]  # half of log 2; node 1 has one slot
+        [0.3466, 0.0]
+    """
+
+    def __init__(self, actor: nn.Module, critic: nn.Module, **kwargs) -> None:
+        if not (hasattr(actor, "distribution") and hasattr(critic, "slot_values")):
+            raise TypeError("StackedCategoricalSACLoss needs a categorical actor (with distribution()) and critic "
+                            f"(with slot_values()), got {type(actor).__name__} and {type(critic).__name__}.")
+        super().__init__(actor, critic, **kwargs)
+
+    def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(sum_a pi_j min_m Qbar_{m,j}(s', a), sum_a pi_j log pi_j) of each stack on its input, each [K, B']."""
+        probs, log_probs = self.actor.distribution(next_observation)
+        q_value = self.target_critic.slot_values(next_observation).amin(dim=0)
+        return (probs * q_value).sum(-1), (probs * log_probs).sum(-1)
+
+    def actor_loss_terms(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """sum_a pi (alpha log pi - min_m Q_m(s, a)) and the negative entropy sum_a pi log pi, each [K, B]."""
+        probs, log_probs = self.actor.distribution(observation)
+        with torch.no_grad():
+            q_value = self.critic.slot_values(observation).amin(dim=0)
+        alpha = self.log_alpha.exp().detach()[:, None, None]
+        return (probs * (alpha * log_probs - q_value)).sum(-1), (probs * log_probs).sum(-1)
 
 
 @torch.no_grad()

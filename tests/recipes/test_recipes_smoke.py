@@ -41,9 +41,10 @@ def test_help_lists_the_config_groups(script):
 
 
 def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
-    """A 100-step QP graph run writes config, events, checkpoint, curve and summary; resuming it reproduces them."""
-    result = _run("train_graph.py", *TINY, "--internal", "qp", "--buffer.batch-size", "8",
-                  "--logger.root", str(tmp_path))
+    """A 100-step QP graph run (categorical Evaluators) writes config, events, checkpoint, curve and summary;
+    resuming it reproduces them."""
+    result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator", "categorical", "--buffer.batch-size",
+                  "8", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph")
     outputs = ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt", "episode.gif", "episode_nodes.png")
@@ -51,7 +52,8 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
         assert (run_dir / name).is_file(), name
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["internal"] == "qp" and config["collector"]["total_frames"] == 100
+    assert config["internal"] == "qp" and config["evaluator"] == "categorical"
+    assert config["collector"]["total_frames"] == 100
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
     assert '"steps_to_solve"' in result.stdout  # the summary is printed
@@ -92,6 +94,7 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     (("--resume", "{tmp}/missing"), "cannot resume: no checkpoint at"),
     (("--resume", "{tmp}/corrupt"), "is not a valid checkpoint"),
     (("--extend-to", "10"), "--extend-to raises the cap of a resumed run"),
+    (("--optim.evaluator-entropy-fraction", "1.5"), "optim.evaluator_entropy_fraction must lie in [0, 1)"),
 ])
 def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monkeypatch, args, message):
     """An unknown task, agent or env option, a resume folder without a checkpoint and a corrupt checkpoint each
