@@ -17,7 +17,15 @@ from cgraph_trl.data.buffers import NodeReplayBuffers
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.objectives.sac import StackedAdam, StackedCategoricalSACLoss, StackedSACLoss, StackedSACUpdater
 
-__all__ = ["AGENT_KIND_NAMES", "AgentKind", "AgentKindName", "SACSettings", "clone_behaviour", "make_sac_agent_kind"]
+__all__ = [
+    "AGENT_KIND_NAMES",
+    "AgentKind",
+    "AgentKindName",
+    "EvaluatorSettings",
+    "SACSettings",
+    "clone_behaviour",
+    "make_sac_agent_kind",
+]
 
 AgentKindName = Literal["internal", "evaluator", "external"]
 AGENT_KIND_NAMES: tuple[str, ...] = ("internal", "evaluator", "external")
@@ -44,6 +52,28 @@ class AgentKind:
     def __post_init__(self) -> None:
         if self.name not in AGENT_KIND_NAMES:
             raise ValueError(f"AgentKind.name must be one of {AGENT_KIND_NAMES}, got {self.name!r}")
+
+
+@dataclasses.dataclass
+class EvaluatorSettings:
+    """Which Evaluator policy the ``"evaluator"`` kind builds (docs/method.md#decision-10-categorical-evaluator).
+
+    Attributes:
+        policy: "reference" (p = softmax(tanh z), SAC; the paper's) or "categorical" (the slot sampled from the softmax
+            of the attention logits, discrete SAC).
+        entropy_fraction: Categorical only: node i's target entropy as a fraction of log |N_i|, in [0, 1).
+        backup_entropy: Categorical only: keep the temperature term in the critic target (soft values). Off by
+            default: a node whose "stay" self-loop collects alpha H every step, beside neighbours of degree 1 that
+            collect none, values staying ever higher as alpha rises, and alpha rises without bound.
+    """
+
+    policy: Literal["reference", "categorical"] = "reference"
+    entropy_fraction: float = 0.5
+    backup_entropy: bool = False
+
+    def __post_init__(self) -> None:
+        if self.policy not in ("reference", "categorical"):
+            raise ValueError(f"EvaluatorSettings.policy must be 'reference' or 'categorical', got {self.policy!r}")
 
 
 @dataclasses.dataclass
@@ -77,8 +107,7 @@ class SACSettings:
 
 
 def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_dim: int, action_dim: int,
-                        settings: SACSettings | None = None, evaluator_policy: str = "reference",
-                        evaluator_entropy_fraction: float = 0.5,
+                        settings: SACSettings | None = None, evaluator: EvaluatorSettings | None = None,
                         device: torch.device | str | None = None) -> tuple[AgentKind, torch.nn.Module]:
     """Builds one learned agent kind of ``graph`` and its collection policy, networks, optimiser states and replay
     buffers on ``device`` (default CPU): they are made there, since moving the policy later would leave the critics,
@@ -88,23 +117,19 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
     graph has edges, docs/method.md#neighbour-bootstrapping);
     ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (docs/method.md#her-relabelling);
     ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes: the reference's
-    p = softmax(tanh z) with SAC, or categorical choices with discrete SAC (``evaluator_policy``).
+    p = softmax(tanh z) with SAC, or categorical choices with discrete SAC (``evaluator``).
 
     Keyword Args:
         obs_dim: Observation width (read it from the env, :func:`cgraph_trl.task.env_sizes`).
         action_dim: Action width (idem).
         settings: Network, optimiser and buffer sizes.
-        evaluator_policy: For ``"evaluator"``: one of ``EVALUATOR_POLICIES`` ("reference" or "categorical",
-            docs/method.md#decision-10-categorical-evaluator).
-        evaluator_entropy_fraction: For the categorical Evaluators: node i's target entropy as a fraction of
-            log |N_i|.
+        evaluator: For ``"evaluator"``: which Evaluator policy (default: the reference's).
         device: Where everything is built.
 
     Returns:
         The :class:`AgentKind` (buffers and updater) and the policy module to give the controller.
     """
     from cgraph_trl.modules.evaluator import (
-        EVALUATOR_POLICIES,
         EvaluatorPolicy,
         StackedCategoricalEvaluatorActor,
         StackedCategoricalEvaluatorCritic,
@@ -114,7 +139,8 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
     from cgraph_trl.modules.sac import GoalConditionedSACPolicy, NodeSACPolicy, StackedTanhGaussianActor, StackedTwinQ
 
     settings = SACSettings() if settings is None else settings
-    loss_class = StackedSACLoss
+    evaluator = EvaluatorSettings() if evaluator is None else evaluator
+    loss_class, loss_options = StackedSACLoss, {}
     k = graph.num_nodes
     net = {"num_cells": settings.num_cells, "depth": settings.depth, "input_scale": settings.observation_scale}
     if name == "internal":
@@ -126,23 +152,21 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
         actor = StackedTanhGaussianActor(k, width, action_dim, **net)
         critic = StackedTwinQ(k, width, action_dim, **net)
         policy = GoalConditionedSACPolicy(actor, graph)
-    elif name == "evaluator" and evaluator_policy == "reference":
+    elif name == "evaluator" and evaluator.policy == "reference":
         actor = StackedEvaluatorActor(graph, obs_dim, **net)
         critic = StackedEvaluatorCritic(graph, obs_dim, **net)
         policy = EvaluatorPolicy(actor)
-    elif name == "evaluator" and evaluator_policy == "categorical":
-        actor = StackedCategoricalEvaluatorActor(graph, obs_dim, target_entropy_fraction=evaluator_entropy_fraction,
+    elif name == "evaluator":
+        actor = StackedCategoricalEvaluatorActor(graph, obs_dim, target_entropy_fraction=evaluator.entropy_fraction,
                                                  **net)
         critic = StackedCategoricalEvaluatorCritic(graph, obs_dim, **net)
         policy = EvaluatorPolicy(actor)
-        loss_class = StackedCategoricalSACLoss
-    elif name == "evaluator":
-        raise ValueError(f"unknown evaluator_policy {evaluator_policy!r}: expected one of {EVALUATOR_POLICIES}")
+        loss_class, loss_options = StackedCategoricalSACLoss, {"backup_entropy": evaluator.backup_entropy}
     else:
         raise ValueError(f"unknown agent kind {name!r}: expected one of {AGENT_KIND_NAMES}")
     # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.
     bootstrap = name != "external" and graph.max_degree > 1
-    loss = loss_class(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap).to(device)
+    loss = loss_class(actor, critic, gamma=settings.gamma, neighbour_bootstrap=bootstrap, **loss_options).to(device)
     updater = StackedSACUpdater(loss, actor_lr=settings.actor_lr, critic_lr=settings.critic_lr,
                                 alpha_lr=settings.alpha_lr, tau=settings.tau)
     buffers = NodeReplayBuffers(k, capacity=settings.capacity, batch_size=settings.batch_size, device=device)

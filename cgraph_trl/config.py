@@ -92,6 +92,9 @@ class OptimConfig:
     evaluator_entropy_fraction: float = 0.5
     """with categorical Evaluators: node i's target entropy as a fraction of log |N_i|, the entropy of a uniform
     choice"""
+    evaluator_backup_entropy: bool = False
+    """with categorical Evaluators: keep the temperature term in the critics' target (soft values); off, the critics
+    learn the policy's plain values and the entropy regularises only the actors"""
     gamma: float = 0.99
     """discount"""
     tau: float = 0.005

@@ -29,7 +29,7 @@ from typing import Literal
 import torch
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from cgraph_trl.agents import make_sac_agent_kind
+from cgraph_trl.agents import EvaluatorSettings, make_sac_agent_kind
 from cgraph_trl.config import (
     BufferConfig,
     CollectorConfig,
@@ -198,8 +198,8 @@ def main(config: Config) -> dict:
             if name == "evaluator" else settings
         kinds[name], policies[name] = make_sac_agent_kind(
             name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
-            evaluator_policy=config.evaluator, evaluator_entropy_fraction=config.optim.evaluator_entropy_fraction,
-            device=device)
+            evaluator=EvaluatorSettings(config.evaluator, config.optim.evaluator_entropy_fraction,
+                                        config.optim.evaluator_backup_entropy), device=device)
     internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,

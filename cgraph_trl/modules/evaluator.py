@@ -33,7 +33,6 @@ from cgraph_trl.modules.stacked import StackedMLP, gather_stacks
 
 __all__ = [
     "EVALUATOR_KEY_MODES",
-    "EVALUATOR_POLICIES",
     "EvaluatorPolicy",
     "StackedCategoricalEvaluatorActor",
     "StackedCategoricalEvaluatorCritic",

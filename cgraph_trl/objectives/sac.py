@@ -66,6 +66,9 @@ class StackedSACLoss(nn.Module):
         bootstrap: One of :data:`BOOTSTRAP_PATHS` ("auto": sparse on the CPU, dense on CUDA); used only with
             ``neighbour_bootstrap``. Never "sparse" under CUDA-graph capture.
         alpha_init: Initial temperature (log alpha starts at log alpha_init; reference 1).
+        backup_entropy: Keep the temperature term in the critic target (soft values, SAC's and the reference's);
+            False drops it (y = r + gamma (1 - done) min_m Qbar): the critics learn the policy's plain values and the
+            entropy only regularises the actor (docs/method.md#decision-10-categorical-evaluator).
 
     Example:
         >>> from cgraph_trl.modules.sac import StackedTanhGaussianActor
@@ -112,6 +115,7 @@ class StackedSACLoss(nn.Module):
         neighbour_bootstrap: bool = False,
         bootstrap: str = "auto",
         alpha_init: float = 1.0,
+        backup_entropy: bool = True,
     ) -> None:
         super().__init__()
         if bootstrap not in BOOTSTRAP_PATHS:
@@ -132,6 +136,7 @@ class StackedSACLoss(nn.Module):
         self.gamma = gamma
         self.neighbour_bootstrap = neighbour_bootstrap
         self.bootstrap = bootstrap
+        self.backup_entropy = backup_entropy
         if isinstance(target_entropy, str):
             if target_entropy != "auto":
                 raise ValueError(f"target_entropy must be a number, a tensor or 'auto', got {target_entropy!r}.")
@@ -170,7 +175,8 @@ class StackedSACLoss(nn.Module):
 
     @torch.no_grad()
     def next_value(self, batch: TensorDictBase) -> torch.Tensor:
-        """Soft value min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a'|s') of every sample, shape [K, B]."""
+        """Soft value min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a'|s') of every sample (without the temperature term
+        when ``backup_entropy`` is False), shape [K, B]."""
         next_observation = batch.get(self.tensor_keys.next_observation)
         path = self.bootstrap_path(next_observation.device)
         if path == "dense":
@@ -179,7 +185,7 @@ class StackedSACLoss(nn.Module):
             q_value, log_prob = self._sparse_neighbour_value(next_observation, batch.get(self.tensor_keys.next_node))
         else:
             q_value, log_prob = self.next_value_terms(next_observation)
-        return q_value - self.log_alpha.exp()[:, None] * log_prob
+        return q_value - self.log_alpha.exp()[:, None] * log_prob if self.backup_entropy else q_value
 
     def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(min_m Qbar_m(s', a'), log pi(a'|s')) of each stack on its input, each [K, B']: a' ~ pi(s'), one draw."""

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from cgraph_trl.agents import SACSettings, make_sac_agent_kind
+from cgraph_trl.agents import EvaluatorSettings, SACSettings, make_sac_agent_kind
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.evaluator import (
     EvaluatorPolicy,
@@ -106,12 +106,15 @@ def boundary_batch(seed: int = 0) -> TensorDict:
     )
 
 
+@pytest.mark.parametrize("backup_entropy", [True, False])
 @pytest.mark.parametrize("path", ["dense", "sparse"])
-def test_target_is_the_expected_soft_value_of_the_next_nodes_choice(path):
+def test_target_is_the_expected_soft_value_of_the_next_nodes_choice(path, backup_entropy):
     """y = r + gamma (1 - done) sum_a pi_j(a|s') (min_m Qbar_{m,j}(s', a) - alpha_i log pi_j(a|s')), sample by sample,
-    j the next node: no draw, so the dense and the sparse paths give the same numbers."""
+    j the next node (without the alpha term when backup_entropy is False): no draw, so the dense and the sparse paths
+    give the same numbers."""
     torch.manual_seed(0)
     loss = make_loss(path)
+    loss.backup_entropy = backup_entropy
     with torch.no_grad():
         loss.log_alpha.copy_(torch.tensor([0.2, -0.4, 0.3]))
     batch = boundary_batch()
@@ -125,7 +128,7 @@ def test_target_is_the_expected_soft_value_of_the_next_nodes_choice(path):
                 degree = int(loss.actor.graph.degree[j])
                 probs, log_probs = (x[j, 0, :degree] for x in loss.actor.distribution(s2))
                 q2 = loss.target_critic.slot_values(s2).amin(0)[j, 0, :degree]
-                value = (probs * (q2 - loss.log_alpha[i].exp() * log_probs)).sum()
+                value = (probs * (q2 - backup_entropy * loss.log_alpha[i].exp() * log_probs)).sum()
                 not_done = 1.0 - float(batch["next", "done"][i, b, 0])
                 expected[i, b] = batch["reward"][i, b, 0] + 0.99 * not_done * value
     torch.testing.assert_close(target, expected, atol=1e-5, rtol=1e-5)
@@ -156,8 +159,8 @@ def test_wrong_networks_are_refused():
     with pytest.raises(TypeError, match="StackedEvaluatorActor"):
         StackedCategoricalSACLoss(StackedEvaluatorActor(graph, OBS, num_cells=8),
                                   StackedEvaluatorCritic(graph, OBS, num_cells=8))
-    with pytest.raises(ValueError, match="evaluator_policy"):
-        make_sac_agent_kind("evaluator", graph, obs_dim=OBS, action_dim=1, evaluator_policy="gaussian")
+    with pytest.raises(ValueError, match="EvaluatorSettings.policy"):
+        make_sac_agent_kind("evaluator", graph, obs_dim=OBS, action_dim=1, evaluator=EvaluatorSettings("gaussian"))
 
 
 def test_contextual_bandit_reaches_the_soft_optimum(single_thread):
@@ -168,7 +171,7 @@ def test_contextual_bandit_reaches_the_soft_optimum(single_thread):
     graph = ConfigurationGraph([[0, 1], [1]], identifier_dim=8)
     settings = SACSettings(num_cells=32, depth=2, actor_lr=3e-3, critic_lr=3e-3, alpha_lr=0.0, batch_size=128)
     kind, _ = make_sac_agent_kind("evaluator", graph, obs_dim=1, action_dim=1, settings=settings,
-                                  evaluator_policy="categorical")
+                                  evaluator=EvaluatorSettings("categorical"))
     loss = kind.updater.loss
     assert isinstance(loss, StackedCategoricalSACLoss)
     with torch.no_grad():
@@ -208,3 +211,46 @@ def test_updater_steps_the_categorical_kind_and_zeroes_unready_nodes():
     assert all(torch.equal(b[1], a[1]) for b, a in zip(before, after, strict=True))
     assert not all(torch.equal(b[0], a[0]) for b, a in zip(before, after, strict=True))
     assert metrics["loss_actor"][1] == 0 and torch.all(torch.isfinite(metrics["loss_qvalue"]))
+
+
+def stay_or_leave_batch(gen: torch.Generator, size: int = 128) -> TensorDict:
+    """Node 0 of the graph [[0, 1], [1]] chooses between staying (reward 0, the same state again) and leaving
+    (reward -1, terminal); node 1's rows are terminal zeros. Slots uniform at random: the targets are expectations
+    over the current policy, so any behaviour policy serves."""
+    slot = torch.randint(2, (2, size), generator=gen)
+    slot[1] = 0
+    leave = slot == 1
+    return TensorDict({
+        "observation": torch.zeros(2, size, 1), "action": torch.nn.functional.one_hot(slot, 2).float(),
+        "reward": -leave.float()[..., None], ("next", "observation"): torch.zeros(2, size, 1),
+        ("next", "done"): (leave | (torch.arange(2)[:, None] == 1))[..., None],
+        ("next", "node"): torch.zeros(2, size, dtype=torch.long)}, [2, size])
+
+
+@pytest.mark.parametrize("backup_entropy", [False, True])
+def test_staying_node_keeps_a_bounded_temperature_only_without_the_entropy_backup(single_thread, backup_entropy):
+    """A node that should mostly stay, at target entropy 0.5 log 2 (pi(leave) = 0.110). Without the temperature term
+    in the target the fixed point is known: Q(leave) = -1, Q(stay) = gamma pi_l Q_l / (1 - gamma pi_s) = -0.916, and
+    alpha = (Q_s - Q_l) / log(pi_s / pi_l) = 0.040. With it, staying also collects alpha H each step it lasts, about
+    gamma alpha H / (1 - gamma pi_s) = 2.9 alpha, more than the log(pi_s / pi_l) alpha = 2.09 alpha the policy's
+    spread allows: no fixed point, alpha keeps rising (RodManipulator's node 3 did;
+    docs/method.md#decision-10-categorical-evaluator)."""
+    torch.manual_seed(0)
+    graph = ConfigurationGraph([[0, 1], [1]], identifier_dim=8)
+    loss = StackedCategoricalSACLoss(StackedCategoricalEvaluatorActor(graph, 1, num_cells=32, depth=2),
+                                     StackedCategoricalEvaluatorCritic(graph, 1, num_cells=32, depth=2),
+                                     backup_entropy=backup_entropy)
+    updater = StackedSACUpdater(loss, actor_lr=3e-3, critic_lr=3e-3, alpha_lr=1e-2, tau=0.05)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(1500):
+        metrics = updater.update(stay_or_leave_batch(gen))
+    alpha = float(metrics["alpha"][0])
+    with torch.no_grad():
+        q = loss.critic.slot_values(torch.zeros(1, 1)).amin(0)[0, 0]
+        probs, _ = loss.actor.distribution(torch.zeros(1, 1))
+    print(f"backup_entropy={backup_entropy}: alpha {alpha:.3f}, Q {q.tolist()}, pi {probs[0, 0].tolist()}")
+    if backup_entropy:
+        assert alpha > 10.0 and float(q[0]) > 10.0  # from 1, rising: staying's soft value outgrows every reward
+    else:
+        torch.testing.assert_close(q, torch.tensor([-0.916, -1.0]), atol=0.03, rtol=0)
+        assert abs(float(probs[0, 0, 1]) - 0.110) < 0.03 and abs(alpha - 0.040) < 0.015
