@@ -307,8 +307,10 @@ def measure_regrasp(config: Config) -> dict:
 
 def _evaluation_header(config: Config, flag: str, started: float) -> dict:
     """What every fixed-episode measurement records about itself (``flag``: its command-line switch)."""
+    episodes = "" if config.demonstrator_episodes == Config.demonstrator_episodes else \
+        f" --demonstrator-episodes {config.demonstrator_episodes}"
     return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
-            "command": f"OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py {flag}",
+            "command": f"OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py {flag}{episodes}",
             "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
             "seconds": round(time.perf_counter() - started, 1)}
 
