@@ -44,10 +44,6 @@ EVALUATOR_KEY_MODES = ("identifiers", "fixed_random")
 """Evaluator keys: "identifiers" attends over the graph's identifiers h_j (detached; the paper), "fixed_random" over
 fixed N(0, I) vectors drawn at construction (the reference code's artefact), saved in the state dict."""
 
-EVALUATOR_POLICIES = ("reference", "categorical")
-"""Evaluator policies: "reference" (p = softmax(tanh z), :class:`StackedEvaluatorActor`, the paper's) or
-"categorical" (the slot sampled from softmax of the logits, :class:`StackedCategoricalEvaluatorActor`)."""
-
 
 class _NeighbourAttention(nn.Module):
     """Per-node queries from s and the neighbours' keys: what both Evaluator policies compute their logits from.

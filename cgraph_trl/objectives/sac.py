@@ -305,9 +305,10 @@ class StackedCategoricalSACLoss(StackedSACLoss):
     The choice distribution is known, so the loss takes expectations where :class:`StackedSACLoss` draws samples:
     V_j(s') = sum_a pi_j(a|s') (min_m Qbar_{m,j}(s', a) - alpha_i log pi_j(a|s')) in the critic target, and the actor
     loss sum_a pi_i(a|s) (alpha_i log pi_i(a|s) - min_m Q_{m,i}(s, a)), whose gradient reaches the actor through pi
-    alone. The entropy -sum_a pi log pi is bounded by log |N_i|, so the temperature terms stay on the scale of the
-    rewards (docs/method.md#decision-10-categorical-evaluator). The critic loss is the parent's, on Q at the stored
-    choice. Arguments are :class:`StackedSACLoss`'s, with a ``StackedCategoricalEvaluatorActor`` and a
+    alone. The entropy -sum_a pi log pi is bounded by log |N_i|; with ``backup_entropy=False`` (the kit's default for
+    these Evaluators, ``EvaluatorSettings``) the target has no temperature term at all
+    (docs/method.md#decision-10-categorical-evaluator). The critic loss is the parent's, on Q at the stored choice.
+    Arguments are :class:`StackedSACLoss`'s, with a ``StackedCategoricalEvaluatorActor`` and a
     ``StackedCategoricalEvaluatorCritic``.
 
     Example:
