@@ -230,7 +230,8 @@ class StackedCategoricalEvaluatorActor(_NeighbourAttention):
             slot = probs.argmax(dim=-1)
         else:
             uniform = torch.rand_like(log_probs).clamp_min(torch.finfo(log_probs.dtype).tiny)
-            scores = (log_probs - torch.log(-torch.log(uniform))).masked_fill(probs == 0, -math.inf)
+            scores = (log_probs - torch.log(-torch.log(uniform))).masked_fill(~self.graph.neighbour_mask[:, None, :],
+                                                                             -math.inf)
             slot = scores.argmax(dim=-1)
         choice = nn.functional.one_hot(slot, self.action_dim).to(log_probs.dtype)
         return choice, log_probs.gather(-1, slot.unsqueeze(-1)).squeeze(-1)
