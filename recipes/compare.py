@@ -16,6 +16,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
 | ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
 | ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
+| ``graph-turn-categorical-clipped`` | ``graph-turn-categorical``, ``--env.options clip_angle_reward=true`` | |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -118,6 +119,10 @@ METHODS = {
     "graph-turn": Method("recipes/train_graph.py", TURN_FLAGS, "graph + scripted turn", "graph", ("internal", "turn")),
     "graph-turn-categorical": Method("recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical"),
                                      "graph + scripted turn (categorical Evaluators)", "graph", ("internal", "turn")),
+    "graph-turn-categorical-clipped": Method(
+        "recipes/train_graph.py",
+        (*TURN_FLAGS, "--evaluator", "categorical", "--env.options", "clip_angle_reward=true"),
+        "graph + scripted turn (categorical Evaluators, clipped reward)", "graph", ("env_option", "clip_angle_reward")),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -125,8 +130,8 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical", "sac-sb3-defaults-demo",
-                     "graph-expert-demo"]
+                     "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
+                     "graph-turn-categorical-clipped", "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

@@ -183,6 +183,7 @@ def test_method_availability_follows_the_task_offers():
     why = compare.available_methods(Task)
     assert why["graph-qp"] and why["graph-expert"] is None and why["sb3"]
     assert "offers no internal agent 'turn'" in why["graph-turn"]
+    assert "has no env option 'clip_angle_reward'" in why["graph-turn-categorical-clipped"]
     assert "offers no demonstrator" in why["sac-sb3-defaults-demo"] and why["graph-expert-demo"]
     Task.demonstrator = object()
     why = compare.available_methods(Task)

@@ -70,6 +70,23 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     lowered = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "100")
     assert lowered.returncode != 0 and "would lower the run's cap of 140" in lowered.stderr
 
+    inspected = _run("inspect_critics.py", str(run_dir), "--last", "30", "--output", str(tmp_path / "critics.json"))
+    assert inspected.returncode == 0, inspected.stderr[-3000:]
+    report = json.loads((tmp_path / "critics.json").read_text())
+    buffers = torch.load(run_dir / "checkpoint.pt", weights_only=False)["agents"]["evaluator"]["buffers"]["nodes"]
+    stored = {name: node["data"] for name, node in zip(("left", "free", "right"), buffers, strict=True)
+              if node["data"] is not None}
+    assert report["frames"] == 140 and set(report["nodes"]) == set(stored)
+    for name, figures in report["nodes"].items():
+        recent = stored[name][-30:]
+        assert figures["transitions"] == len(recent)
+        assert figures["reward"]["min"] == pytest.approx(float(recent["reward"].min()))
+        assert sum(figures["choice_frequency"].values()) == pytest.approx(1.0)
+        assert figures["residual_rms"] >= abs(figures["residual_mean"])
+        assert set(figures["q_by_goal_class"]) <= {"behind_left", "behind_right", "free"}
+    missing = _run("inspect_critics.py", str(tmp_path))
+    assert missing.returncode == 2 and "is not a train_graph.py run folder" in missing.stderr
+
 
 def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     """A 100-step SAC run with the sb3 preset records batch 200 and 5 updates per step in its resolved config."""

@@ -1,0 +1,119 @@
+"""What the Evaluator critics of a graph run believe, read from its checkpoint (no env, no training).
+
+Per node, on its last ``--last`` stored transitions: the stored rewards, Q at the stored choices and its Bellman
+residual against the loss's own target (``StackedSACLoss.target_value``: the same neighbour bootstrap as training);
+then, for categorical Evaluators, every slot's Q by the task's goal class (read from each stored state: the
+tasks keep the goal in every observation). Why: rewards bound the values a critic
+should hold (between r_min / (1 - gamma) and r_max / (1 - gamma) with non-terminal time-outs); values far outside
+that range, or a large residual, say the critic, not the task, makes an Evaluator prefer one slot
+(docs/results.md, "Heavy-tailed rewards").
+
+Run:
+    python recipes/inspect_critics.py runs/train_graph/<timestamp>
+    python recipes/inspect_critics.py runs/train_graph/<timestamp> --last 5000 --output critics.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import torch
+import tyro
+
+from cgraph_trl.agents import EvaluatorSettings, make_sac_agent_kind
+from cgraph_trl.checkpoint import load_checkpoint
+from cgraph_trl.config import ConfigError, run_cli, sac_settings
+from cgraph_trl.experiment import load_task
+from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.logging import load_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import train_graph  # noqa: E402  (the run's config class)
+
+
+@dataclasses.dataclass
+class Config:
+    run: tyro.conf.Positional[Path]
+    """a train_graph.py run folder (config.json and checkpoint.pt)"""
+    last: int = 20_000
+    """the most recent stored transitions of each node to inspect"""
+    output: Path | None = None
+    """also write the figures as JSON here"""
+
+
+def summary(values: torch.Tensor) -> dict[str, float]:
+    return {"mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
+
+
+def inspect_node(loss, data, node: int, num_nodes: int, goal_classes, slot_names: list[str]) -> dict:
+    """Node ``node``'s figures on its transitions ``data`` [n]: the batch is that data on every stack's row (the
+    loss takes [K, B]), of which row ``node`` is read."""
+    batch = torch.stack([data] * num_nodes)
+    with torch.no_grad():
+        q_value = loss.critic(batch["observation"], batch["action"])[:, node].amin(dim=0)
+        residual = q_value - loss.target_value(batch)[node]
+    choice = data["action"].argmax(dim=-1)
+    figures = {"transitions": len(data), "reward": summary(data["reward"]), "q_at_choice": summary(q_value),
+               "residual_mean": float(residual.mean()), "residual_rms": float(residual.pow(2).mean().sqrt()),
+               "choice_frequency": {name: float((choice == slot).float().mean()) for slot, name in
+                                    enumerate(slot_names)}}
+    if hasattr(loss.critic, "slot_values"):
+        with torch.no_grad():
+            slots = loss.critic.slot_values(data["observation"])[:, node].amin(dim=0)
+        figures["q_by_goal_class"] = {
+            name: {slot_name: float(slots[mask, slot].mean()) for slot, slot_name in enumerate(slot_names)}
+            for name, mask in goal_classes(data["observation"]).items() if bool(mask.any())}
+    return figures
+
+
+def main(config: Config) -> dict:
+    if not (config.run / "checkpoint.pt").is_file() or not (config.run / "config.json").is_file():
+        raise ConfigError(f"{config.run} is not a train_graph.py run folder (needs config.json and checkpoint.pt)")
+    if config.last < 1:
+        raise ConfigError(f"--last must be a positive number of transitions, got {config.last}")
+    run = load_config(train_graph.Config, config.run / "config.json")
+    task = load_task(run.task)
+    state = load_checkpoint(config.run / "checkpoint.pt", required=("frames", "agents"))
+    saved = state["agents"]["evaluator"]
+    nodes = saved["buffers"]["nodes"]
+    obs_dim = next(node["data"]["observation"].shape[-1] for node in nodes if node["data"] is not None)
+    graph = ConfigurationGraph(task.neighbours, identifier_dim=run.network.identifier_dim, names=task.node_names)
+    settings = sac_settings(run.network, run.optim, run.buffer, observation_scale=task.observation_scale)
+    kind, _ = make_sac_agent_kind(
+        "evaluator", graph, obs_dim=obs_dim, action_dim=graph.max_degree, settings=settings,
+        evaluator=EvaluatorSettings(run.evaluator, run.optim.evaluator_entropy_fraction,
+                                    run.optim.evaluator_backup_entropy))
+    loss = kind.updater.loss
+    loss.load_state_dict(saved["loss"])
+    names = graph.names
+    report = {"run": str(config.run), "frames": state["frames"], "gamma": run.optim.gamma,
+              "alpha": loss.log_alpha.exp().tolist(), "nodes": {}}
+    for node, stored in enumerate(nodes):
+        if stored["data"] is None:
+            continue
+        slot_names = [names[int(j)] for j, real in zip(graph.neighbour_index[node], graph.neighbour_mask[node],
+                                                       strict=True) if real]
+        figures = inspect_node(loss, stored["data"][-config.last:], node, graph.num_nodes,
+                               task.goal_classes or (lambda _: {}), slot_names)
+        figures["trained"] = len(stored["data"]) > saved["buffers"]["batch_size"]  # the update condition
+        report["nodes"][names[node]] = figures
+    print(f"{config.run}: {state['frames']:,} env steps, gamma {run.optim.gamma}")
+    for node, (name, figures) in enumerate(report["nodes"].items()):
+        q, reward = figures["q_at_choice"], figures["reward"]
+        untrained = "" if figures["trained"] else ", never trained: no more than a batch stored"
+        print(f"node {name} (alpha {report['alpha'][node]:.3g}, {figures['transitions']} transitions{untrained}): "
+              f"reward [{reward['min']:.1f}, {reward['max']:.1f}], Q {q['mean']:.1f} [{q['min']:.1f}, {q['max']:.1f}], "
+              f"residual mean {figures['residual_mean']:.1f} rms {figures['residual_rms']:.1f}; choices "
+              + ", ".join(f"{slot} {share:.2f}" for slot, share in figures["choice_frequency"].items()))
+        for goal_class, slots in figures.get("q_by_goal_class", {}).items():
+            print(f"    goal {goal_class}: " + ", ".join(f"Q({slot}) {value:.1f}" for slot, value in slots.items()))
+    if config.output is not None:
+        config.output.write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+if __name__ == "__main__":
+    run_cli(main, Config)
