@@ -17,6 +17,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
 | ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
 | ``graph-turn-categorical-clipped`` | ``graph-turn-categorical``, ``--env.options clip_angle_reward=true`` | |
+| ``graph-turn-categorical-smdp`` | ``graph-turn-categorical``, ``--option-discount smdp`` | ``turn`` |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -123,6 +124,9 @@ METHODS = {
         "recipes/train_graph.py",
         (*TURN_FLAGS, "--evaluator", "categorical", "--env.options", "clip_angle_reward=true"),
         "graph + scripted turn (categorical Evaluators, clipped reward)", "graph", ("env_option", "clip_angle_reward")),
+    "graph-turn-categorical-smdp": Method(
+        "recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical", "--option-discount", "smdp"),
+        "graph + scripted turn (categorical Evaluators, SMDP discount)", "graph", ("internal", "turn")),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -131,7 +135,8 @@ METHODS = {
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
                      "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
-                     "graph-turn-categorical-clipped", "sac-sb3-defaults-demo", "graph-expert-demo"]
+                     "graph-turn-categorical-clipped", "graph-turn-categorical-smdp", "sac-sb3-defaults-demo",
+                     "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

@@ -97,6 +97,9 @@ class Config:
     """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
     """external relabelling rewards (step, success, failure)"""
+    option_discount: Literal["none", "smdp"] = "none"
+    """Evaluator option transitions: 'none' (the reference's: the option's rewards summed, bootstrap gamma^1) or
+    'smdp' (discounted within the option, bootstrap gamma^T for T actions; docs/method.md#transition-routing)"""
     resume: str | None = None
     """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
     extend_to: int | None = None
@@ -209,6 +212,7 @@ def main(config: Config) -> dict:
     router = TransitionRouter(graph, config.env.num_envs, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,
                               her_rewards=config.her_rewards, gamma=config.optim.gamma,
+                              option_discount=config.option_discount,
                               option_lengths=controller.option_lengths.tolist(), device=device)
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)

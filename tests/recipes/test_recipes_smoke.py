@@ -41,10 +41,10 @@ def test_help_lists_the_config_groups(script):
 
 
 def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
-    """A 100-step QP graph run (categorical Evaluators) writes config, events, checkpoint, curve and summary;
-    resuming it reproduces them."""
-    result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator", "categorical", "--buffer.batch-size",
-                  "8", "--logger.root", str(tmp_path))
+    """A 100-step QP graph run (categorical Evaluators, semi-MDP option discount) writes config, events, checkpoint,
+    curve and summary; resuming it reproduces them; inspect_critics.py reads its checkpoint."""
+    result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator", "categorical", "--option-discount",
+                  "smdp", "--buffer.batch-size", "8", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph")
     outputs = ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt", "episode.gif", "episode_nodes.png")
@@ -52,7 +52,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
         assert (run_dir / name).is_file(), name
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["internal"] == "qp" and config["evaluator"] == "categorical"
+    assert config["internal"] == "qp" and config["evaluator"] == "categorical" and config["option_discount"] == "smdp"
     assert config["collector"]["total_frames"] == 100
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
@@ -77,6 +77,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     stored = {name: node["data"] for name, node in zip(("left", "free", "right"), buffers, strict=True)
               if node["data"] is not None}
     assert report["frames"] == 140 and set(report["nodes"]) == set(stored)
+    assert max(float(node["discount_exponent"].max()) for node in stored.values()) > 1  # gamma^T: the flag arrived
     for name, figures in report["nodes"].items():
         recent = stored[name][-30:]
         assert figures["transitions"] == len(recent)
