@@ -65,11 +65,14 @@ class EvaluatorSettings:
         backup_entropy: Categorical only: keep the temperature term in the critic target (soft values). Off by
             default: a node whose "stay" self-loop collects alpha H every step, beside neighbours of degree 1 that
             collect none, values staying ever higher as alpha rises, and alpha rises without bound.
+        target_twins: Categorical only: how the twin target critics combine in the bootstrap, "min" (clipped
+            double Q) or "mean" (``cgraph_trl.objectives.sac.TARGET_TWINS``).
     """
 
     policy: Literal["reference", "categorical"] = "reference"
     entropy_fraction: float = 0.5
     backup_entropy: bool = False
+    target_twins: Literal["min", "mean"] = "min"
 
     def __post_init__(self) -> None:
         if self.policy not in ("reference", "categorical"):
@@ -161,7 +164,8 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
                                                  **net)
         critic = StackedCategoricalEvaluatorCritic(graph, obs_dim, **net)
         policy = EvaluatorPolicy(actor)
-        loss_class, loss_options = StackedCategoricalSACLoss, {"backup_entropy": evaluator.backup_entropy}
+        loss_class = StackedCategoricalSACLoss
+        loss_options = {"backup_entropy": evaluator.backup_entropy, "target_twins": evaluator.target_twins}
     else:
         raise ValueError(f"unknown agent kind {name!r}: expected one of {AGENT_KIND_NAMES}")
     # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.

@@ -95,6 +95,9 @@ class OptimConfig:
     evaluator_backup_entropy: bool = False
     """with categorical Evaluators: keep the temperature term in the critics' target (soft values); off, the critics
     learn the policy's plain values and the entropy regularises only the actors"""
+    evaluator_target_twins: Literal["min", "mean"] = "min"
+    """with categorical Evaluators: the twin target critics' minimum (clipped double Q) or mean in the critics' target
+    (docs/method.md#decision-11-twin-mean-target)"""
     gamma: float = 0.99
     """discount"""
     tau: float = 0.005

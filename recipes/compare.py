@@ -18,6 +18,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
 | ``graph-turn-categorical-clipped`` | ``graph-turn-categorical``, ``--env.options clip_angle_reward=true`` | |
 | ``graph-turn-categorical-smdp`` | ``graph-turn-categorical``, ``--option-discount smdp`` | ``turn`` |
+| ``graph-turn-categorical-twin-mean`` | ``graph-turn-categorical``, ``--optim.evaluator-target-twins mean`` | |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -127,6 +128,10 @@ METHODS = {
     "graph-turn-categorical-smdp": Method(
         "recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical", "--option-discount", "smdp"),
         "graph + scripted turn (categorical Evaluators, SMDP discount)", "graph", ("internal", "turn")),
+    "graph-turn-categorical-twin-mean": Method(
+        "recipes/train_graph.py",
+        (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-target-twins", "mean"),
+        "graph + scripted turn (categorical Evaluators, twin-mean target)", "graph", ("internal", "turn")),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -135,8 +140,8 @@ METHODS = {
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
                      "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
-                     "graph-turn-categorical-clipped", "graph-turn-categorical-smdp", "sac-sb3-defaults-demo",
-                     "graph-expert-demo"]
+                     "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
+                     "graph-turn-categorical-twin-mean", "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

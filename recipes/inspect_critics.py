@@ -1,7 +1,8 @@
 """What the Evaluator critics of a graph run believe, read from its checkpoint (no env, no training).
 
 Per node, on its last ``--last`` stored transitions: the stored rewards, Q at the stored choices and its Bellman
-residual against the loss's own target (``StackedSACLoss.target_value``: the same neighbour bootstrap as training);
+residual against the loss's own target (``StackedSACLoss.target_value``: the same neighbour bootstrap as training),
+the target twins' disagreement |Q1 - Q2| / 2 (what a clipped double-Q bootstrap into the node subtracts);
 then, for categorical Evaluators, every slot's Q by the task's goal class (read from each stored state: the
 tasks keep the goal in every observation). Why: rewards bound the values a critic
 should hold (between r_min / (1 - gamma) and r_max / (1 - gamma) with non-terminal time-outs); values far outside
@@ -23,7 +24,7 @@ from pathlib import Path
 import torch
 import tyro
 
-from cgraph_trl.agents import EvaluatorSettings, make_sac_agent_kind
+from cgraph_trl.agents import make_sac_agent_kind
 from cgraph_trl.checkpoint import load_checkpoint
 from cgraph_trl.config import ConfigError, run_cli, sac_settings
 from cgraph_trl.experiment import load_task
@@ -55,14 +56,22 @@ def inspect_node(loss, data, node: int, num_nodes: int, goal_classes, slot_names
     with torch.no_grad():
         q_value = loss.critic(batch["observation"], batch["action"])[:, node].amin(dim=0)
         residual = q_value - loss.target_value(batch)[node]
+        target_twins = loss.target_critic(batch["observation"], batch["action"])[:, node]
     choice = data["action"].argmax(dim=-1)
     figures = {"transitions": len(data), "reward": summary(data["reward"]), "q_at_choice": summary(q_value),
                "residual_mean": float(residual.mean()), "residual_rms": float(residual.pow(2).mean().sqrt()),
+               # what a clipped double-Q bootstrap into this node subtracts: min = mean - |Q1 - Q2| / 2
+               "target_twin_gap_at_choice": float((target_twins[0] - target_twins[1]).abs().mean() / 2),
                "choice_frequency": {name: float((choice == slot).float().mean()) for slot, name in
-                                    enumerate(slot_names)}}
+                                    enumerate(slot_names)},
+               "reward_by_choice": {name: float(data["reward"][choice == slot].mean()) for slot, name in
+                                    enumerate(slot_names) if bool((choice == slot).any())}}
     if hasattr(loss.critic, "slot_values"):
         with torch.no_grad():
             slots = loss.critic.slot_values(data["observation"])[:, node].amin(dim=0)
+            twins = loss.target_critic.slot_values(data["observation"])[:, node]
+        figures["target_twin_gap"] = {slot_name: float((twins[0, :, slot] - twins[1, :, slot]).abs().mean() / 2)
+                                      for slot, slot_name in enumerate(slot_names)}
         figures["q_by_goal_class"] = {
             name: {slot_name: float(slots[mask, slot].mean()) for slot, slot_name in enumerate(slot_names)}
             for name, mask in goal_classes(data["observation"]).items() if bool(mask.any())}
@@ -84,8 +93,7 @@ def main(config: Config) -> dict:
     settings = sac_settings(run.network, run.optim, run.buffer, observation_scale=task.observation_scale)
     kind, _ = make_sac_agent_kind(
         "evaluator", graph, obs_dim=obs_dim, action_dim=graph.max_degree, settings=settings,
-        evaluator=EvaluatorSettings(run.evaluator, run.optim.evaluator_entropy_fraction,
-                                    run.optim.evaluator_backup_entropy))
+        evaluator=train_graph.evaluator_settings(run))
     loss = kind.updater.loss
     loss.load_state_dict(saved["loss"])
     names = graph.names
@@ -106,8 +114,14 @@ def main(config: Config) -> dict:
         untrained = "" if figures["trained"] else ", never trained: no more than a batch stored"
         print(f"node {name} (alpha {report['alpha'][node]:.3g}, {figures['transitions']} transitions{untrained}): "
               f"reward [{reward['min']:.1f}, {reward['max']:.1f}], Q {q['mean']:.1f} [{q['min']:.1f}, {q['max']:.1f}], "
-              f"residual mean {figures['residual_mean']:.1f} rms {figures['residual_rms']:.1f}; choices "
+              f"residual mean {figures['residual_mean']:.1f} rms {figures['residual_rms']:.1f}, target twins' "
+              f"|Q1 - Q2| / 2 at the choices {figures['target_twin_gap_at_choice']:.2f}; choices "
               + ", ".join(f"{slot} {share:.2f}" for slot, share in figures["choice_frequency"].items()))
+        print("    mean stored reward per choice: "
+              + ", ".join(f"{slot} {value:.2f}" for slot, value in figures["reward_by_choice"].items()))
+        if "target_twin_gap" in figures:
+            print("    target twins' |Q1 - Q2| / 2 per slot: "
+                  + ", ".join(f"{slot} {gap:.2f}" for slot, gap in figures["target_twin_gap"].items()))
         for goal_class, slots in figures.get("q_by_goal_class", {}).items():
             print(f"    goal {goal_class}: " + ", ".join(f"Q({slot}) {value:.1f}" for slot, value in slots.items()))
     if config.output is not None:

@@ -131,6 +131,12 @@ def resolve(config: Config, task: GraphTask) -> Config:
     return config
 
 
+def evaluator_settings(config: Config) -> EvaluatorSettings:
+    """The Evaluator kind's policy and loss options from the config (also how inspect_critics.py rebuilds them)."""
+    return EvaluatorSettings(config.evaluator, config.optim.evaluator_entropy_fraction,
+                             config.optim.evaluator_backup_entropy, config.optim.evaluator_target_twins)
+
+
 def make_selector(config: Config, task: GraphTask, graph: ConfigurationGraph, env, obs_dim: int,
                   report: dict) -> torch.nn.Module:
     """The Selector; the learned one is trained here on labelled states of the task's exploration policy."""
@@ -201,8 +207,7 @@ def main(config: Config) -> dict:
             if name == "evaluator" else settings
         kinds[name], policies[name] = make_sac_agent_kind(
             name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
-            evaluator=EvaluatorSettings(config.evaluator, config.optim.evaluator_entropy_fraction,
-                                        config.optim.evaluator_backup_entropy), device=device)
+            evaluator=evaluator_settings(config), device=device)
     internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,

@@ -26,8 +26,14 @@ __all__ = [
     "StackedCategoricalSACLoss",
     "StackedSACLoss",
     "StackedSACUpdater",
+    "TARGET_TWINS",
     "soft_update",
 ]
+
+TARGET_TWINS = ("min", "mean")
+"""How the twin target critics combine in the bootstrap. "min": clipped double Q (SAC's, the reference's), a
+pessimism of |Qbar_1 - Qbar_2| / 2 per bootstrap that compounds along the discounted horizon, so it is largest where
+the twins disagree most; "mean": their average, without that term (docs/method.md#decision-11-twin-mean-target)."""
 
 BOOTSTRAP_PATHS = ("auto", "dense", "sparse")
 """How the neighbour-bootstrapped target is computed. "dense": every stack on all K B next states, then a gather
@@ -69,6 +75,8 @@ class StackedSACLoss(nn.Module):
         backup_entropy: Keep the temperature term in the critic target (soft values, SAC's and the reference's);
             False drops it (y = r + gamma (1 - done) min_m Qbar): the critics learn the policy's plain values and the
             entropy only regularises the actor (docs/method.md#decision-10-categorical-evaluator).
+        target_twins: One of :data:`TARGET_TWINS`: how the twin target critics combine in the bootstrap (written
+            min_m above; the actor loss keeps the minimum of the online critics either way).
 
     Example:
         >>> from cgraph_trl.modules.sac import StackedTanhGaussianActor
@@ -116,10 +124,13 @@ class StackedSACLoss(nn.Module):
         bootstrap: str = "auto",
         alpha_init: float = 1.0,
         backup_entropy: bool = True,
+        target_twins: str = "min",
     ) -> None:
         super().__init__()
         if bootstrap not in BOOTSTRAP_PATHS:
             raise ValueError(f"bootstrap must be one of {BOOTSTRAP_PATHS}, got {bootstrap!r}.")
+        if target_twins not in TARGET_TWINS:
+            raise ValueError(f"target_twins must be one of {TARGET_TWINS}, got {target_twins!r}.")
         if critic.num_stacks != actor.num_stacks or critic.action_dim != actor.action_dim:
             raise ValueError(
                 f"critic ({critic.num_stacks} stacks, action_dim {critic.action_dim}) does not match actor "
@@ -137,6 +148,7 @@ class StackedSACLoss(nn.Module):
         self.neighbour_bootstrap = neighbour_bootstrap
         self.bootstrap = bootstrap
         self.backup_entropy = backup_entropy
+        self.target_twins = target_twins
         if isinstance(target_entropy, str):
             if target_entropy != "auto":
                 raise ValueError(f"target_entropy must be a number, a tensor or 'auto', got {target_entropy!r}.")
@@ -187,10 +199,14 @@ class StackedSACLoss(nn.Module):
             q_value, log_prob = self.next_value_terms(next_observation)
         return q_value - self.log_alpha.exp()[:, None] * log_prob if self.backup_entropy else q_value
 
+    def combine_twins(self, target_values: torch.Tensor) -> torch.Tensor:
+        """The twin target critics' values [2, ...] combined as ``target_twins`` says, [...]."""
+        return target_values.amin(dim=0) if self.target_twins == "min" else target_values.mean(dim=0)
+
     def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(min_m Qbar_m(s', a'), log pi(a'|s')) of each stack on its input, each [K, B']: a' ~ pi(s'), one draw."""
         action, log_prob = self.actor(next_observation)
-        return self.target_critic(next_observation, action).amin(dim=0), log_prob
+        return self.combine_twins(self.target_critic(next_observation, action)), log_prob
 
     def _dense_neighbour_value(
         self, next_observation: torch.Tensor, next_node: torch.Tensor
@@ -332,7 +348,7 @@ class StackedCategoricalSACLoss(StackedSACLoss):
     def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(sum_a pi_j min_m Qbar_{m,j}(s', a), sum_a pi_j log pi_j) of each stack on its input, each [K, B']."""
         probs, log_probs = self.actor.distribution(next_observation)
-        q_value = self.target_critic.slot_values(next_observation).amin(dim=0)
+        q_value = self.combine_twins(self.target_critic.slot_values(next_observation))
         return (probs * q_value).sum(-1), (probs * log_probs).sum(-1)
 
     def actor_loss_terms(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -106,15 +106,17 @@ def boundary_batch(seed: int = 0) -> TensorDict:
     )
 
 
+@pytest.mark.parametrize("twins", ["min", "mean"])
 @pytest.mark.parametrize("backup_entropy", [True, False])
 @pytest.mark.parametrize("path", ["dense", "sparse"])
-def test_target_is_the_expected_soft_value_of_the_next_nodes_choice(path, backup_entropy):
+def test_target_is_the_expected_soft_value_of_the_next_nodes_choice(path, backup_entropy, twins):
     """y = r + gamma (1 - done) sum_a pi_j(a|s') (min_m Qbar_{m,j}(s', a) - alpha_i log pi_j(a|s')), sample by sample,
-    j the next node (without the alpha term when backup_entropy is False): no draw, so the dense and the sparse paths
-    give the same numbers."""
+    j the next node (without the alpha term when backup_entropy is False; the twins' mean in place of their minimum
+    with target_twins="mean"): no draw, so the dense and the sparse paths give the same numbers."""
     torch.manual_seed(0)
     loss = make_loss(path)
     loss.backup_entropy = backup_entropy
+    loss.target_twins = twins
     with torch.no_grad():
         loss.log_alpha.copy_(torch.tensor([0.2, -0.4, 0.3]))
     batch = boundary_batch()
@@ -127,7 +129,8 @@ def test_target_is_the_expected_soft_value_of_the_next_nodes_choice(path, backup
                 s2 = batch["next", "observation"][i, b][None]
                 degree = int(loss.actor.graph.degree[j])
                 probs, log_probs = (x[j, 0, :degree] for x in loss.actor.distribution(s2))
-                q2 = loss.target_critic.slot_values(s2).amin(0)[j, 0, :degree]
+                twin_values = loss.target_critic.slot_values(s2)[:, j, 0, :degree]
+                q2 = twin_values.amin(0) if twins == "min" else twin_values.mean(0)
                 value = (probs * (q2 - backup_entropy * loss.log_alpha[i].exp() * log_probs)).sum()
                 not_done = 1.0 - float(batch["next", "done"][i, b, 0])
                 expected[i, b] = batch["reward"][i, b, 0] + 0.99 * not_done * value
@@ -153,14 +156,18 @@ def test_actor_loss_is_the_expectation_over_the_choice_and_leaves_the_critics_al
     assert all(p.grad is not None for p in loss.actor.policy_parameters())
 
 
-def test_wrong_networks_are_refused():
-    """The discrete loss needs the categorical actor and critic; the reference Evaluator is named in the error."""
+def test_wrong_networks_and_options_are_refused():
+    """The discrete loss needs the categorical actor and critic; the reference Evaluator is named in the error; an
+    unknown way of combining the twins is named too."""
     graph = ConfigurationGraph(CART_STEM, identifier_dim=8)
     with pytest.raises(TypeError, match="StackedEvaluatorActor"):
         StackedCategoricalSACLoss(StackedEvaluatorActor(graph, OBS, num_cells=8),
                                   StackedEvaluatorCritic(graph, OBS, num_cells=8))
     with pytest.raises(ValueError, match="EvaluatorSettings.policy"):
         make_sac_agent_kind("evaluator", graph, obs_dim=OBS, action_dim=1, evaluator=EvaluatorSettings("gaussian"))
+    with pytest.raises(ValueError, match="target_twins must be one of"):
+        StackedCategoricalSACLoss(StackedCategoricalEvaluatorActor(graph, OBS, num_cells=8),
+                                  StackedCategoricalEvaluatorCritic(graph, OBS, num_cells=8), target_twins="max")
 
 
 def test_contextual_bandit_reaches_the_soft_optimum(single_thread):
