@@ -62,8 +62,9 @@ def inspect_node(loss, data, node: int, num_nodes: int, goal_classes, slot_names
                "residual_mean": float(residual.mean()), "residual_rms": float(residual.pow(2).mean().sqrt()),
                # what a clipped double-Q bootstrap into this node subtracts: min = mean - |Q1 - Q2| / 2
                "target_twin_gap_at_choice": float((target_twins[0] - target_twins[1]).abs().mean() / 2),
-               "choice_frequency": {name: float((choice == slot).float().mean()) for slot, name in
-                                    enumerate(slot_names)},
+               # an option stores one transition per action it ran, so these are shares of transitions, not choices
+               "share_of_transitions": {name: float((choice == slot).float().mean()) for slot, name in
+                                        enumerate(slot_names)},
                "reward_by_choice": {name: float(data["reward"][choice == slot].mean()) for slot, name in
                                     enumerate(slot_names) if bool((choice == slot).any())}}
     if hasattr(loss.critic, "slot_values"):
@@ -115,8 +116,8 @@ def main(config: Config) -> dict:
         print(f"node {name} (alpha {report['alpha'][node]:.3g}, {figures['transitions']} transitions{untrained}): "
               f"reward [{reward['min']:.1f}, {reward['max']:.1f}], Q {q['mean']:.1f} [{q['min']:.1f}, {q['max']:.1f}], "
               f"residual mean {figures['residual_mean']:.1f} rms {figures['residual_rms']:.1f}, target twins' "
-              f"|Q1 - Q2| / 2 at the choices {figures['target_twin_gap_at_choice']:.2f}; choices "
-              + ", ".join(f"{slot} {share:.2f}" for slot, share in figures["choice_frequency"].items()))
+              f"|Q1 - Q2| / 2 at the choices {figures['target_twin_gap_at_choice']:.2f}; transitions per choice "
+              + ", ".join(f"{slot} {share:.2f}" for slot, share in figures["share_of_transitions"].items()))
         print("    mean stored reward per choice: "
               + ", ".join(f"{slot} {value:.2f}" for slot, value in figures["reward_by_choice"].items()))
         if "target_twin_gap" in figures:

@@ -82,7 +82,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
         recent = stored[name][-30:]
         assert figures["transitions"] == len(recent)
         assert figures["reward"]["min"] == pytest.approx(float(recent["reward"].min()))
-        assert sum(figures["choice_frequency"].values()) == pytest.approx(1.0)
+        assert sum(figures["share_of_transitions"].values()) == pytest.approx(1.0)
         assert figures["residual_rms"] >= abs(figures["residual_mean"])
         assert set(figures["q_by_goal_class"]) <= {"behind_left", "behind_right", "free"}
     missing = _run("inspect_critics.py", str(tmp_path))
