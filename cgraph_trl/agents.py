@@ -77,6 +77,9 @@ class EvaluatorSettings:
     def __post_init__(self) -> None:
         if self.policy not in ("reference", "categorical"):
             raise ValueError(f"EvaluatorSettings.policy must be 'reference' or 'categorical', got {self.policy!r}")
+        if self.policy == "reference" and self.target_twins != "min":
+            raise ValueError(f"EvaluatorSettings.target_twins={self.target_twins!r} needs policy='categorical' (the "
+                             "reference Evaluator keeps SAC's clipped double Q)")
 
 
 @dataclasses.dataclass

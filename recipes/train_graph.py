@@ -125,6 +125,9 @@ def resolve(config: Config, task: GraphTask) -> Config:
     )
     config = fill_defaults(config)
     check_choices(task, selector=config.selector, internal=config.internal, external=config.external)
+    if config.optim.evaluator_target_twins != "min" and config.evaluator != "categorical":
+        raise ConfigError(f"--optim.evaluator-target-twins {config.optim.evaluator_target_twins} needs --evaluator "
+                          "categorical (the reference Evaluator keeps SAC's clipped double Q)")
     if not 0.0 <= config.optim.evaluator_entropy_fraction < 1.0:
         raise ConfigError(f"optim.evaluator_entropy_fraction must lie in [0, 1) (a fraction of log |N_i|), got "
                           f"{config.optim.evaluator_entropy_fraction}")

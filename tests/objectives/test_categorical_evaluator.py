@@ -165,6 +165,8 @@ def test_wrong_networks_and_options_are_refused():
                                   StackedEvaluatorCritic(graph, OBS, num_cells=8))
     with pytest.raises(ValueError, match="EvaluatorSettings.policy"):
         make_sac_agent_kind("evaluator", graph, obs_dim=OBS, action_dim=1, evaluator=EvaluatorSettings("gaussian"))
+    with pytest.raises(ValueError, match="needs policy='categorical'"):
+        EvaluatorSettings("reference", target_twins="mean")
     with pytest.raises(ValueError, match="target_twins must be one of"):
         StackedCategoricalSACLoss(StackedCategoricalEvaluatorActor(graph, OBS, num_cells=8),
                                   StackedCategoricalEvaluatorCritic(graph, OBS, num_cells=8), target_twins="max")

@@ -113,6 +113,7 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     (("--resume", "{tmp}/corrupt"), "is not a valid checkpoint"),
     (("--extend-to", "10"), "--extend-to raises the cap of a resumed run"),
     (("--optim.evaluator-entropy-fraction", "1.5"), "optim.evaluator_entropy_fraction must lie in [0, 1)"),
+    (("--optim.evaluator-target-twins", "mean"), "--optim.evaluator-target-twins mean needs --evaluator categorical"),
 ])
 def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monkeypatch, args, message):
     """An unknown task, agent or env option, a resume folder without a checkpoint and a corrupt checkpoint each
