@@ -81,8 +81,10 @@ launch)
     if chosen rod_demo; then  # RodManipulator with the demonstrator's warm-up: SAC (SB3 defaults, five stacked seeds)
         start rod_demo python recipes/compare.py run --methods sac-sb3-defaults-demo --stack 5 --jobs 1 "${rod[@]}"
     fi
-    if chosen rod_turn; then  # RodManipulator, the Evaluators alone over the scripted turn (reference and categorical)
-        start rod_turn python recipes/compare.py run --methods graph-turn graph-turn-categorical --jobs 10 "${rod[@]}"
+    if chosen rod_turn; then  # RodManipulator, the Evaluators alone over the scripted turn (reference, categorical
+        # with the clipped double-Q target and with the twin-mean one)
+        start rod_turn python recipes/compare.py run --methods graph-turn graph-turn-categorical \
+            graph-turn-categorical-twin-mean --jobs 15 "${rod[@]}"
     fi
     ;;
 tests)
