@@ -2,12 +2,11 @@
 
 Per node, on its last ``--last`` stored transitions: the stored rewards, Q at the stored choices and its Bellman
 residual against the loss's own target (``StackedSACLoss.target_value``: the same neighbour bootstrap as training),
-the target twins' disagreement |Q1 - Q2| / 2 (what a clipped double-Q bootstrap into the node subtracts);
-then, for categorical Evaluators, every slot's Q by the task's goal class (read from each stored state: the
-tasks keep the goal in every observation). Why: rewards bound the values a critic
-should hold (between r_min / (1 - gamma) and r_max / (1 - gamma) with non-terminal time-outs); values far outside
-that range, or a large residual, say the critic, not the task, makes an Evaluator prefer one slot
-(docs/results.md, "Heavy-tailed rewards").
+the target twins' disagreement |Q1 - Q2| / 2 (what a clipped double-Q bootstrap into the node subtracts); then, for
+categorical Evaluators, every slot's Q by the task's goal class (read from each stored state: the tasks keep the goal
+in every observation). Why: the rewards bound the values a critic should hold (between r_min / (1 - gamma) and
+r_max / (1 - gamma) with non-terminal time-outs); values far outside that range, or a large residual, say that the
+critic, not the task, makes an Evaluator prefer one slot (docs/results.md, "Why two seeds of three wait").
 
 Run:
     python recipes/inspect_critics.py runs/train_graph/<timestamp>
@@ -110,10 +109,11 @@ def main(config: Config) -> dict:
         figures["trained"] = len(stored["data"]) > saved["buffers"]["batch_size"]  # the update condition
         report["nodes"][names[node]] = figures
     print(f"{config.run}: {state['frames']:,} env steps, gamma {run.optim.gamma}")
-    for node, (name, figures) in enumerate(report["nodes"].items()):
+    for name, figures in report["nodes"].items():  # nodes without data are left out
         q, reward = figures["q_at_choice"], figures["reward"]
         untrained = "" if figures["trained"] else ", never trained: no more than a batch stored"
-        print(f"node {name} (alpha {report['alpha'][node]:.3g}, {figures['transitions']} transitions{untrained}): "
+        alpha = report["alpha"][names.index(name)]
+        print(f"node {name} (alpha {alpha:.3g}, {figures['transitions']} transitions{untrained}): "
               f"reward [{reward['min']:.1f}, {reward['max']:.1f}], Q {q['mean']:.1f} [{q['min']:.1f}, {q['max']:.1f}], "
               f"residual mean {figures['residual_mean']:.1f} rms {figures['residual_rms']:.1f}, target twins' "
               f"|Q1 - Q2| / 2 at the choices {figures['target_twin_gap_at_choice']:.2f}; transitions per choice "
