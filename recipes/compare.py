@@ -16,9 +16,9 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
 | ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
 | ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
-| ``graph-turn-categorical-clipped`` | ``graph-turn-categorical``, ``--env.options clip_angle_reward=true`` | |
-| ``graph-turn-categorical-smdp`` | ``graph-turn-categorical``, ``--option-discount smdp`` | ``turn`` |
-| ``graph-turn-categorical-twin-mean`` | ``graph-turn-categorical``, ``--optim.evaluator-target-twins mean`` | |
+| ``graph-turn-categorical-clipped`` | categorical, ``--env.options clip_angle_reward=true`` | that env option |
+| ``graph-turn-categorical-smdp`` | categorical, ``--option-discount smdp`` | ``turn`` |
+| ``graph-turn-categorical-twin-mean`` | categorical, ``--optim.evaluator-target-twins mean`` | ``turn`` |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 

@@ -204,7 +204,8 @@ class StackedSACLoss(nn.Module):
         return target_values.amin(dim=0) if self.target_twins == "min" else target_values.mean(dim=0)
 
     def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(min_m Qbar_m(s', a'), log pi(a'|s')) of each stack on its input, each [K, B']: a' ~ pi(s'), one draw."""
+        """(min_m Qbar_m(s', a'), log pi(a'|s')) of each stack on its input, each [K, B']: a' ~ pi(s'), one draw (the
+        twins combined by :meth:`combine_twins`)."""
         action, log_prob = self.actor(next_observation)
         return self.combine_twins(self.target_critic(next_observation, action)), log_prob
 
@@ -346,7 +347,8 @@ class StackedCategoricalSACLoss(StackedSACLoss):
         super().__init__(actor, critic, **kwargs)
 
     def next_value_terms(self, next_observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(sum_a pi_j min_m Qbar_{m,j}(s', a), sum_a pi_j log pi_j) of each stack on its input, each [K, B']."""
+        """(sum_a pi_j min_m Qbar_{m,j}(s', a), sum_a pi_j log pi_j) of each stack on its input, each [K, B'] (the twins
+        combined by :meth:`combine_twins`)."""
         probs, log_probs = self.actor.distribution(next_observation)
         q_value = self.combine_twins(self.target_critic.slot_values(next_observation))
         return (probs * q_value).sum(-1), (probs * log_probs).sum(-1)
