@@ -55,9 +55,14 @@ class CollectorConfig:
     """collector steps per environment per batch [actions]"""
     warmup_frames: int = 500
     """env steps of uniform actions (and random Evaluator) at the start"""
-    warmup: Literal["uniform", "demonstrator", "agents"] = "uniform"
-    """the warm-up's actions: uniform, the task's scripted demonstrator (its transitions fill the buffers), or the
-    agents' own with only the Evaluator random (its transitions are stored: exploration for non-learned agents)"""
+    warmup: Literal["uniform", "demonstrator", "agents", "rule"] = "uniform"
+    """the warm-up's actions: uniform, the task's scripted demonstrator (its transitions fill the buffers), the
+    agents' own with only the Evaluator random (its transitions are stored: exploration for non-learned agents), or
+    the agents' own with the task's Evaluator rule choosing in a share of the environments (Evaluator
+    demonstrations, stored; the others choose at random)"""
+    warmup_rule_share: float = 0.5
+    """with --collector.warmup rule: the share of the training environments whose Evaluator choices the task's rule
+    makes in the warm-up, in [0, 1]"""
     eval_interval: int = 600
     """env steps between evaluations"""
     stop_after_solved: int | None = 8

@@ -67,19 +67,28 @@ def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
     return task.make_env(num_envs, device=env.device, seed=seed, features=frozenset(features), **options)
 
 
-def make_warmup(task: GraphTask, warmup: str, env: EnvBase) -> dict[str, Any]:
+def make_warmup(task: GraphTask, warmup: str, env: EnvBase, *, rule_share: float = 1.0) -> dict[str, Any]:
     """The controller's warm-up keywords for ``--collector.warmup``: ``warmup_policy`` (None: uniform actions, or the
-    task's demonstrator built for ``env``) and ``warmup_agents`` (the agents act, only the Evaluator is random).
+    task's demonstrator built for ``env``), ``warmup_agents`` (the agents act, only the Evaluator is random) and, for
+    ``"rule"``, ``warmup_evaluator`` (the task's Evaluator rule, choosing in ``rule_share`` of the environments).
 
     Raises:
-        ConfigError: ``"demonstrator"`` for a task that offers none, or an unknown choice.
+        ConfigError: ``"demonstrator"`` or ``"rule"`` for a task that offers none, a share outside [0, 1], or an
+            unknown choice.
     """
-    if warmup not in ("uniform", "demonstrator", "agents"):
-        raise ConfigError(f"--collector.warmup must be 'uniform', 'demonstrator' or 'agents', got {warmup!r}")
+    if warmup not in ("uniform", "demonstrator", "agents", "rule"):
+        raise ConfigError(f"--collector.warmup must be 'uniform', 'demonstrator', 'agents' or 'rule', got {warmup!r}")
     if warmup == "demonstrator" and task.demonstrator is None:
         raise ConfigError(f"task {task.name!r} offers no demonstrator: use --collector.warmup uniform")
-    policy = task.demonstrator.make(env) if warmup == "demonstrator" else None
-    return {"warmup_policy": policy, "warmup_agents": warmup == "agents"}
+    if warmup == "rule" and task.evaluator_rule is None:
+        raise ConfigError(f"task {task.name!r} offers no Evaluator rule: use --collector.warmup agents")
+    if not 0.0 <= rule_share <= 1.0:
+        raise ConfigError(f"--collector.warmup-rule-share must lie in [0, 1], got {rule_share}")
+    keywords = {"warmup_policy": task.demonstrator.make(env) if warmup == "demonstrator" else None,
+                "warmup_agents": warmup in ("agents", "rule")}
+    if warmup == "rule":
+        keywords.update(warmup_evaluator=task.evaluator_rule.make(env), warmup_evaluator_share=rule_share)
+    return keywords
 
 
 def repository_runs(recipe_file: str, root: str | None) -> Path:

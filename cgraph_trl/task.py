@@ -142,6 +142,10 @@ class GraphTask:
         demonstrator: A scripted policy of the whole task (``make(env)`` writing ``"action"`` from the env's
             outputs, e.g. a hand-written grasp and turn) whose transitions fill the buffers during the warm-up
             (``--collector.warmup demonstrator``); None: the task offers none.
+        evaluator_rule: A hand-set rule in the Evaluators' place (``make(env)`` writing the Evaluator's keys
+            ``("evaluator", "probs" | "slot" | "goal" | "log_prob")`` from ``"node"`` and the observation), whose
+            choices the warm-up plays in a share of the environments (``--collector.warmup rule``: Evaluator
+            demonstrations); None: the task offers none.
         goal_classes: Splits evaluation episodes by their goal: ``observation at reset [E, obs_dim] -> {class: bool
             mask [E]}`` (success is reported per class).
         showcase_classes: Goal classes whose solved episodes are worth recording (the hard ones); the recipes
@@ -174,6 +178,7 @@ class GraphTask:
     internal_agents: Mapping[str, AgentOffer] = dataclasses.field(default_factory=dict)
     external_agents: Mapping[str, AgentOffer] = dataclasses.field(default_factory=dict)
     demonstrator: AgentOffer | None = None
+    evaluator_rule: AgentOffer | None = None
     goal_classes: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None
     showcase_classes: tuple[str, ...] = ()
     episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None

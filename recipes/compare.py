@@ -19,6 +19,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-turn-categorical-clipped`` | categorical, ``--env.options clip_angle_reward=true`` | that env option |
 | ``graph-turn-categorical-smdp`` | categorical, ``--option-discount smdp`` | ``turn`` |
 | ``graph-turn-categorical-twin-mean`` | categorical, ``--optim.evaluator-target-twins mean`` | ``turn`` |
+| ``graph-turn-categorical-rule-warmup`` | categorical, ``--collector.warmup rule`` (rule in half the envs) | a rule |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -85,6 +86,8 @@ class Method:
     env option the task must have"""
     demonstrator: bool = False
     """the warm-up plays the task's demonstrator (the task must offer one)"""
+    evaluator_rule: bool = False
+    """the warm-up's Evaluator choices are partly the task's Evaluator rule's (the task must offer one)"""
 
     @property
     def recipe(self) -> str:
@@ -132,6 +135,12 @@ METHODS = {
         "recipes/train_graph.py",
         (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-target-twins", "mean"),
         "graph + scripted turn (categorical Evaluators, twin-mean target)", "graph", ("internal", "turn")),
+    "graph-turn-categorical-rule-warmup": Method(
+        "recipes/train_graph.py",
+        ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", "--collector.warmup", "rule",
+         "--collector.warmup-frames", str(DEMO_FRAMES), "--evaluator", "categorical"),
+        "graph + scripted turn (categorical Evaluators, rule warm-up)", "graph", ("internal", "turn"),
+        evaluator_rule=True),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -141,7 +150,8 @@ METHODS = {
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
                      "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
                      "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
-                     "graph-turn-categorical-twin-mean", "sac-sb3-defaults-demo", "graph-expert-demo"]
+                     "graph-turn-categorical-twin-mean", "graph-turn-categorical-rule-warmup", "sac-sb3-defaults-demo",
+                     "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a
@@ -187,6 +197,8 @@ def available_methods(task) -> dict[str, str | None]:
                 reason = f"task {task.name!r} has no Gymnasium face (GraphTask.gym_id)"
         if reason is None and method.demonstrator and getattr(task, "demonstrator", None) is None:
             reason = f"task {task.name!r} offers no demonstrator (GraphTask.demonstrator)"
+        if reason is None and method.evaluator_rule and getattr(task, "evaluator_rule", None) is None:
+            reason = f"task {task.name!r} offers no Evaluator rule (GraphTask.evaluator_rule)"
         why[name] = reason
     return why
 

@@ -71,11 +71,11 @@ from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
     expert_table,
     squeeze_action,
 )
+from cgraph_envs.rod_manipulator.graph_task import make_evaluator_rule  # noqa: E402
 from cgraph_envs.rod_manipulator.scripted import (  # noqa: E402
     BASE,
     LIFT,
     GraspAndTurn,
-    ReconfigureOnce,
     fit_tip_map,
     turn_action,
 )
@@ -346,7 +346,7 @@ def measure_turn_rule(config: Config) -> dict:
     for release in config.turn_rule_releases:
         base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
         graph = ConfigurationGraph(task.neighbours, identifier_dim=1, names=task.node_names)
-        rule = ReconfigureOnce(graph.neighbour_index, graph.neighbour_mask, release)
+        rule = make_evaluator_rule(base, release=release)  # the task's rule (its warm-up offer) at this release
         controller = HierarchicalController(graph, task.selectors["contact"](base), rule,
                                             [task.internal_agents["turn"].make(base)] * graph.num_nodes,
                                             [task.external_agents["expert"].make(base)] * graph.num_nodes,

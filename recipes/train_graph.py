@@ -215,7 +215,8 @@ def main(config: Config) -> dict:
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,
                                         [external] * graph.num_nodes, action_spec=env.action_spec,
-                                        **make_warmup(task, config.collector.warmup, env))
+                                        **make_warmup(task, config.collector.warmup, env,
+                                                       rule_share=config.collector.warmup_rule_share))
     controller.to(device)
     router = TransitionRouter(graph, config.env.num_envs, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,

@@ -11,7 +11,10 @@ import torch
 from cgraph_envs import TASKS, make_task
 from tensordict import TensorDict
 
+from cgraph_trl.errors import ConfigError
+from cgraph_trl.experiment import make_warmup
 from cgraph_trl.task import (
+    AgentOffer,
     GraphTask,
     HeldSignExploration,
     UniformExploration,
@@ -68,6 +71,22 @@ def test_task_validation_and_choices():
         check_agent_choice(task, "internal", "qp")
     with pytest.raises(ValueError, match=r"no Selector 'oracle'; choose from \['rule', 'learned'\]"):
         check_selector_choice(task, "oracle")
+
+
+def test_the_warmup_choices_need_what_the_task_offers():
+    """--collector.warmup: "rule" needs the task's Evaluator rule and a share in [0, 1], "demonstrator" its
+    demonstrator; "rule" hands the controller the rule, its share and agents that act; an unknown choice is named."""
+    for warmup, message in (("rule", "offers no Evaluator rule"), ("demonstrator", "offers no demonstrator"),
+                            ("scripted", "must be 'uniform', 'demonstrator', 'agents' or 'rule', got 'scripted'")):
+        with pytest.raises(ConfigError, match=message):
+            make_warmup(_task(), warmup, env=None)
+    rule = object()  # make_warmup builds the offer for the env and hands it on unchanged
+    task = _task(evaluator_rule=AgentOffer(make=lambda env: rule))
+    assert make_warmup(task, "rule", env=None, rule_share=0.25) == {
+        "warmup_policy": None, "warmup_agents": True, "warmup_evaluator": rule, "warmup_evaluator_share": 0.25}
+    assert make_warmup(task, "agents", env=None) == {"warmup_policy": None, "warmup_agents": True}
+    with pytest.raises(ConfigError, match=r"--collector.warmup-rule-share must lie in \[0, 1\], got -0.1"):
+        make_warmup(task, "rule", env=None, rule_share=-0.1)
 
 
 def test_held_sign_exploration_holds_then_draws_uniform():

@@ -83,14 +83,21 @@ class HierarchicalController(TensorDictModuleBase):
             and only the Evaluator is random: its random choices then cause the moves that follow, and the trainer
             stores its transitions (an exploration phase for the Evaluators of non-learned agents). Excludes
             ``warmup_policy``.
+        warmup_evaluator: a tensordict module writing the Evaluator's keys (a task's hand-set rule) that makes the
+            random phase's choices in the first ``warmup_evaluator_share`` of the environments (by index; the others
+            keep the random Evaluator): Evaluator demonstrations. The agents act as with ``warmup_agents``, which it
+            implies, so the trainer stores the rule's transitions. Excludes ``warmup_policy``.
+        warmup_evaluator_share: the share of the environments, in [0, 1], whose warm-up choices the
+            ``warmup_evaluator`` makes (rounded to whole environments).
 
     Sampling follows torchrl's ``set_exploration_type``: ``RANDOM`` (the collector's default) samples, any other type
     (or none set) is deterministic and passes the type on to the Selector, Evaluator and agents.
 
     Attributes:
         random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the Evaluator is replaced by
-            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots and every action is uniform, or the
-            ``warmup_policy``'s, or (``warmup_agents``) the agents' (docs/method.md#control-loop).
+            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots (or, in its share of the environments, by the
+            ``warmup_evaluator``) and every action is uniform, or the ``warmup_policy``'s, or (``warmup_agents``) the
+            agents' (docs/method.md#control-loop).
         track_counters: whether calls update the logging counters (the trainer turns it off for evaluation).
 
     Example:
@@ -112,10 +119,16 @@ class HierarchicalController(TensorDictModuleBase):
         option_lengths: Sequence[int] | None = None,
         warmup_policy: nn.Module | None = None,
         warmup_agents: bool = False,
+        warmup_evaluator: nn.Module | None = None,
+        warmup_evaluator_share: float = 1.0,
     ) -> None:
         super().__init__()
+        warmup_agents = warmup_agents or warmup_evaluator is not None
         if warmup_agents and warmup_policy is not None:
-            raise ValueError("warmup_agents (the agents act in the random phase) excludes a warmup_policy")
+            raise ValueError("warmup_agents (the agents act in the random phase, as a warmup_evaluator's choices "
+                             "need) excludes a warmup_policy")
+        if not 0.0 <= warmup_evaluator_share <= 1.0:
+            raise ValueError(f"warmup_evaluator_share must lie in [0, 1], got {warmup_evaluator_share}")
         neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long)
         neighbour_mask = torch.as_tensor(graph.neighbour_mask, dtype=torch.bool)
         num_nodes, max_degree = neighbour_index.shape
@@ -159,8 +172,10 @@ class HierarchicalController(TensorDictModuleBase):
         self.track_counters = True
         self.warmup_policy = warmup_policy
         self.warmup_agents = bool(warmup_agents)
+        self.warmup_evaluator = warmup_evaluator
+        self.warmup_evaluator_share = float(warmup_evaluator_share)
         modules = (selector, *([] if evaluator is None else [evaluator]), *self.agents,
-                   *([] if warmup_policy is None else [warmup_policy]))
+                   *(module for module in (warmup_policy, warmup_evaluator) if module is not None))
         agent_in_keys = {key for module in modules for key in getattr(module, "in_keys", [])}
         carried_next = (key for key in self._own_out_keys() if key[0] == "next")
         produced = {"node", "node_probs", "action", *_EVALUATOR_KEYS, *carried_next}
@@ -290,6 +305,18 @@ class HierarchicalController(TensorDictModuleBase):
         return {"probs": probs, "slot": slot, "goal": self.neighbour_index[node, slot],
                 "log_prob": torch.zeros(node.shape, device=node.device)}
 
+    def _warmup_choice(self, td: TensorDictBase, node: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The random phase's Evaluator: the ``warmup_evaluator``'s choice in the first ``warmup_evaluator_share``
+        of the environments, the random one (:meth:`_random_evaluator`) in the others."""
+        random = self._random_evaluator(node)
+        if self.warmup_evaluator is None:
+            return random
+        ruled = self.warmup_evaluator(td.select(*self.warmup_evaluator.in_keys, strict=False))
+        by_rule = torch.arange(node.shape[0], device=node.device) < round(self.warmup_evaluator_share * node.shape[0])
+        return {name: torch.where(by_rule.view(-1, *[1] * (value.dim() - 1)),
+                                  ruled.get(("evaluator", name)).to(value.dtype), value)
+                for name, value in random.items()}
+
     def _act(self, groups, masks, td: TensorDictBase, node: torch.Tensor, action: torch.Tensor,
              where: torch.Tensor) -> torch.Tensor:
         """Runs each distinct agent module on the whole batch and keeps its action where ``node`` (the env's node, or
@@ -347,7 +374,7 @@ class HierarchicalController(TensorDictModuleBase):
         if self.evaluator is None:
             choice = self._staying_evaluator(node)
         elif random_phase:
-            choice = self._random_evaluator(node)
+            choice = self._warmup_choice(td, node)
         else:
             self.evaluator(td)
             choice = {name: td.get(("evaluator", name)) for name in ("probs", "slot", "goal", "log_prob")}

@@ -15,12 +15,13 @@ from typing import Literal
 
 import torch
 
+from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.expert import ExpertTrajectoryAgent
 from cgraph_trl.modules.selector import LabelSelector
 from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
-from .scripted import make_demonstrator, make_turn_agent
+from .scripted import ReconfigureOnce, make_demonstrator, make_turn_agent
 from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, fingers_lifted
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
@@ -79,6 +80,19 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
 def contact_selector(env) -> LabelSelector:
     """The contact-configuration node computed from the simulated finger-bar contacts."""
     return LabelSelector("contact", num_nodes=len(NEIGHBOURS))
+
+
+RULE_RELEASE = 150.0
+"""tot_ang [deg] from which the Evaluator rule reconfigures a turned grasp (with ``--internal turn`` it solved 0.80
+of the 50 evaluation episodes at 130 and at 150 degrees, 0.70 at 170; docs/results.md)."""
+
+
+def make_evaluator_rule(env, *, release: float = RULE_RELEASE) -> ReconfigureOnce:
+    """The hand-set Evaluator rule (approach from node 0, one reconfiguration past ``release`` toward goals beyond
+    one grasp), for the warm-up's Evaluator demonstrations (``--collector.warmup rule``) and as the reference a
+    learned Evaluator is measured against."""
+    graph = ConfigurationGraph(NEIGHBOURS, identifier_dim=1)
+    return ReconfigureOnce(graph.neighbour_index, graph.neighbour_mask, release).to(env.device)
 
 
 def make_expert_agent(env) -> ExpertTrajectoryAgent:
@@ -199,6 +213,8 @@ def make_task() -> GraphTask:
                                               description="the reference's expert reconfiguration trajectories")},
         demonstrator=AgentOffer(make=make_demonstrator, description="scripted squeeze grasp and turn, with one "
                                 "reconfiguration by the expert option toward goals beyond one grasp"),
+        evaluator_rule=AgentOffer(make=make_evaluator_rule, description="approach from no contact, one "
+                                  "reconfiguration past 150 degrees toward goals beyond one grasp"),
         goal_classes=goal_classes,
         showcase_classes=("270-360",),
         episode_metrics=episode_metrics,

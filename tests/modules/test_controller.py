@@ -264,6 +264,32 @@ def test_warmup_agents_keeps_the_agents_actions_with_a_random_evaluator():
         _controller(warmup_agents=True, warmup_policy=_constant_agent(0.3))
 
 
+def test_a_warmup_evaluator_chooses_in_its_share_of_the_environments_and_the_agents_act():
+    """A warm-up Evaluator (a rule: stay in node 0) makes the random phase's choices in the first quarter of the
+    environments, by index; the rest keep the random Evaluator (about half start the option to node 1); the agents
+    act in both, and outside the random phase the learned Evaluator chooses again."""
+    torch.manual_seed(0)
+    n = 2000
+    controller = _controller(warmup_evaluator=_evaluator_from_observation(), warmup_evaluator_share=0.25)
+    assert controller.warmup_agents  # implied: the trainer stores the rule's transitions
+    controller.random_phase = True
+    td = _batch([0] * n, [0] * n, active=[False] * n, start=[0] * n, option_goal=[0] * n, steps=[0] * n)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = controller(td.clone())
+    started = out["option", "active"]
+    assert not started[: n // 4].any() and (out["evaluator", "slot"][: n // 4] == 0).all()
+    assert 0.45 < started[n // 4:].float().mean().item() < 0.55
+    torch.testing.assert_close(out["action"].squeeze(-1), torch.where(started, 0.1, -0.5))
+    controller.random_phase = False
+    td["observation"][:, 1] = 1.0  # the learned Evaluator (this test's: the goal in the observation) moves to 1
+    with set_exploration_type(ExplorationType.RANDOM):
+        assert controller(td.clone())["option", "active"].all()
+    with pytest.raises(ValueError, match="excludes a warmup_policy"):
+        _controller(warmup_evaluator=_evaluator_from_observation(), warmup_policy=_constant_agent(0.3))
+    with pytest.raises(ValueError, match=r"warmup_evaluator_share must lie in \[0, 1\], got 1.5"):
+        _controller(warmup_evaluator=_evaluator_from_observation(), warmup_evaluator_share=1.5)
+
+
 def test_primer_declares_option_keys_and_spec_covers_every_output():
     """make_primer holds the five option keys; the collector spec lists every key the controller writes."""
     controller = _controller()

@@ -172,6 +172,7 @@ def test_method_availability_follows_the_task_offers():
         name = "fake"
         internal_agents: dict = {}
         demonstrator = None
+        evaluator_rule = None
         external_agents = {"expert": None}
         env_options = None
         gym_id = None
@@ -188,6 +189,10 @@ def test_method_availability_follows_the_task_offers():
     Task.demonstrator = object()
     why = compare.available_methods(Task)
     assert why["sac-sb3-defaults-demo"] is None and why["graph-expert-demo"] is None
+    Task.internal_agents = {"turn": None}
+    assert "offers no Evaluator rule" in compare.available_methods(Task)["graph-turn-categorical-rule-warmup"]
+    Task.evaluator_rule = object()
+    assert compare.available_methods(Task)["graph-turn-categorical-rule-warmup"] is None
     assert compare.default_methods(Task) == ["sac", "graph", "graph-expert"]
     caps = compare.default_frames(Task)
     assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000
