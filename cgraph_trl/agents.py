@@ -67,12 +67,16 @@ class EvaluatorSettings:
             collect none, values staying ever higher as alpha rises, and alpha rises without bound.
         target_twins: Categorical only: how the twin target critics combine in the bootstrap, "min" (clipped
             double Q) or "mean" (``cgraph_trl.objectives.sac.TARGET_TWINS``).
+        critic_loss: Categorical only: "mse" or "huber" (``cgraph_trl.objectives.sac.CRITIC_LOSSES``).
+        huber_delta: The Huber loss's delta, with ``critic_loss="huber"``.
     """
 
     policy: Literal["reference", "categorical"] = "reference"
     entropy_fraction: float = 0.5
     backup_entropy: bool = False
     target_twins: Literal["min", "mean"] = "min"
+    critic_loss: Literal["mse", "huber"] = "mse"
+    huber_delta: float = 1.0
 
     def __post_init__(self) -> None:
         if self.policy not in ("reference", "categorical"):
@@ -80,6 +84,9 @@ class EvaluatorSettings:
         if self.policy == "reference" and self.target_twins != "min":
             raise ValueError(f"EvaluatorSettings.target_twins={self.target_twins!r} needs policy='categorical' (the "
                              "reference Evaluator keeps SAC's clipped double Q)")
+        if self.policy == "reference" and self.critic_loss != "mse":
+            raise ValueError(f"EvaluatorSettings.critic_loss={self.critic_loss!r} needs policy='categorical' (the "
+                             "reference Evaluator keeps SAC's squared error)")
 
 
 @dataclasses.dataclass
@@ -168,7 +175,8 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
         critic = StackedCategoricalEvaluatorCritic(graph, obs_dim, **net)
         policy = EvaluatorPolicy(actor)
         loss_class = StackedCategoricalSACLoss
-        loss_options = {"backup_entropy": evaluator.backup_entropy, "target_twins": evaluator.target_twins}
+        loss_options = {"backup_entropy": evaluator.backup_entropy, "target_twins": evaluator.target_twins,
+                        "critic_loss": evaluator.critic_loss, "huber_delta": evaluator.huber_delta}
     else:
         raise ValueError(f"unknown agent kind {name!r}: expected one of {AGENT_KIND_NAMES}")
     # A graph without edges (the SAC baseline, stacked runs) has no boundary to bootstrap across.

@@ -103,6 +103,13 @@ class OptimConfig:
     evaluator_target_twins: Literal["min", "mean"] = "min"
     """with categorical Evaluators: the twin target critics' minimum (clipped double Q) or mean in the critics' target
     (docs/method.md#decision-11-twin-mean-target)"""
+    evaluator_critic_loss: Literal["mse", "huber"] = "mse"
+    """with categorical Evaluators: the critics' squared error or Huber loss
+    (docs/method.md#decision-13-huber-critic-loss)"""
+    evaluator_huber_delta: float = 1.0
+    """with --optim.evaluator-critic-loss huber: the Huber loss's delta"""
+    evaluator_critic_lr: float | None = None
+    """Adam learning rate of the Evaluators' critics (None: --optim.lr)"""
     gamma: float = 0.99
     """discount"""
     tau: float = 0.005

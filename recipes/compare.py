@@ -20,6 +20,8 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-turn-categorical-smdp`` | categorical, ``--option-discount smdp`` | ``turn`` |
 | ``graph-turn-categorical-twin-mean`` | categorical, ``--optim.evaluator-target-twins mean`` | ``turn`` |
 | ``graph-turn-categorical-rule-warmup`` | categorical, ``--collector.warmup rule`` (rule in half the envs) | a rule |
+| ``graph-turn-categorical-rule-warmup-huber`` | that, ``--optim.evaluator-critic-loss huber`` | a rule |
+| ``graph-turn-categorical-rule-warmup-slow-critic`` | that, ``--optim.evaluator-critic-lr 3e-5`` | a rule |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -106,6 +108,9 @@ EXPLORE_FLAGS = ("--collector.warmup", "agents", "--collector.warmup-frames", st
 """The same warm-up length played by the agents with a random Evaluator, whose transitions are stored."""
 TURN_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", *EXPLORE_FLAGS)
 """The learned Evaluators over the task's scripted turn and expert options."""
+RULE_WARMUP_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", "--evaluator",
+                     "categorical", "--collector.warmup", "rule", "--collector.warmup-frames", str(DEMO_FRAMES))
+"""``graph-turn-categorical`` with the task's Evaluator rule choosing in half the warm-up's environments."""
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
     "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
@@ -136,10 +141,15 @@ METHODS = {
         (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-target-twins", "mean"),
         "graph + scripted turn (categorical Evaluators, twin-mean target)", "graph", ("internal", "turn")),
     "graph-turn-categorical-rule-warmup": Method(
-        "recipes/train_graph.py",
-        ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", "--collector.warmup", "rule",
-         "--collector.warmup-frames", str(DEMO_FRAMES), "--evaluator", "categorical"),
-        "graph + scripted turn (categorical Evaluators, rule warm-up)", "graph", ("internal", "turn"),
+        "recipes/train_graph.py", RULE_WARMUP_FLAGS, "graph + scripted turn (categorical Evaluators, rule warm-up)",
+        "graph", ("internal", "turn"), evaluator_rule=True),
+    "graph-turn-categorical-rule-warmup-huber": Method(
+        "recipes/train_graph.py", (*RULE_WARMUP_FLAGS, "--optim.evaluator-critic-loss", "huber"),
+        "graph + scripted turn (categorical Evaluators, rule warm-up, Huber critics)", "graph", ("internal", "turn"),
+        evaluator_rule=True),
+    "graph-turn-categorical-rule-warmup-slow-critic": Method(
+        "recipes/train_graph.py", (*RULE_WARMUP_FLAGS, "--optim.evaluator-critic-lr", "3e-5"),
+        "graph + scripted turn (categorical Evaluators, rule warm-up, critic lr 3e-5)", "graph", ("internal", "turn"),
         evaluator_rule=True),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
@@ -150,8 +160,9 @@ METHODS = {
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
                      "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
                      "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
-                     "graph-turn-categorical-twin-mean", "graph-turn-categorical-rule-warmup", "sac-sb3-defaults-demo",
-                     "graph-expert-demo"]
+                     "graph-turn-categorical-twin-mean", "graph-turn-categorical-rule-warmup",
+                     "graph-turn-categorical-rule-warmup-huber", "graph-turn-categorical-rule-warmup-slow-critic",
+                     "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

@@ -128,6 +128,13 @@ def resolve(config: Config, task: GraphTask) -> Config:
     if config.optim.evaluator_target_twins != "min" and config.evaluator != "categorical":
         raise ConfigError(f"--optim.evaluator-target-twins {config.optim.evaluator_target_twins} needs --evaluator "
                           "categorical (the reference Evaluator keeps SAC's clipped double Q)")
+    if config.optim.evaluator_critic_loss != "mse" and config.evaluator != "categorical":
+        raise ConfigError(f"--optim.evaluator-critic-loss {config.optim.evaluator_critic_loss} needs --evaluator "
+                          "categorical (the reference Evaluator keeps SAC's squared error)")
+    if not config.optim.evaluator_huber_delta > 0:
+        raise ConfigError(f"--optim.evaluator-huber-delta must be > 0, got {config.optim.evaluator_huber_delta}")
+    if config.optim.evaluator_critic_lr is not None and not config.optim.evaluator_critic_lr > 0:
+        raise ConfigError(f"--optim.evaluator-critic-lr must be > 0, got {config.optim.evaluator_critic_lr}")
     if not 0.0 <= config.optim.evaluator_entropy_fraction < 1.0:
         raise ConfigError(f"optim.evaluator_entropy_fraction must lie in [0, 1) (a fraction of log |N_i|), got "
                           f"{config.optim.evaluator_entropy_fraction}")
@@ -137,7 +144,8 @@ def resolve(config: Config, task: GraphTask) -> Config:
 def evaluator_settings(config: Config) -> EvaluatorSettings:
     """The Evaluator kind's policy and loss options from the config (also how inspect_critics.py rebuilds them)."""
     return EvaluatorSettings(config.evaluator, config.optim.evaluator_entropy_fraction,
-                             config.optim.evaluator_backup_entropy, config.optim.evaluator_target_twins)
+                             config.optim.evaluator_backup_entropy, config.optim.evaluator_target_twins,
+                             config.optim.evaluator_critic_loss, config.optim.evaluator_huber_delta)
 
 
 def make_selector(config: Config, task: GraphTask, graph: ConfigurationGraph, env, obs_dim: int,
@@ -206,8 +214,9 @@ def main(config: Config) -> dict:
     learned = [name for name in ("external", "internal") if getattr(config, name) == "sac"] + ["evaluator"]
     kinds, policies = {}, {}
     for name in learned:  # in this order: the networks' initial draws follow it
-        kind_settings = dataclasses.replace(settings, alpha_lr=config.optim.evaluator_alpha_lr) \
-            if name == "evaluator" else settings
+        kind_settings = dataclasses.replace(
+            settings, alpha_lr=config.optim.evaluator_alpha_lr,
+            critic_lr=config.optim.evaluator_critic_lr or settings.critic_lr) if name == "evaluator" else settings
         kinds[name], policies[name] = make_sac_agent_kind(
             name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
             evaluator=evaluator_settings(config), device=device)

@@ -22,6 +22,7 @@ from cgraph_trl.modules.stacked import gather_stacks
 
 __all__ = [
     "BOOTSTRAP_PATHS",
+    "CRITIC_LOSSES",
     "StackedAdam",
     "StackedCategoricalSACLoss",
     "StackedSACLoss",
@@ -34,6 +35,12 @@ TARGET_TWINS = ("min", "mean")
 """How the twin target critics combine in the bootstrap. "min": clipped double Q (SAC's, the reference's), a
 pessimism of |Qbar_1 - Qbar_2| / 2 per bootstrap that compounds along the discounted horizon, so it is largest where
 the twins disagree most; "mean": their average, without that term (docs/method.md#decision-11-twin-mean-target)."""
+
+CRITIC_LOSSES = ("mse", "huber")
+"""How the critics fit their target y. "mse": (Q - y)^2 (SAC's, the reference's); "huber": 2 Huber_delta(Q - y), the
+same below ``huber_delta`` and 2 delta |Q - y| - delta^2 above it, so a sample's pull on the critic is bounded: a
+few huge errors (heavy-tailed rewards, a target that has run away) cannot dominate the fit (DQN's error clipping;
+docs/method.md#decision-13-huber-critic-loss)."""
 
 BOOTSTRAP_PATHS = ("auto", "dense", "sparse")
 """How the neighbour-bootstrapped target is computed. "dense": every stack on all K B next states, then a gather
@@ -77,6 +84,8 @@ class StackedSACLoss(nn.Module):
             entropy only regularises the actor (docs/method.md#decision-10-categorical-evaluator).
         target_twins: One of :data:`TARGET_TWINS`: how the twin target critics combine in the bootstrap (written
             min_m above; the actor loss keeps the minimum of the online critics either way).
+        critic_loss: One of :data:`CRITIC_LOSSES` (written MSE below).
+        huber_delta: The Huber loss's delta (> 0), used with ``critic_loss="huber"``.
 
     Example:
         >>> from cgraph_trl.modules.sac import StackedTanhGaussianActor
@@ -125,12 +134,18 @@ class StackedSACLoss(nn.Module):
         alpha_init: float = 1.0,
         backup_entropy: bool = True,
         target_twins: str = "min",
+        critic_loss: str = "mse",
+        huber_delta: float = 1.0,
     ) -> None:
         super().__init__()
         if bootstrap not in BOOTSTRAP_PATHS:
             raise ValueError(f"bootstrap must be one of {BOOTSTRAP_PATHS}, got {bootstrap!r}.")
         if target_twins not in TARGET_TWINS:
             raise ValueError(f"target_twins must be one of {TARGET_TWINS}, got {target_twins!r}.")
+        if critic_loss not in CRITIC_LOSSES:
+            raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {critic_loss!r}.")
+        if not huber_delta > 0:
+            raise ValueError(f"huber_delta must be > 0, got {huber_delta}.")
         if critic.num_stacks != actor.num_stacks or critic.action_dim != actor.action_dim:
             raise ValueError(
                 f"critic ({critic.num_stacks} stacks, action_dim {critic.action_dim}) does not match actor "
@@ -149,6 +164,7 @@ class StackedSACLoss(nn.Module):
         self.bootstrap = bootstrap
         self.backup_entropy = backup_entropy
         self.target_twins = target_twins
+        self.critic_loss, self.huber_delta = critic_loss, float(huber_delta)
         if isinstance(target_entropy, str):
             if target_entropy != "auto":
                 raise ValueError(f"target_entropy must be a number, a tensor or 'auto', got {target_entropy!r}.")
@@ -257,11 +273,17 @@ class StackedSACLoss(nn.Module):
         return reward + discount * not_done * self.next_value(batch)
 
     def qvalue_loss(self, batch: TensorDictBase, ready: torch.Tensor | None = None) -> torch.Tensor:
-        """Per-agent critic loss MSE(Q_1, y) + MSE(Q_2, y), shape [K] (zero where not ready)."""
+        """Per-agent critic loss MSE(Q_1, y) + MSE(Q_2, y) (or the Huber form, ``critic_loss``), shape [K] (zero where
+        not ready)."""
         self._check_batch(batch)
         target = self.target_value(batch)
         q_value = self.critic(batch.get(self.tensor_keys.observation), batch.get(self.tensor_keys.action))
-        loss = (q_value - target).pow(2).mean(dim=-1).sum(dim=0)
+        if self.critic_loss == "huber":
+            error = torch.nn.functional.huber_loss(q_value, target.expand_as(q_value), reduction="none",
+                                                   delta=self.huber_delta) * 2.0
+        else:
+            error = (q_value - target).pow(2)
+        loss = error.mean(dim=-1).sum(dim=0)
         return torch.where(self.ready_mask(ready, loss), loss, torch.zeros_like(loss))
 
     def actor_losses(

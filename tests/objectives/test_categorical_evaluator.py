@@ -167,6 +167,11 @@ def test_wrong_networks_and_options_are_refused():
         make_sac_agent_kind("evaluator", graph, obs_dim=OBS, action_dim=1, evaluator=EvaluatorSettings("gaussian"))
     with pytest.raises(ValueError, match="needs policy='categorical'"):
         EvaluatorSettings("reference", target_twins="mean")
+    with pytest.raises(ValueError, match="critic_loss='huber' needs policy='categorical'"):
+        EvaluatorSettings("reference", critic_loss="huber")
+    kind, _ = make_sac_agent_kind("evaluator", graph, obs_dim=OBS, action_dim=1,
+                                  evaluator=EvaluatorSettings("categorical", critic_loss="huber", huber_delta=2.5))
+    assert (kind.updater.loss.critic_loss, kind.updater.loss.huber_delta) == ("huber", 2.5)
     with pytest.raises(ValueError, match="target_twins must be one of"):
         StackedCategoricalSACLoss(StackedCategoricalEvaluatorActor(graph, OBS, num_cells=8),
                                   StackedCategoricalEvaluatorCritic(graph, OBS, num_cells=8), target_twins="max")

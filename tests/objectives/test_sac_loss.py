@@ -463,6 +463,33 @@ def test_soft_update_and_bad_inputs():
 
 
 
+def test_huber_critic_loss_is_the_squared_error_below_delta_and_linear_above():
+    """critic_loss="huber": per agent, the mean over the batch of 2 Huber_delta(Q_m - y) summed over the twins, from
+    the same target y as the squared error (recomputed here by hand on the loss's own target_value); a delta of
+    infinity gives the squared error exactly; bad settings are refused."""
+    torch.manual_seed(0)
+    mse, huber = make_loss(2, gamma=0.9), make_loss(2, gamma=0.9, critic_loss="huber", huber_delta=0.3)
+    huber.load_state_dict(mse.state_dict())
+    batch = make_batch(2, 64)
+    torch.manual_seed(1)
+    target = huber.target_value(batch)  # the actor's draw of a' is the only randomness in it
+    q_value = huber.critic(batch["observation"], batch["action"])
+    error = (q_value - target).abs()
+    assert bool((error < 0.3).any()) and bool((error > 0.3).any())  # both branches are exercised
+    expected = torch.where(error < 0.3, error.pow(2), 2 * 0.3 * error - 0.3**2).mean(-1).sum(0)
+    torch.manual_seed(1)
+    torch.testing.assert_close(huber.qvalue_loss(batch), expected, atol=1e-6, rtol=1e-6)
+    torch.manual_seed(1)
+    squared = mse.qvalue_loss(batch)
+    huber.huber_delta = float("inf")
+    torch.manual_seed(1)
+    torch.testing.assert_close(huber.qvalue_loss(batch), squared, atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"critic_loss must be one of \('mse', 'huber'\), got 'l1'"):
+        make_loss(critic_loss="l1")
+    with pytest.raises(ValueError, match="huber_delta must be > 0, got 0"):
+        make_loss(critic_loss="huber", huber_delta=0)
+
+
 def test_stacks_learn_their_own_bandit_optimum(single_thread):
     """1-step bandit, reward -(a - a*_k)^2 with a different a*_k per stack: each tanh(mu_k) reaches a*_k (0.05)."""
     torch.manual_seed(0)
