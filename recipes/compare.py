@@ -19,6 +19,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-turn-categorical-clipped`` | categorical, ``--env.options clip_angle_reward=true`` | that env option |
 | ``graph-turn-categorical-smdp`` | categorical, ``--option-discount smdp`` | ``turn`` |
 | ``graph-turn-categorical-twin-mean`` | categorical, ``--optim.evaluator-target-twins mean`` | ``turn`` |
+| ``graph-turn-categorical-huber`` | categorical, ``--optim.evaluator-critic-loss huber`` | ``turn`` |
 | ``graph-turn-categorical-rule-warmup`` | categorical, ``--collector.warmup rule`` (rule in half the envs) | a rule |
 | ``graph-turn-categorical-rule-warmup-huber`` | that, ``--optim.evaluator-critic-loss huber`` | a rule |
 | ``graph-turn-categorical-rule-warmup-slow-critic`` | that, ``--optim.evaluator-critic-lr 3e-5`` | a rule |
@@ -140,6 +141,9 @@ METHODS = {
         "recipes/train_graph.py",
         (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-target-twins", "mean"),
         "graph + scripted turn (categorical Evaluators, twin-mean target)", "graph", ("internal", "turn")),
+    "graph-turn-categorical-huber": Method(
+        "recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-critic-loss", "huber"),
+        "graph + scripted turn (categorical Evaluators, Huber critics)", "graph", ("internal", "turn")),
     "graph-turn-categorical-rule-warmup": Method(
         "recipes/train_graph.py", RULE_WARMUP_FLAGS, "graph + scripted turn (categorical Evaluators, rule warm-up)",
         "graph", ("internal", "turn"), evaluator_rule=True),
@@ -160,7 +164,8 @@ METHODS = {
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
                      "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
                      "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
-                     "graph-turn-categorical-twin-mean", "graph-turn-categorical-rule-warmup",
+                     "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
+                     "graph-turn-categorical-rule-warmup",
                      "graph-turn-categorical-rule-warmup-huber", "graph-turn-categorical-rule-warmup-slow-critic",
                      "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
