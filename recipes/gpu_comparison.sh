@@ -81,10 +81,10 @@ launch)
     if chosen rod_demo; then  # RodManipulator with the demonstrator's warm-up: SAC (SB3 defaults, five stacked seeds)
         start rod_demo python recipes/compare.py run --methods sac-sb3-defaults-demo --stack 5 --jobs 1 "${rod[@]}"
     fi
-    if chosen rod_turn; then  # RodManipulator, the Evaluators alone over the scripted turn (reference, categorical
-        # with the clipped double-Q target and with the twin-mean one)
+    if chosen rod_turn; then  # RodManipulator, the Evaluators alone over the scripted turn (reference, categorical,
+        # categorical with the rule warm-up and the Huber critics, and that without the warm-up)
         start rod_turn python recipes/compare.py run --methods graph-turn graph-turn-categorical \
-            graph-turn-categorical-twin-mean --jobs 15 "${rod[@]}"
+            graph-turn-categorical-rule-warmup-huber graph-turn-categorical-huber --jobs 16 "${rod[@]}"
     fi
     ;;
 tests)

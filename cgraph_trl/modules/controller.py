@@ -88,7 +88,7 @@ class HierarchicalController(TensorDictModuleBase):
             keep the random Evaluator): Evaluator demonstrations. The agents act as with ``warmup_agents``, which it
             implies, so the trainer stores the rule's transitions. Excludes ``warmup_policy``.
         warmup_evaluator_share: the share of the environments, in [0, 1], whose warm-up choices the
-            ``warmup_evaluator`` makes (rounded to whole environments).
+            ``warmup_evaluator`` makes (rounded half up to whole environments).
 
     Sampling follows torchrl's ``set_exploration_type``: ``RANDOM`` (the collector's default) samples, any other type
     (or none set) is deterministic and passes the type on to the Selector, Evaluator and agents.
@@ -312,7 +312,8 @@ class HierarchicalController(TensorDictModuleBase):
         if self.warmup_evaluator is None:
             return random
         ruled = self.warmup_evaluator(td.select(*self.warmup_evaluator.in_keys, strict=False))
-        by_rule = torch.arange(node.shape[0], device=node.device) < round(self.warmup_evaluator_share * node.shape[0])
+        ruled_envs = int(self.warmup_evaluator_share * node.shape[0] + 0.5)  # half up: one env of two at 0.5
+        by_rule = torch.arange(node.shape[0], device=node.device) < ruled_envs
         return {name: torch.where(by_rule.view(-1, *[1] * (value.dim() - 1)),
                                   ruled.get(("evaluator", name)).to(value.dtype), value)
                 for name, value in random.items()}
