@@ -15,7 +15,7 @@ pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(),
 
 DEVICE = "cuda:0"
 REST = [0.0] * 8 + [-1.0]
-TURN = [squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3)]
+TURN = tuple(squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3))
 
 
 def _play(env, actions) -> list[dict[str, torch.Tensor]]:
