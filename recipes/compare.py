@@ -107,10 +107,12 @@ DEMO_FRAMES = 9_600
 DEMO_FLAGS = ("--collector.warmup", "demonstrator", "--collector.warmup-frames", str(DEMO_FRAMES))
 EXPLORE_FLAGS = ("--collector.warmup", "agents", "--collector.warmup-frames", str(DEMO_FRAMES))
 """The same warm-up length played by the agents with a random Evaluator, whose transitions are stored."""
-TURN_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", *EXPLORE_FLAGS)
-"""The learned Evaluators over the task's scripted turn and expert options."""
-RULE_WARMUP_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1", "--evaluator",
-                     "categorical", "--collector.warmup", "rule", "--collector.warmup-frames", str(DEMO_FRAMES))
+TURN_AGENT_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1")
+"""The learned Evaluators over the task's scripted turn and expert options, one update per env step."""
+TURN_FLAGS = (*TURN_AGENT_FLAGS, *EXPLORE_FLAGS)
+"""Those, after the warm-up played by the agents with a random Evaluator."""
+RULE_WARMUP_FLAGS = (*TURN_AGENT_FLAGS, "--evaluator", "categorical", "--collector.warmup", "rule",
+                     "--collector.warmup-frames", str(DEMO_FRAMES))
 """``graph-turn-categorical`` with the task's Evaluator rule choosing in half the warm-up's environments."""
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
