@@ -750,9 +750,14 @@ class RodManipulatorSim:
 
     def _capture_action(self, required: bool):
         """Records one action as a CUDA graph (recorded, not run). A failed capture raises if it was asked for,
-        else warns and leaves the kernels launched one by one: slower, the same physics."""
+        else warns and leaves the kernels launched one by one: slower, the same physics.
+
+        The recording runs on a stream of its own: the caller's current stream may be torch's legacy default
+        stream (what :class:`RodManipulatorEnv` hands Warp), which CUDA cannot capture on, and a graph recorded on
+        one stream replays on any."""
         try:
-            with wp.ScopedDevice(self.device), wp.ScopedCapture() as graph:
+            with (wp.ScopedDevice(self.device), wp.ScopedStream(wp.Stream(self.device)),
+                  wp.ScopedCapture() as graph):
                 self._simulate_action()
         except Exception as error:
             if required:

@@ -52,19 +52,40 @@ def test_rest_state_and_a_turning_grasp_on_cuda():
     assert all(o["contact"].item() in (1, 2, 3, 4) for o in turn)
 
 
+def _grasp_then_turn(device: str, offsets: torch.Tensor) -> tuple[dict, dict]:
+    """Every world plays the squeeze grasp then the turn, world k's actions shifted by ``offsets[k]``; returns the
+    outputs at the end of the grasp and at the end of the turn."""
+    env = RodManipulatorEnv(offsets.shape[0], device=device, seed=0)
+    env.reset_tensors(goal=torch.full((env.num_envs,), 90.0, device=device))
+    offsets = offsets.to(device)
+    outputs = [env.step_tensors(torch.tensor([action] * env.num_envs, dtype=torch.float32, device=device) + offsets)
+               for action in SQUEEZE_GRASP + TURN]
+    return outputs[len(SQUEEZE_GRASP) - 1], outputs[-1]
+
+
 def test_cpu_and_cuda_agree_on_a_grasp_and_turn():
-    """The same actions give the same fingers and bar on both devices within contact-solver tolerance (1 mm of the
-    observation's positions, 1 degree of bar angle): the GPU runs the CPU's model, not another one."""
-    runs = {}
-    for device in ("cpu", DEVICE):
-        env = RodManipulatorEnv(1, device=device, seed=0)
-        env.reset_tensors(goal=torch.tensor([90.0], device=device))
-        out = _play(env, SQUEEZE_GRASP + TURN)[-1]
-        runs[device] = (out["observation"][0, :21].cpu() * 150.0, out["bar_angle"].item(), out["contact"].item())
-    (cpu_positions, cpu_angle, cpu_node), (gpu_positions, gpu_angle, gpu_node) = runs["cpu"], runs[DEVICE]
-    torch.testing.assert_close(gpu_positions, cpu_positions, atol=1.0, rtol=0)
-    assert gpu_angle == pytest.approx(cpu_angle, abs=1.0)
-    assert gpu_node == cpu_node
+    """The GPU runs the CPU's model. The grasp is well conditioned: the same node and bar angle within 0.1 degree on
+    both devices. The turn from it is not (the grasp sits on the node 1 / node 2 boundary): an action changed by
+    1e-6 moves the final bar angle by degrees on the CPU, and identical CUDA worlds differ by the order of their
+    atomic sums. So every CUDA world's turned angle must lie within the spread of CPU worlds whose actions differ by
+    at most 1e-6 (widened by 1 degree), every world keeps the bar, and the fingers agree within 1 mm."""
+    jitter = torch.zeros(16, 9)
+    jitter[1:, :8] = 1e-6 * (2 * torch.rand(15, 8, generator=torch.Generator().manual_seed(0)) - 1)
+    cpu_grasp, cpu_turn = _grasp_then_turn("cpu", jitter)
+    gpu_grasp, gpu_turn = _grasp_then_turn(DEVICE, torch.zeros(8, 9))
+
+    assert gpu_grasp["contact"].reshape(-1).tolist() == [cpu_grasp["contact"].reshape(-1)[0].item()] * 8
+    grasp_angle = cpu_grasp["bar_angle"].reshape(-1)[0]
+    torch.testing.assert_close(gpu_grasp["bar_angle"].reshape(-1).cpu(), grasp_angle.expand(8), atol=0.1, rtol=0)
+    for turn in (cpu_turn, gpu_turn):
+        assert ((turn["contact"] >= 1) & (turn["contact"] <= 4)).all(), "a world lost the bar in the turn"
+    torch.testing.assert_close(gpu_turn["observation"][0, :21].cpu() * 150.0, cpu_turn["observation"][0, :21] * 150.0,
+                               atol=1.0, rtol=0)
+    cpu_angles, gpu_angles = cpu_turn["bar_angle"].reshape(-1), gpu_turn["bar_angle"].reshape(-1).cpu()
+    assert cpu_angles.max() - cpu_angles.min() < 15.0, "the CPU spread is no longer a small band"
+    assert (gpu_angles < grasp_angle - 10.0).all(), "a CUDA world did not turn the bar"
+    assert (gpu_angles >= cpu_angles.min() - 1.0).all() and (gpu_angles <= cpu_angles.max() + 1.0).all(), (
+        f"CUDA angles {gpu_angles.tolist()} outside the CPU band [{cpu_angles.min():.2f}, {cpu_angles.max():.2f}]")
 
 
 def test_bad_input_partial_reset_and_divergence_on_cuda():
