@@ -23,6 +23,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-turn-categorical-rule-warmup`` | categorical, ``--collector.warmup rule`` (rule in half the envs) | a rule |
 | ``graph-turn-categorical-rule-warmup-huber`` | that, ``--optim.evaluator-critic-loss huber`` | a rule |
 | ``graph-turn-categorical-rule-warmup-slow-critic`` | that, ``--optim.evaluator-critic-lr 3e-5`` | a rule |
+| ``graph-expert-categorical-rule-warmup-huber`` | SAC internal agents, the same Evaluators and warm-up | a rule |
 | ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
@@ -111,9 +112,11 @@ TURN_AGENT_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updat
 """The learned Evaluators over the task's scripted turn and expert options, one update per env step."""
 TURN_FLAGS = (*TURN_AGENT_FLAGS, *EXPLORE_FLAGS)
 """Those, after the warm-up played by the agents with a random Evaluator."""
-RULE_WARMUP_FLAGS = (*TURN_AGENT_FLAGS, "--evaluator", "categorical", "--collector.warmup", "rule",
-                     "--collector.warmup-frames", str(DEMO_FRAMES))
-"""``graph-turn-categorical`` with the task's Evaluator rule choosing in half the warm-up's environments."""
+RULE_WARMUP = ("--evaluator", "categorical", "--collector.warmup", "rule",
+               "--collector.warmup-frames", str(DEMO_FRAMES))
+"""Categorical Evaluators, the task's Evaluator rule choosing in half the warm-up's environments."""
+RULE_WARMUP_FLAGS = (*TURN_AGENT_FLAGS, *RULE_WARMUP)
+"""``graph-turn-categorical`` with that warm-up."""
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
     "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
@@ -157,6 +160,11 @@ METHODS = {
         "recipes/train_graph.py", (*RULE_WARMUP_FLAGS, "--optim.evaluator-critic-lr", "3e-5"),
         "graph + scripted turn (categorical Evaluators, rule warm-up, critic lr 3e-5)", "graph", ("internal", "turn"),
         evaluator_rule=True),
+    "graph-expert-categorical-rule-warmup-huber": Method(
+        "recipes/train_graph.py", ("--external", "expert", "--optim.updates-per-frame", "1", *RULE_WARMUP,
+                                   "--optim.evaluator-critic-loss", "huber"),
+        "graph + expert (SAC internal, categorical Evaluators, rule warm-up, Huber critics)", "graph",
+        ("external", "expert"), evaluator_rule=True),
     "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
                                     "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
     "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
@@ -169,7 +177,7 @@ MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "
                      "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
                      "graph-turn-categorical-rule-warmup",
                      "graph-turn-categorical-rule-warmup-huber", "graph-turn-categorical-rule-warmup-slow-critic",
-                     "sac-sb3-defaults-demo", "graph-expert-demo"]
+                     "graph-expert-categorical-rule-warmup-huber", "sac-sb3-defaults-demo", "graph-expert-demo"]
 WINDOW, THRESHOLD = 8, 0.9
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a

@@ -75,8 +75,10 @@ launch)
     if chosen rod_sac; then  # RodManipulator SAC with and without the distance term, five stacked seeds each
         start rod_sac python recipes/compare.py run --methods sac sac-no-distance --stack 5 --jobs 2 "${rod[@]}"
     fi
-    if chosen rod_graph; then  # RodManipulator graph + expert options, one process per seed
-        start rod_graph python recipes/compare.py run --methods graph-expert --jobs 5 "${rod[@]}"
+    if chosen rod_graph; then  # RodManipulator graph + expert options (SAC internal agents; the reference's
+        # Evaluators, and the categorical ones with the rule warm-up and Huber critics), one process per seed
+        start rod_graph python recipes/compare.py run --methods graph-expert graph-expert-categorical-rule-warmup-huber \
+            --jobs 10 "${rod[@]}"
     fi
     if chosen rod_demo; then  # RodManipulator with the demonstrator's warm-up: SAC (SB3 defaults, five stacked seeds)
         start rod_demo python recipes/compare.py run --methods sac-sb3-defaults-demo --stack 5 --jobs 1 "${rod[@]}"

@@ -190,9 +190,13 @@ def test_method_availability_follows_the_task_offers():
     why = compare.available_methods(Task)
     assert why["sac-sb3-defaults-demo"] is None and why["graph-expert-demo"] is None
     Task.internal_agents = {"turn": None}
-    assert "offers no Evaluator rule" in compare.available_methods(Task)["graph-turn-categorical-rule-warmup"]
+    why = compare.available_methods(Task)
+    assert "offers no Evaluator rule" in why["graph-turn-categorical-rule-warmup"]
+    assert "offers no Evaluator rule" in why["graph-expert-categorical-rule-warmup-huber"]
     Task.evaluator_rule = object()
-    assert compare.available_methods(Task)["graph-turn-categorical-rule-warmup"] is None
+    why = compare.available_methods(Task)
+    assert why["graph-turn-categorical-rule-warmup"] is None
+    assert why["graph-expert-categorical-rule-warmup-huber"] is None
     assert compare.default_methods(Task) == ["sac", "graph", "graph-expert"]
     caps = compare.default_frames(Task)
     assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000
