@@ -28,10 +28,9 @@ wp.config.quiet = True
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.rod_manipulator import stiffness  # noqa: E402
 from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
-    CENTRED_PITCH,
     SQUEEZE_GRASP,
+    SQUEEZE_TURN,
     expert_table,
-    squeeze_action,
 )
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim  # noqa: E402
 
@@ -162,7 +161,7 @@ def main(config: CheckConfig) -> dict:
     values["grasp_nodes"] = [o["contact"].item() for o in out]
     values["grasp_centroids_mm"] = np.round(env.sim.contact_centroid.numpy()[0], 2).tolist()
     start = out[-1]["bar_angle"].item()
-    out = play(env, [squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3)])
+    out = play(env, SQUEEZE_TURN)
     values["friction_turn_nodes"] = [o["contact"].item() for o in out]
     values["friction_turn_deg"] = out[-1]["bar_angle"].item() - start
 

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["CENTRED_PITCH", "EXPERT_HOLD", "SQUEEZE_GRASP", "direction", "expert_table", "squeeze_action"]
+__all__ = ["CENTRED_PITCH", "EXPERT_HOLD", "SQUEEZE_GRASP", "SQUEEZE_TURN", "direction", "expert_table",
+           "squeeze_action"]
 
 EXPERT_HOLD = 2
 """Actions each waypoint is held (the reference's A1 A1 A2 A2 A3 A3 A4 A4)."""
@@ -80,3 +81,8 @@ SQUEEZE_GRASP: tuple[list[float], ...] = tuple(
 over its centre), lower them to -30 mm beside the bar, close them with their lower ends leaning in, so that each
 presses the side face it stands at below the top edge (finger 0 the +y face). Standing over the centre matters: two
 fingers pressing opposite faces at different x make a couple that spins the bar out of the grip."""
+SQUEEZE_TURN: tuple[list[float], ...] = tuple(
+    squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3))
+"""The checks' turn from that grasp: the fingers swing the opposite ways along the bar (finger 0 toward -x on the +y
+face), and friction drags the bar round counter-clockwise. Chaotic: the grasp sits on the node 1 / node 2 boundary,
+so a 1e-6 change of the grasp's and the turn's actions moves the end angle by degrees (docs/envs/rod_manipulator.md)."""

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 from cgraph_envs import RodManipulatorEnv
-from cgraph_envs.rod_manipulator.experts import CENTRED_PITCH, SQUEEZE_GRASP, squeeze_action
+from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, SQUEEZE_TURN
+from recipe_loader import load_recipe
 from torchrl.envs.utils import check_env_specs
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")]
 
 DEVICE = "cuda:0"
 REST = [0.0] * 8 + [-1.0]
-TURN = tuple(squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3))
 
 
 def _play(env, actions) -> list[dict[str, torch.Tensor]]:
@@ -33,7 +33,7 @@ def test_a_cuda_env_replays_each_action_as_a_cuda_graph():
     outputs = []
     for env in (captured, launched):
         env.reset_tensors(goal=torch.tensor([90.0, 180.0], device=DEVICE))
-        outputs.append(torch.stack([o["observation"] for o in _play(env, SQUEEZE_GRASP + TURN)]))
+        outputs.append(torch.stack([o["observation"] for o in _play(env, SQUEEZE_GRASP + SQUEEZE_TURN)]))
     torch.testing.assert_close(outputs[0], outputs[1], atol=1e-4, rtol=0)
 
 
@@ -47,43 +47,36 @@ def test_rest_state_and_a_turning_grasp_on_cuda():
     assert rest["reward"].item() == pytest.approx(-3.0, abs=1e-6)
     grasp = _play(env, SQUEEZE_GRASP)[-1]
     assert grasp["contact"].item() in (1, 2)
-    turn = _play(env, TURN)
+    turn = _play(env, SQUEEZE_TURN)
     assert turn[-1]["bar_angle"].item() < grasp["bar_angle"].item() - 10.0
     assert all(o["contact"].item() in (1, 2, 3, 4) for o in turn)
 
 
-def _grasp_then_turn(device: str, offsets: torch.Tensor) -> tuple[dict, dict]:
-    """Every world plays the squeeze grasp then the turn, world k's actions shifted by ``offsets[k]``; returns the
-    outputs at the end of the grasp and at the end of the turn."""
-    env = RodManipulatorEnv(offsets.shape[0], device=device, seed=0)
-    env.reset_tensors(goal=torch.full((env.num_envs,), 90.0, device=device))
-    offsets = offsets.to(device)
-    outputs = [env.step_tensors(torch.tensor([action] * env.num_envs, dtype=torch.float32, device=device) + offsets)
-               for action in SQUEEZE_GRASP + TURN]
-    return outputs[len(SQUEEZE_GRASP) - 1], outputs[-1]
-
-
 def test_cpu_and_cuda_agree_on_a_grasp_and_turn():
-    """The GPU runs the CPU's model. The grasp is well conditioned: the same node and bar angle within 0.1 degree on
-    both devices. The turn from it is not (the grasp sits on the node 1 / node 2 boundary): an action changed by
-    1e-6 moves the final bar angle by degrees on the CPU, and identical CUDA worlds differ by the order of their
-    atomic sums. So every CUDA world's turned angle must lie within the spread of CPU worlds whose actions differ by
-    at most 1e-6 (widened by 1 degree), every world keeps the bar, and the fingers agree within 1 mm."""
-    jitter = torch.zeros(16, 9)
-    jitter[1:, :8] = 1e-6 * (2 * torch.rand(15, 8, generator=torch.Generator().manual_seed(0)) - 1)
-    cpu_grasp, cpu_turn = _grasp_then_turn("cpu", jitter)
-    gpu_grasp, gpu_turn = _grasp_then_turn(DEVICE, torch.zeros(8, 9))
+    """The GPU runs the CPU's model. Up to the fingers closing on the bar the motion is well conditioned: both devices
+    close on it at the same action, in the same node, with the bar angle within 0.1 degree. From there it is not (the
+    grasp sits on the node 1 / node 2 boundary): actions changed by 1e-6 move the final bar angle by degrees on the
+    CPU, and identical CUDA worlds differ by the order of their atomic sums (docs/envs/rod_manipulator.md). So every
+    CUDA world must keep the bar, turn it by more than 10 degrees in the turn, and end within the spread of CPU worlds
+    whose actions differ by at most 1e-6 (widened by 1 degree); the fingers agree within 1 mm."""
+    probe = load_recipe("probe_rod_turn_sensitivity.py")
+    cpu = probe.grasp_then_turn("cpu", probe.cpu_jitter(16, 1e-6))
+    gpu = probe.grasp_then_turn(DEVICE, torch.zeros(8, 9))
 
-    assert gpu_grasp["contact"].reshape(-1).tolist() == [cpu_grasp["contact"].reshape(-1)[0].item()] * 8
-    grasp_angle = cpu_grasp["bar_angle"].reshape(-1)[0]
-    torch.testing.assert_close(gpu_grasp["bar_angle"].reshape(-1).cpu(), grasp_angle.expand(8), atol=0.1, rtol=0)
+    touch = probe.first_grasp(cpu)[0].item()
+    assert touch > 0 and (probe.first_grasp(gpu).cpu() == touch).all()
+    assert gpu[touch]["contact"].reshape(-1).tolist() == [cpu[touch]["contact"].reshape(-1)[0].item()] * 8
+    touch_angle = cpu[touch]["bar_angle"].reshape(-1)[0]
+    torch.testing.assert_close(gpu[touch]["bar_angle"].reshape(-1).cpu(), touch_angle.expand(8), atol=0.1, rtol=0)
+
+    gpu_grasp, (cpu_turn, gpu_turn) = gpu[len(SQUEEZE_GRASP) - 1], (cpu[-1], gpu[-1])
     for turn in (cpu_turn, gpu_turn):
-        assert ((turn["contact"] >= 1) & (turn["contact"] <= 4)).all(), "a world lost the bar in the turn"
+        assert probe.keeps_the_bar(turn).all(), "a world lost the bar in the turn"
     torch.testing.assert_close(gpu_turn["observation"][0, :21].cpu() * 150.0, cpu_turn["observation"][0, :21] * 150.0,
                                atol=1.0, rtol=0)
     cpu_angles, gpu_angles = cpu_turn["bar_angle"].reshape(-1), gpu_turn["bar_angle"].reshape(-1).cpu()
     assert cpu_angles.max() - cpu_angles.min() < 15.0, "the CPU spread is no longer a small band"
-    assert (gpu_angles < grasp_angle - 10.0).all(), "a CUDA world did not turn the bar"
+    assert (gpu_angles < gpu_grasp["bar_angle"].reshape(-1).cpu() - 10.0).all(), "a CUDA world did not turn the bar"
     assert (gpu_angles >= cpu_angles.min() - 1.0).all() and (gpu_angles <= cpu_angles.max() + 1.0).all(), (
         f"CUDA angles {gpu_angles.tolist()} outside the CPU band [{cpu_angles.min():.2f}, {cpu_angles.max():.2f}]")
 

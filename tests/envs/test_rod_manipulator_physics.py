@@ -11,7 +11,7 @@ import pytest
 import torch
 import warp as wp
 from cgraph_envs import RodManipulatorEnv
-from cgraph_envs.rod_manipulator.experts import CENTRED_PITCH, SQUEEZE_GRASP, expert_table, squeeze_action
+from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, SQUEEZE_TURN, expert_table
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim
 
 REST = [0.0] * 8 + [-1.0]
@@ -90,7 +90,7 @@ def test_a_squeezing_grasp_turns_the_bar_by_friction(env):
     while both fingers keep touching it."""
     env.reset_tensors()
     start = _play(env, SQUEEZE_GRASP)[-1]["bar_angle"].item()
-    out = _play(env, [squeeze_action(0.33, 0.5, CENTRED_PITCH + swing, lean=0.2) for swing in (0.1, 0.2, 0.3)])
+    out = _play(env, SQUEEZE_TURN)
     assert out[-1]["bar_angle"].item() < start - 10.0
     assert all(o["contact"].item() in (1, 2, 3, 4) for o in out)
 
