@@ -329,6 +329,9 @@ class Run:
     """evaluation episodes (None: the recipes' 100)"""
     num_envs: int | None = None
     """training environments per run (None: the recipes' 8)"""
+    updates_per_frame: float | None = None
+    """gradient steps per env step of every learned agent (None: each method's own; the graph methods' 1/6 is the
+    paper's, SB3's defaults give its SAC 1); give such runs a --root of their own"""
     eval_interval: int | None = None
     """env steps between evaluations (None: the recipes' 600)"""
     checkpoint_interval: int | None = None
@@ -403,7 +406,8 @@ def make_specs(config: Run) -> list[RunSpec]:
         script, args = method_args(task.name, method, seeds, frames=caps[method], device=config.device,
                                    num_cells=config.num_cells, depth=config.depth,
                                    eval_episodes=config.eval_episodes, eval_interval=config.eval_interval,
-                                   checkpoint_interval=config.checkpoint_interval, num_envs=config.num_envs)
+                                   checkpoint_interval=config.checkpoint_interval, num_envs=config.num_envs,
+                                   updates_per_frame=config.updates_per_frame)
         folder = run_folder(root, method, seeds)
         specs.append(RunSpec(name=f"{method}/{folder.name}", folder=str(folder), script=script, args=args,
                              cpus=config.cpus_per_run, gpus=config.gpus_per_run, nice=config.nice, repo=str(REPO)))

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Both comparisons on one GPU in one short lease: the runs start in the background, share the card and the host's
 # cores, stop at TIME_LIMIT seconds (checkpoints kept: running `launch` again resumes the compare.py groups; the
-# direct train_graph.py runs, main and graph_upf1, start afresh and resume with `train_graph.py --resume <run>`), and
+# direct train_graph.py runs of `main` start afresh and resume with `train_graph.py --resume <run>`), and
 # `collect` packs their folders, checkpoints left out, into one archive for `compare.py report`. docs/benchmarks.md and
 # docs/results.md give what each phase measured and on which card.
 #
@@ -13,14 +13,14 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo rod_turn), WORLDS (the bench's
-# sizes, default "64 1024 4096 16384").
+# default all: main graph_qp sac_sb3_defaults graph_upf1 sac_sb3 rod_sac rod_graph rod_demo rod_turn), WORLDS (the
+# bench's sizes, default "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
-RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 rod_sac rod_graph rod_demo rod_turn}
+RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 sac_sb3 rod_sac rod_graph rod_demo rod_turn}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -63,12 +63,14 @@ launch)
             --root "$ROOT/cart_stem_contact"
     fi
     if chosen graph_upf1; then  # graph with SAC internal agents, 3x512, 1 gradient step per env step per agent
-        for seed in 0 1; do
-            start "cart_graph_upf1_$seed" timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py --internal sac \
-                --external sac --seed "$seed" --collector.total-frames 100000 --network.num-cells 512 \
-                --network.depth 3 --optim.updates-per-frame 1 --env.device "$DEVICE" --logger.no-progress \
-                --logger.root "$ROOT/cart_stem_contact_upf1/graph/seed_$seed"
-        done
+        start cart_graph_upf1 python recipes/compare.py run --methods graph --seeds 0 1 2 3 4 --num-cells 512 \
+            --depth 3 --updates-per-frame 1 --device "$DEVICE" --backend local --jobs 5 --time-limit "$TIME_LIMIT" \
+            --root "$ROOT/cart_stem_contact_upf1"
+    fi
+    if chosen sac_sb3; then  # the reference's SB3-settings SAC, with and without terminal time-outs, five stacked seeds
+        start cart_sac_sb3 python recipes/compare.py run --methods sac-sb3 sac-sb3-terminal --seeds 0 1 2 3 4 \
+            --frames sac-sb3=150000 sac-sb3-terminal=150000 --stack 5 --device "$DEVICE" --backend local --jobs 2 --time-limit "$TIME_LIMIT" \
+            --root "$ROOT/cart_stem_contact"
     fi
     rod=(--task rod_manipulator --seeds 0 1 2 3 4 --num-envs 32 --eval-interval 3000 --eval-episodes 50
          --device "$DEVICE" --backend local --time-limit "$TIME_LIMIT" --root "$ROOT/rod_manipulator")
