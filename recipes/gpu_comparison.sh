@@ -69,8 +69,8 @@ launch)
     fi
     if chosen sac_sb3; then  # the reference's SB3-settings SAC, with and without terminal time-outs, five stacked seeds
         start cart_sac_sb3 python recipes/compare.py run --methods sac-sb3 sac-sb3-terminal --seeds 0 1 2 3 4 \
-            --frames sac-sb3=150000 sac-sb3-terminal=150000 --stack 5 --device "$DEVICE" --backend local --jobs 2 --time-limit "$TIME_LIMIT" \
-            --root "$ROOT/cart_stem_contact"
+            --frames sac-sb3=150000 sac-sb3-terminal=150000 --stack 5 --device "$DEVICE" --backend local --jobs 2 \
+            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     rod=(--task rod_manipulator --seeds 0 1 2 3 4 --num-envs 32 --eval-interval 3000 --eval-episodes 50
          --device "$DEVICE" --backend local --time-limit "$TIME_LIMIT" --root "$ROOT/rod_manipulator")
