@@ -12,6 +12,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``sac-no-distance`` | ``sac`` with ``--env.options distance_term=false`` (no distance term in the reward) | |
 | ``sb3`` | ``train_sb3_sac.py`` (Stable-Baselines3's SAC itself on the Gymnasium face) | the task's ``gym_id`` |
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
+| ``graph-upf1`` | ``graph`` at 1 gradient step per env step per agent (SB3's ratio; the paper's is 1/6) | |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
 | ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
@@ -129,6 +130,9 @@ METHODS = {
     "sb3": Method("recipes/train_sb3_sac.py", (), "Stable-Baselines3 SAC", "sac"),
     "graph": Method("recipes/train_graph.py", ("--internal", "sac", "--external", "sac"), "graph (SAC internal)",
                     "graph"),
+    "graph-upf1": Method("recipes/train_graph.py", ("--internal", "sac", "--external", "sac",
+                                                    "--optim.updates-per-frame", "1"),
+                         "graph (SAC internal, 1 update per env step)", "graph"),
     "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
@@ -172,7 +176,7 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
+                     "graph-upf1", "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
                      "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
                      "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
                      "graph-turn-categorical-rule-warmup",
@@ -329,9 +333,6 @@ class Run:
     """evaluation episodes (None: the recipes' 100)"""
     num_envs: int | None = None
     """training environments per run (None: the recipes' 8)"""
-    updates_per_frame: float | None = None
-    """gradient steps per env step of every learned agent (None: each method's own; the graph methods' 1/6 is the
-    paper's, SB3's defaults give its SAC 1); give such runs a --root of their own"""
     eval_interval: int | None = None
     """env steps between evaluations (None: the recipes' 600)"""
     checkpoint_interval: int | None = None
@@ -406,8 +407,7 @@ def make_specs(config: Run) -> list[RunSpec]:
         script, args = method_args(task.name, method, seeds, frames=caps[method], device=config.device,
                                    num_cells=config.num_cells, depth=config.depth,
                                    eval_episodes=config.eval_episodes, eval_interval=config.eval_interval,
-                                   checkpoint_interval=config.checkpoint_interval, num_envs=config.num_envs,
-                                   updates_per_frame=config.updates_per_frame)
+                                   checkpoint_interval=config.checkpoint_interval, num_envs=config.num_envs)
         folder = run_folder(root, method, seeds)
         specs.append(RunSpec(name=f"{method}/{folder.name}", folder=str(folder), script=script, args=args,
                              cpus=config.cpus_per_run, gpus=config.gpus_per_run, nice=config.nice, repo=str(REPO)))

@@ -221,3 +221,13 @@ def test_the_transfer_table_is_labelled_from_the_task(tmp_path):
     assert "| qp in nodes 0 (left), 2 (right) | +6.20 % | +6.20 % | 6.20 % |" in lines
     assert "| qp in every node | -6.31 % | -6.31 % | 6.31 % |" in lines
     assert "| (trained env steps; own success rate) | 100,080; 0.41 | | |" in lines
+
+
+def test_graph_upf1_is_the_graph_method_at_one_update_per_env_step():
+    """The row the comparison needs at SB3's update ratio: every agent learned, 1 gradient step per env step."""
+    compare = load_recipe("compare.py", "compare_recipe")
+    _, graph = compare.method_args("cart_stem_contact", "graph", [0], frames=600)
+    script, upf1 = compare.method_args("cart_stem_contact", "graph-upf1", [0], frames=600)
+    assert script == "recipes/train_graph.py" and compare.METHODS["graph-upf1"].family == "graph"
+    assert set(upf1) - set(graph) == {"--optim.updates-per-frame", "1"}
+    assert upf1[upf1.index("--optim.updates-per-frame") + 1] == "1" and "--optim.updates-per-frame" not in graph
