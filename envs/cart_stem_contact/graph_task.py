@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Mapping
 from typing import Literal
 
 import torch
@@ -20,10 +21,12 @@ from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration
 
 from .task import OBSTACLE_HALF_DIAGONAL, config_rule
 
-__all__ = ["CartStemContactOptions", "make_task"]
+__all__ = ["METRIC_NAMES", "CartStemContactOptions", "episode_metrics", "make_task"]
 
 NEIGHBOURS = ((0, 1), (0, 1, 2), (1, 2))
 NODE_NAMES = ("left", "free", "right")
+FREE_NODE = NODE_NAMES.index("free")
+GOAL_CLASS_NAMES = ("behind_left", "behind_right", "free")
 REFERENCE_HOLD_STEPS = 9
 """Actions of the held +-1 phase of the reference data script's exploration policy (drawn at step 0)."""
 
@@ -81,6 +84,47 @@ def goal_classes(observation: torch.Tensor) -> dict[str, torch.Tensor]:
     return classes
 
 
+def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
+    """The task's evaluation quantities (``eval/<name>``), from the rollout trace: where the failures come from.
+
+    ``final_error/<class>``: mean final |x_tip - x_goal| [cm] per goal class (success: < 0.15);
+    ``contact_share/<class>``: mean share of an episode's actions taken in a contact node;
+    ``free_goals/failed_without_contact``: share of the free-goal episodes that end unsolved with every action taken
+    in the free node (every start is free: the free node's internal agent fell short on its own), with
+    ``free_goals/error_failed_without_contact`` their mean final error [cm];
+    ``free_goals/failed_after_contact``: share that end unsolved after an action in a contact node.
+    Rates over an empty set are left out (TensorBoard takes finite numbers only).
+    """
+    start, final = episodes["observation"][:, 0], episodes["final_observation"]
+    length = episodes["length"].long()
+    node = episodes["node"].reshape(length.shape[0], -1)
+    valid = torch.arange(node.shape[1])[None] < length[:, None]
+    contact = (node != FREE_NODE) & valid
+    contact_share = contact.sum(-1) / length.clamp(min=1)
+    error = (final[:, 1] - final[:, 7]).abs()
+    solved, touched = episodes["success"].bool(), contact.any(-1)
+    classes = goal_classes(start)
+    out = {}
+    for name, mask in classes.items():
+        if bool(mask.any()):
+            out[f"final_error/{name}"] = float(error[mask].mean())
+            out[f"contact_share/{name}"] = float(contact_share[mask].float().mean())
+    free = classes["free"]
+    if bool(free.any()):
+        alone = free & ~solved & ~touched
+        out["free_goals/failed_without_contact"] = float(alone.sum() / free.sum())
+        out["free_goals/failed_after_contact"] = float((free & ~solved & touched).sum() / free.sum())
+        if bool(alone.any()):
+            out["free_goals/error_failed_without_contact"] = float(error[alone].mean())
+    return out
+
+
+METRIC_NAMES = (*(f"final_error/{name}" for name in GOAL_CLASS_NAMES),
+                *(f"contact_share/{name}" for name in GOAL_CLASS_NAMES), "free_goals/failed_without_contact",
+                "free_goals/error_failed_without_contact", "free_goals/failed_after_contact")
+"""The names :func:`episode_metrics` returns (TensorBoard's first screen charts them)."""
+
+
 def episode_positions(observation: torch.Tensor) -> dict[str, torch.Tensor]:
     """Cart, tip and goal x along an episode [cm]."""
     return {"x_cart": observation[:, 0], "x_tip": observation[:, 1], "x_goal": observation[:, 7]}
@@ -101,6 +145,8 @@ def make_task() -> GraphTask:
                                           description="ProxSuite QP on the simulator's tip sensitivity")},
         goal_classes=goal_classes,
         showcase_classes=("behind_left", "behind_right"),
+        episode_metrics=episode_metrics,
+        metric_names=METRIC_NAMES,
         episode_positions=episode_positions,
         positions_label="x [cm]",
         env_options=CartStemContactOptions,

@@ -184,3 +184,32 @@ def test_one_half_diagonal_everywhere():
     out = env.reset_tensors(pins=pins)  # 2.5 cm from the left centre: inside 2.828, outside 2.0
     assert out["config_rule"].tolist() == [1]
     assert config_rule(out["observation"]).tolist() == [0]
+
+
+def test_episode_metrics_split_the_free_goal_failures_by_contact():
+    """Four hand-made episodes (obstacles at -5 and 5 cm): a solved free goal whose trace goes on past its end, a
+    free goal missed without contact, one missed after touching the left obstacle, a solved goal behind the left
+    obstacle reached through the right one."""
+    from cgraph_envs.cart_stem_contact.graph_task import METRIC_NAMES, episode_metrics
+
+    def observation(x_tip, x_goal):
+        return [0.0, x_tip, -5.0, 5.0, 2.0, 1.0, 2.0, x_goal]
+
+    goals, final_tips = [0.0, 1.0, -1.0, -4.0], [0.05, 1.5, 1.0, -4.1]
+    start = torch.tensor([observation(0.0, goal) for goal in goals])
+    episodes = {
+        "observation": start[:, None].expand(4, 3, 8),
+        "final_observation": torch.tensor([observation(x, goal) for x, goal in zip(final_tips, goals, strict=True)]),
+        "node": torch.tensor([[1, 1, 0], [1, 1, 1], [1, 0, 1], [1, 2, 2]]),  # 0 after episode 0's end: not its own
+        "length": torch.tensor([2.0, 3.0, 3.0, 3.0]),
+        "success": torch.tensor([True, False, False, True]),
+    }
+    metrics = episode_metrics(episodes)
+    assert set(metrics) <= set(METRIC_NAMES) and "final_error/behind_right" not in metrics
+    assert metrics["free_goals/failed_without_contact"] == pytest.approx(1 / 3)
+    assert metrics["free_goals/failed_after_contact"] == pytest.approx(1 / 3)
+    assert metrics["free_goals/error_failed_without_contact"] == pytest.approx(0.5)
+    assert metrics["final_error/free"] == pytest.approx((0.05 + 0.5 + 2.0) / 3, rel=1e-6)
+    assert metrics["contact_share/free"] == pytest.approx(1 / 9)
+    assert metrics["final_error/behind_left"] == pytest.approx(0.1, rel=1e-5)
+    assert metrics["contact_share/behind_left"] == pytest.approx(2 / 3)
