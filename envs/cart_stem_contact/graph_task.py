@@ -89,6 +89,7 @@ def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
 
     ``final_error/<class>``: mean final |x_tip - x_goal| [cm] per goal class (success: < 0.15);
     ``contact_share/<class>``: mean share of an episode's actions taken in a contact node;
+    ``options_per_episode/<class>``: options started per episode (the Evaluator's moves to a neighbour);
     ``free_goals/failed_without_contact``: share of the free-goal episodes that end unsolved with every action taken
     in the free node (every start is free: the free node's internal agent fell short on its own), with
     ``free_goals/error_failed_without_contact`` their mean final error [cm];
@@ -101,6 +102,8 @@ def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
     valid = torch.arange(node.shape[1])[None] < length[:, None]
     contact = (node != FREE_NODE) & valid
     contact_share = contact.sum(-1) / length.clamp(min=1)
+    in_option = episodes["in_option"].reshape(node.shape).bool() & valid
+    options = (in_option & ~torch.nn.functional.pad(in_option[:, :-1], (1, 0))).sum(-1)
     error = (final[:, 1] - final[:, 7]).abs()
     solved, touched = episodes["success"].bool(), contact.any(-1)
     classes = goal_classes(start)
@@ -109,6 +112,7 @@ def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         if bool(mask.any()):
             out[f"final_error/{name}"] = float(error[mask].mean())
             out[f"contact_share/{name}"] = float(contact_share[mask].float().mean())
+            out[f"options_per_episode/{name}"] = float(options[mask].float().mean())
     free = classes["free"]
     if bool(free.any()):
         alone = free & ~solved & ~touched
@@ -120,7 +124,8 @@ def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
 
 
 METRIC_NAMES = (*(f"final_error/{name}" for name in GOAL_CLASS_NAMES),
-                *(f"contact_share/{name}" for name in GOAL_CLASS_NAMES), "free_goals/failed_without_contact",
+                *(f"contact_share/{name}" for name in GOAL_CLASS_NAMES),
+                *(f"options_per_episode/{name}" for name in GOAL_CLASS_NAMES), "free_goals/failed_without_contact",
                 "free_goals/error_failed_without_contact", "free_goals/failed_after_contact")
 """The names :func:`episode_metrics` returns (TensorBoard's first screen charts them)."""
 

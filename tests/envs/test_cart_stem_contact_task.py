@@ -188,8 +188,8 @@ def test_one_half_diagonal_everywhere():
 
 def test_episode_metrics_split_the_free_goal_failures_by_contact():
     """Four hand-made episodes (obstacles at -5 and 5 cm): a solved free goal whose trace goes on past its end, a
-    free goal missed without contact, one missed after touching the left obstacle, a solved goal behind the left
-    obstacle reached through the right one."""
+    free goal missed without contact, one missed after two options and touching the left obstacle, a solved goal
+    behind the left obstacle reached through the right one after one option."""
     from cgraph_envs.cart_stem_contact.graph_task import METRIC_NAMES, episode_metrics
 
     def observation(x_tip, x_goal):
@@ -201,6 +201,7 @@ def test_episode_metrics_split_the_free_goal_failures_by_contact():
         "observation": start[:, None].expand(4, 3, 8),
         "final_observation": torch.tensor([observation(x, goal) for x, goal in zip(final_tips, goals, strict=True)]),
         "node": torch.tensor([[1, 1, 0], [1, 1, 1], [1, 0, 1], [1, 2, 2]]),  # 0 after episode 0's end: not its own
+        "in_option": torch.tensor([[False, False, True], [False] * 3, [True, False, True], [True, True, False]]),
         "length": torch.tensor([2.0, 3.0, 3.0, 3.0]),
         "success": torch.tensor([True, False, False, True]),
     }
@@ -213,3 +214,5 @@ def test_episode_metrics_split_the_free_goal_failures_by_contact():
     assert metrics["contact_share/free"] == pytest.approx(1 / 9)
     assert metrics["final_error/behind_left"] == pytest.approx(0.1, rel=1e-5)
     assert metrics["contact_share/behind_left"] == pytest.approx(2 / 3)
+    assert metrics["options_per_episode/free"] == pytest.approx(2 / 3)  # two in episode 2, none in 0 (after its end)
+    assert metrics["options_per_episode/behind_left"] == 1.0  # one option of two actions
