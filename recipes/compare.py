@@ -13,6 +13,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``sb3`` | ``train_sb3_sac.py`` (Stable-Baselines3's SAC itself on the Gymnasium face) | the task's ``gym_id`` |
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-upf1`` | ``graph`` at 1 gradient step per env step per agent (SB3's ratio; the paper's is 1/6) | |
+| ``graph-upf1-rule-warmup`` | that, ``--collector.warmup rule`` (the Evaluator rule in half the warm-up) | a rule |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
 | ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
@@ -118,6 +119,8 @@ RULE_WARMUP = ("--evaluator", "categorical", "--collector.warmup", "rule",
 """Categorical Evaluators, the task's Evaluator rule choosing in half the warm-up's environments."""
 RULE_WARMUP_FLAGS = (*TURN_AGENT_FLAGS, *RULE_WARMUP)
 """``graph-turn-categorical`` with that warm-up."""
+UPF1_FLAGS = ("--internal", "sac", "--external", "sac", "--optim.updates-per-frame", "1")
+"""Every agent learned, one gradient step per env step per agent (SB3's ratio; the paper's is 1/6)."""
 METHODS = {
     "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
     "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
@@ -130,9 +133,11 @@ METHODS = {
     "sb3": Method("recipes/train_sb3_sac.py", (), "Stable-Baselines3 SAC", "sac"),
     "graph": Method("recipes/train_graph.py", ("--internal", "sac", "--external", "sac"), "graph (SAC internal)",
                     "graph"),
-    "graph-upf1": Method("recipes/train_graph.py", ("--internal", "sac", "--external", "sac",
-                                                    "--optim.updates-per-frame", "1"),
-                         "graph (SAC internal, 1 update per env step)", "graph"),
+    "graph-upf1": Method("recipes/train_graph.py", UPF1_FLAGS, "graph (SAC internal, 1 update per env step)", "graph"),
+    "graph-upf1-rule-warmup": Method(
+        "recipes/train_graph.py", (*UPF1_FLAGS, "--collector.warmup", "rule", "--collector.warmup-frames",
+                                   str(DEMO_FRAMES)),
+        "graph (SAC internal, 1 update per env step, rule warm-up)", "graph", evaluator_rule=True),
     "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
@@ -176,7 +181,8 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-upf1", "graph-qp", "graph-expert", "graph-turn", "graph-turn-categorical",
+                     "graph-upf1", "graph-upf1-rule-warmup", "graph-qp", "graph-expert", "graph-turn",
+                     "graph-turn-categorical",
                      "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
                      "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
                      "graph-turn-categorical-rule-warmup",

@@ -138,3 +138,23 @@ def test_cart_stem_contact_task_selectors_agree_with_the_env_labels():
     classes = task.goal_classes(env.reset()["observation"])
     total = sum(mask.long() for mask in classes.values())
     assert torch.equal(total, torch.ones(16, dtype=torch.long))
+
+
+def test_cart_stem_contact_evaluator_rule_heads_for_the_contact_opposite_the_goal():
+    """From every node, toward each goal class (obstacles at -5 and 5 cm): the node the rule chooses is the right
+    contact for a goal behind the left obstacle, the left contact for one behind the right, the free node for a free
+    goal, by way of the free node where the wanted one is no neighbour; its choice is one of the node's slots."""
+    task = make_task("cart_stem_contact")
+    env = task.make_env(1, seed=0)
+    rule = task.evaluator_rule.make(env)
+    goals, nodes = torch.tensor([-4.0, 4.0, 0.0]).repeat(3), torch.tensor([0, 1, 2]).repeat_interleave(3)
+    observation = torch.tensor([0.0, 0.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0]).repeat(9, 1)
+    observation[:, 7] = goals
+    out = rule(TensorDict({"node": nodes, "observation": observation}, batch_size=[9]))
+    #            goal:  behind left, behind right, free  (rows: from node 0 "left", 1 "free", 2 "right")
+    assert out["evaluator", "goal"].tolist() == [1, 0, 1,
+                                                 2, 0, 1,
+                                                 2, 1, 1]
+    slots = out["evaluator", "slot"]
+    assert torch.equal(rule.neighbour_index[nodes, slots], out["evaluator", "goal"])
+    assert torch.equal(out["evaluator", "probs"].argmax(-1), slots) and bool(rule.neighbour_mask[nodes, slots].all())

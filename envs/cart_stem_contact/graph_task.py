@@ -15,13 +15,16 @@ from collections.abc import Mapping
 from typing import Literal
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
+from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.selector import LabelSelector, RuleSelector
 from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration
 
 from .task import OBSTACLE_HALF_DIAGONAL, config_rule
 
-__all__ = ["METRIC_NAMES", "CartStemContactOptions", "episode_metrics", "make_task"]
+__all__ = ["METRIC_NAMES", "CartStemContactOptions", "ContactForGoal", "episode_metrics", "make_task"]
 
 NEIGHBOURS = ((0, 1), (0, 1, 2), (1, 2))
 NODE_NAMES = ("left", "free", "right")
@@ -130,6 +133,48 @@ METRIC_NAMES = (*(f"final_error/{name}" for name in GOAL_CLASS_NAMES),
 """The names :func:`episode_metrics` returns (TensorBoard's first screen charts them)."""
 
 
+class ContactForGoal(TensorDictModuleBase):
+    """A rule in the Evaluator's place: the node a goal needs is the contact opposite it (a goal behind the left
+    obstacle is reached by pushing on the right one, and the other way round), the free node for a free goal; stay
+    there, else move to it, or to the free node where it is not a neighbour. Reads ``node`` and ``observation``;
+    writes the Evaluator's keys as a one-hot choice.
+
+    Args:
+        neighbour_index: The graph's slots [num_nodes, max_degree] (``ConfigurationGraph.neighbour_index``; slot 0
+            is the node itself).
+        neighbour_mask: Its real slots [num_nodes, max_degree].
+    """
+
+    def __init__(self, neighbour_index: torch.Tensor, neighbour_mask: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("neighbour_index", neighbour_index.clone(), persistent=False)
+        self.register_buffer("neighbour_mask", neighbour_mask.clone(), persistent=False)
+        self.in_keys = ["node", "observation"]
+        self.out_keys = [("evaluator", name) for name in ("probs", "slot", "goal", "log_prob")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        node, observation = tensordict.get("node").long().reshape(-1), tensordict.get("observation")
+        classes = goal_classes(observation)
+        target = torch.where(classes["behind_left"], NODE_NAMES.index("right"), FREE_NODE)
+        target = torch.where(classes["behind_right"], NODE_NAMES.index("left"), target)
+        slots = self.neighbour_index[node]
+        reaches = (slots == target[:, None]) & self.neighbour_mask[node]
+        slot = torch.where(reaches.any(-1), reaches.float().argmax(-1),
+                           ((slots == FREE_NODE) & self.neighbour_mask[node]).float().argmax(-1))
+        probs = torch.nn.functional.one_hot(slot, slots.shape[1]).to(observation.dtype)
+        tensordict.set(("evaluator", "probs"), probs)
+        tensordict.set(("evaluator", "slot"), slot)
+        tensordict.set(("evaluator", "goal"), slots.gather(1, slot[:, None]).squeeze(1))
+        tensordict.set(("evaluator", "log_prob"), torch.zeros_like(observation[:, 0]))
+        return tensordict
+
+
+def make_evaluator_rule(env) -> ContactForGoal:
+    """The hand-set Evaluator rule, for the warm-up's Evaluator demonstrations (``--collector.warmup rule``)."""
+    graph = ConfigurationGraph(NEIGHBOURS, identifier_dim=1)
+    return ContactForGoal(graph.neighbour_index, graph.neighbour_mask).to(env.device)
+
+
 def episode_positions(observation: torch.Tensor) -> dict[str, torch.Tensor]:
     """Cart, tip and goal x along an episode [cm]."""
     return {"x_cart": observation[:, 0], "x_tip": observation[:, 1], "x_goal": observation[:, 7]}
@@ -148,6 +193,8 @@ def make_task() -> GraphTask:
         exploration=HeldSignExploration(hold_steps=REFERENCE_HOLD_STEPS),
         internal_agents={"qp": AgentOffer(make=make_qp_agent, env_features=("linearisation",),
                                           description="ProxSuite QP on the simulator's tip sensitivity")},
+        evaluator_rule=AgentOffer(make=make_evaluator_rule, description="the contact opposite the goal, the "
+                                  "free node for a free goal"),
         goal_classes=goal_classes,
         showcase_classes=("behind_left", "behind_right"),
         episode_metrics=episode_metrics,

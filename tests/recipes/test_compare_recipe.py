@@ -193,10 +193,11 @@ def test_method_availability_follows_the_task_offers():
     why = compare.available_methods(Task)
     assert "offers no Evaluator rule" in why["graph-turn-categorical-rule-warmup"]
     assert "offers no Evaluator rule" in why["graph-expert-categorical-rule-warmup-huber"]
+    assert "offers no Evaluator rule" in why["graph-upf1-rule-warmup"]
     Task.evaluator_rule = object()
     why = compare.available_methods(Task)
     assert why["graph-turn-categorical-rule-warmup"] is None
-    assert why["graph-expert-categorical-rule-warmup-huber"] is None
+    assert why["graph-expert-categorical-rule-warmup-huber"] is None and why["graph-upf1-rule-warmup"] is None
     assert compare.default_methods(Task) == ["sac", "graph", "graph-expert"]
     caps = compare.default_frames(Task)
     assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000
