@@ -4,7 +4,8 @@ Three nodes, one per contact configuration: touching the left obstacle, no conta
 neighbourhoods [[0, 1], [0, 1, 2], [1, 2]] (the paper's graph). The Selectors are the paper's geometric rule on the
 observation and the simulated contact label; the learned Selector is trained on the rule's labels of states visited
 by the reference data script's policy (a +-1 action held for 9 actions, then uniform). The task offers the ProxSuite
-QP internal agent, which reads the simulator's linearisation. See docs/envs/cart_stem_contact.md.
+QP internal agent, which reads the simulator's linearisation, an Evaluator rule for the warm-up, and evaluation
+quantities that say where failures come from. See docs/envs/cart_stem_contact.md.
 """
 
 from __future__ import annotations

@@ -147,12 +147,18 @@ def test_the_command_line_prints_the_error_without_a_traceback(tmp_path):
 
 
 def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
-    """With SAC internal agents the run ends with the QP swap evaluation: four configurations, learned at 0 %."""
-    result = _run("train_graph.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8",
-                  "--transfer-episodes", "12", "--logger.root", str(tmp_path))
+    """With SAC internal agents (warm-up with the task's Evaluator rule in half the environments) the run logs the
+    task's evaluation quantities and ends with the QP swap evaluation: four configurations, learned at 0 %."""
+    from cgraph_envs.cart_stem_contact.graph_task import METRIC_NAMES
+
+    result = _run("train_graph.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8", "--collector.warmup",
+                  "rule", "--transfer-episodes", "12", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
-    summary = json.loads((_only_run_dir(tmp_path, "train_graph") / "summary.json").read_text())
-    transfer = summary["transfer"]
+    run_dir = _only_run_dir(tmp_path, "train_graph")
+    assert json.loads((run_dir / "config.json").read_text())["collector"]["warmup"] == "rule"
+    metrics = {tag.removeprefix("eval/") for tag in _scalar_tags(run_dir)} & set(METRIC_NAMES)
+    assert {"final_error/free", "contact_share/free", "free_goals/failed_after_contact"} <= metrics
+    transfer = json.loads((run_dir / "summary.json").read_text())["transfer"]
     assert set(transfer) == {"learned", "qp_node_1", "qp_nodes_0_2", "qp_all_nodes"}
     assert transfer["learned"]["return_change_percent"] == 0.0
     for entry in transfer.values():
