@@ -116,7 +116,8 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     (("--optim.evaluator-target-twins", "mean"), "--optim.evaluator-target-twins mean needs --evaluator categorical"),
     (("--optim.evaluator-critic-loss", "huber"), "--optim.evaluator-critic-loss huber needs --evaluator categorical"),
     (("--optim.evaluator-critic-lr", "0"), "--optim.evaluator-critic-lr must be > 0, got 0.0"),
-    (("--collector.warmup", "rule"), "task 'cart_stem_contact' offers no Evaluator rule"),
+    (("--collector.warmup", "rule", "--collector.warmup-rule-share", "1.5"),
+     "--collector.warmup-rule-share must lie in [0, 1], got 1.5"),
 ])
 def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monkeypatch, args, message):
     """An unknown task, agent or env option, a resume folder without a checkpoint and a corrupt checkpoint each
