@@ -182,8 +182,7 @@ METHODS = {
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
                      "graph-upf1", "graph-upf1-rule-warmup", "graph-qp", "graph-expert", "graph-turn",
-                     "graph-turn-categorical",
-                     "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
+                     "graph-turn-categorical", "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
                      "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
                      "graph-turn-categorical-rule-warmup",
                      "graph-turn-categorical-rule-warmup-huber", "graph-turn-categorical-rule-warmup-slow-critic",

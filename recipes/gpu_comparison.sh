@@ -64,8 +64,8 @@ launch)
     fi
     if chosen graph_upf1; then  # graph with SAC internal agents, 3x512, 1 gradient step per env step per agent
         start cart_graph_upf1 python recipes/compare.py run --methods graph-upf1 --seeds 0 1 2 3 4 --num-cells 512 \
-            --depth 3 --device "$DEVICE" --backend local --jobs 5 --time-limit "$TIME_LIMIT" \
-            --root "$ROOT/cart_stem_contact"
+            --depth 3 --frames graph-upf1=100000 --device "$DEVICE" --backend local --jobs 5 \
+            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     if chosen sac_sb3; then  # the reference's SB3-settings SAC, with and without terminal time-outs, five stacked seeds
         start cart_sac_sb3 python recipes/compare.py run --methods sac-sb3 sac-sb3-terminal --seeds 0 1 2 3 4 \
