@@ -34,6 +34,7 @@ from cgraph_trl.modules.stacked import StackedMLP, gather_stacks
 __all__ = [
     "EVALUATOR_KEY_MODES",
     "EvaluatorPolicy",
+    "EvaluatorRule",
     "StackedCategoricalEvaluatorActor",
     "StackedCategoricalEvaluatorCritic",
     "StackedEvaluatorActor",
@@ -336,4 +337,37 @@ class EvaluatorPolicy(TensorDictModuleBase):
         tensordict.set(self.slot_key, slot)
         tensordict.set(self.goal_key, self.actor.graph.neighbour_index[node, slot])
         tensordict.set(self.log_prob_key, gather_stacks(log_prob, node))
+        return tensordict
+
+
+class EvaluatorRule(TensorDictModuleBase):
+    """A hand-set rule in the Evaluator's place (a task's ``evaluator_rule``): a subclass's ``choose(node,
+    observation)`` picks a slot per environment, and this writes it as :class:`EvaluatorPolicy` writes a learned
+    choice: one-hot ``("evaluator", "probs")``, the slot, its node ``("evaluator", "goal")``, log-probability 0.
+
+    Args:
+        neighbour_index: The graph's slots [num_nodes, max_degree] (``ConfigurationGraph.neighbour_index``; slot 0
+            is the node itself).
+        neighbour_mask: Its real slots [num_nodes, max_degree].
+    """
+
+    def __init__(self, neighbour_index: torch.Tensor, neighbour_mask: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("neighbour_index", neighbour_index.clone(), persistent=False)
+        self.register_buffer("neighbour_mask", neighbour_mask.clone(), persistent=False)
+        self.in_keys = ["node", "observation"]
+        self.out_keys = [("evaluator", name) for name in ("probs", "slot", "goal", "log_prob")]
+
+    def choose(self, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
+        """The chosen slot [N] int64 of each environment's node [N] (int64) given its observation [N, obs]."""
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        node, observation = tensordict.get("node").long().reshape(-1), tensordict.get("observation")
+        slot = self.choose(node, observation)
+        tensordict.set(("evaluator", "probs"),
+                       nn.functional.one_hot(slot, self.neighbour_index.shape[1]).to(observation.dtype))
+        tensordict.set(("evaluator", "slot"), slot)
+        tensordict.set(("evaluator", "goal"), self.neighbour_index[node, slot])
+        tensordict.set(("evaluator", "log_prob"), observation.new_zeros(node.shape))
         return tensordict

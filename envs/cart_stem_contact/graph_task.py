@@ -16,10 +16,9 @@ from collections.abc import Mapping
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
 from cgraph_trl.graph import ConfigurationGraph
+from cgraph_trl.modules.evaluator import EvaluatorRule
 from cgraph_trl.modules.selector import LabelSelector, RuleSelector
 from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration
 
@@ -134,40 +133,19 @@ METRIC_NAMES = (*(f"final_error/{name}" for name in GOAL_CLASS_NAMES),
 """The names :func:`episode_metrics` returns (TensorBoard's first screen charts them)."""
 
 
-class ContactForGoal(TensorDictModuleBase):
+class ContactForGoal(EvaluatorRule):
     """A rule in the Evaluator's place: the node a goal needs is the contact opposite it (a goal behind the left
     obstacle is reached by pushing on the right one, and the other way round), the free node for a free goal; stay
-    there, else move to it, or to the free node where it is not a neighbour. Reads ``node`` and ``observation``;
-    writes the Evaluator's keys as a one-hot choice.
+    there, else move to it, or to the free node where it is not a neighbour."""
 
-    Args:
-        neighbour_index: The graph's slots [num_nodes, max_degree] (``ConfigurationGraph.neighbour_index``; slot 0
-            is the node itself).
-        neighbour_mask: Its real slots [num_nodes, max_degree].
-    """
-
-    def __init__(self, neighbour_index: torch.Tensor, neighbour_mask: torch.Tensor) -> None:
-        super().__init__()
-        self.register_buffer("neighbour_index", neighbour_index.clone(), persistent=False)
-        self.register_buffer("neighbour_mask", neighbour_mask.clone(), persistent=False)
-        self.in_keys = ["node", "observation"]
-        self.out_keys = [("evaluator", name) for name in ("probs", "slot", "goal", "log_prob")]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        node, observation = tensordict.get("node").long().reshape(-1), tensordict.get("observation")
+    def choose(self, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         classes = goal_classes(observation)
         target = torch.where(classes["behind_left"], NODE_NAMES.index("right"), FREE_NODE)
         target = torch.where(classes["behind_right"], NODE_NAMES.index("left"), target)
-        slots = self.neighbour_index[node]
-        reaches = (slots == target[:, None]) & self.neighbour_mask[node]
-        slot = torch.where(reaches.any(-1), reaches.float().argmax(-1),
-                           ((slots == FREE_NODE) & self.neighbour_mask[node]).float().argmax(-1))
-        probs = torch.nn.functional.one_hot(slot, slots.shape[1]).to(observation.dtype)
-        tensordict.set(("evaluator", "probs"), probs)
-        tensordict.set(("evaluator", "slot"), slot)
-        tensordict.set(("evaluator", "goal"), slots.gather(1, slot[:, None]).squeeze(1))
-        tensordict.set(("evaluator", "log_prob"), torch.zeros_like(observation[:, 0]))
-        return tensordict
+        slots, real = self.neighbour_index[node], self.neighbour_mask[node]
+        reaches = (slots == target[:, None]) & real
+        via_free = ((slots == FREE_NODE) & real).float().argmax(-1)
+        return torch.where(reaches.any(-1), reaches.float().argmax(-1), via_free)
 
 
 def make_evaluator_rule(env) -> ContactForGoal:

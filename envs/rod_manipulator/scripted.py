@@ -30,6 +30,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from cgraph_trl.modules.evaluator import EvaluatorRule
+
 from .experts import CENTRED_PITCH, EXPERT_HOLD, SQUEEZE_GRASP, direction, expert_table, squeeze_action
 from .task import OBSERVATION_DIM, XY_SCALE, fingers_lifted
 
@@ -179,11 +181,11 @@ class ScriptedTurn(TensorDictModuleBase):
         return tensordict
 
 
-class ReconfigureOnce(TensorDictModuleBase):
+class ReconfigureOnce(EvaluatorRule):
     """A rule in the Evaluator's place, the hand-set reference for a learned one: from node 0 take the approach
     option; from a node whose edge reconfigures (1 and 3) take it where the goal lies beyond ``regrasp_above`` and
     tot_ang is between ``release`` and ``regrasp_above`` (so a second grasp that reads node 3 again past it keeps
-    turning); elsewhere stay. Reads ``node`` and ``observation``; writes the Evaluator's keys as a one-hot choice.
+    turning); elsewhere stay.
 
     Args:
         neighbour_index: The graph's slots [num_nodes, max_degree] (``ConfigurationGraph.neighbour_index``); slot 0
@@ -195,27 +197,15 @@ class ReconfigureOnce(TensorDictModuleBase):
 
     def __init__(self, neighbour_index: torch.Tensor, neighbour_mask: torch.Tensor, release: float, *,
                  regrasp_above: float = SINGLE_GRASP_REACH) -> None:
-        super().__init__()
+        super().__init__(neighbour_index, neighbour_mask)
         if not regrasp_above > release:
             raise ValueError(f"release ({release}) must lie below regrasp_above ({regrasp_above})")
-        self.register_buffer("neighbour_index", neighbour_index.clone(), persistent=False)
-        self.register_buffer("neighbour_mask", neighbour_mask.clone(), persistent=False)
         self.release, self.regrasp_above = float(release), float(regrasp_above)
-        self.in_keys = ["node", "observation"]
-        self.out_keys = [("evaluator", name) for name in ("probs", "slot", "goal", "log_prob")]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        node, observation = tensordict.get("node").long(), tensordict.get("observation")
+    def choose(self, node: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         angle, goal = observation[:, 21], observation[:, 22]
         turned = (angle >= self.release) & (angle < self.regrasp_above) & (goal > self.regrasp_above)
-        move = self.neighbour_mask[node, 1] & ((node == 0) | turned)
-        slot = move.long()
-        probs = torch.nn.functional.one_hot(slot, self.neighbour_index.shape[1]).to(observation.dtype)
-        tensordict.set(("evaluator", "probs"), probs)
-        tensordict.set(("evaluator", "slot"), slot)
-        tensordict.set(("evaluator", "goal"), self.neighbour_index[node, slot])
-        tensordict.set(("evaluator", "log_prob"), torch.zeros_like(angle))
-        return tensordict
+        return (self.neighbour_mask[node, 1] & ((node == 0) | turned)).long()
 
 
 class GraspAndTurn(TensorDictModuleBase):
