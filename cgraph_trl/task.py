@@ -228,11 +228,16 @@ class GraphTask:
 
     def success_by_class(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Success rate of an evaluation trace (``evaluate_controller``'s) per goal class (NaN for an empty class)."""
+        return self.mean_by_class(episodes, "success")
+
+    def mean_by_class(self, episodes: Mapping[str, torch.Tensor], key: str) -> dict[str, float]:
+        """Mean of a per-episode entry of an evaluation trace (``"success"``, ``"episode_return"``) per goal class
+        (NaN for an empty class; {} without goal classes)."""
         if self.goal_classes is None or not episodes:
             return {}
-        success = episodes["success"].float()
+        values = episodes[key].float()
         classes = self.goal_classes(episodes["observation"][:, 0])
-        return {name: round(float(success[mask].mean()), 3) if bool(mask.any()) else float("nan")
+        return {name: round(float(values[mask].mean()), 3) if bool(mask.any()) else float("nan")
                 for name, mask in classes.items()}
 
     def showcase_episode(self, episodes: Mapping[str, torch.Tensor]) -> int:

@@ -15,6 +15,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-upf1`` | ``graph`` at 1 gradient step per env step per agent (SB3's ratio; the paper's is 1/6) | |
 | ``graph-upf1-rule-warmup`` | that, ``--collector.warmup rule`` (the Evaluator rule in half the warm-up) | a rule |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
+| ``graph-qp-upf1`` | ``graph-qp`` at 1 gradient step per env step per learned agent (Evaluators, external) | ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
 | ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
 | ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
@@ -139,6 +140,8 @@ METHODS = {
                                    str(DEMO_FRAMES)),
         "graph (SAC internal, 1 update per env step, rule warm-up)", "graph", evaluator_rule=True),
     "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
+    "graph-qp-upf1": Method("recipes/train_graph.py", ("--internal", "qp", "--optim.updates-per-frame", "1"),
+                            "graph + QP (1 update per env step)", "graph", ("internal", "qp")),
     "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
                            ("external", "expert")),
     "graph-turn": Method("recipes/train_graph.py", TURN_FLAGS, "graph + scripted turn", "graph", ("internal", "turn")),
@@ -181,7 +184,7 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-upf1", "graph-upf1-rule-warmup", "graph-qp", "graph-expert", "graph-turn",
+                     "graph-upf1", "graph-upf1-rule-warmup", "graph-qp", "graph-qp-upf1", "graph-expert", "graph-turn",
                      "graph-turn-categorical", "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
                      "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
                      "graph-turn-categorical-rule-warmup",

@@ -13,14 +13,14 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp sac_sb3_defaults graph_upf1 sac_sb3 rod_sac rod_graph rod_demo rod_turn), WORLDS (the
-# bench's sizes, default "64 1024 4096 16384").
+# default all: main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 sac_sb3 rod_sac rod_graph rod_demo rod_turn),
+# WORLDS (the bench's sizes, default "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
-RUNS=${RUNS:-main graph_qp sac_sb3_defaults graph_upf1 sac_sb3 rod_sac rod_graph rod_demo rod_turn}
+RUNS=${RUNS:-main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 sac_sb3 rod_sac rod_graph rod_demo rod_turn}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -55,6 +55,11 @@ launch)
     if chosen graph_qp; then  # graph + QP at the paper's network sizes (3x512), one process per seed
         start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 \
             --frames graph-qp=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 \
+            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
+    fi
+    if chosen graph_qp_upf1; then  # that at 1 gradient step per env step per learned agent (Evaluators, external)
+        start cart_graph_qp_upf1 python recipes/compare.py run --methods graph-qp-upf1 --seeds 0 1 2 3 4 \
+            --frames graph-qp-upf1=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 \
             --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     if chosen sac_sb3_defaults; then  # the project's SAC with Stable-Baselines3's defaults, five stacked seeds

@@ -91,8 +91,12 @@ class Config:
     """Evaluators: 'reference' (p = softmax(tanh z), SAC, as the paper) or 'categorical' (the slot sampled from the
     softmax of the attention logits, discrete SAC; docs/method.md#decision-10-categorical-evaluator)"""
     transfer_episodes: int = 1000
-    """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents and
-    with each agent the task offers swapped into some nodes (the paper's transfer experiment; 0 skips)"""
+    """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents,
+    with each agent the task offers swapped into some nodes (the paper's transfer experiment) and with the task's
+    Evaluator rule in the Evaluators' place (0 skips)"""
+    transfer_only: bool = False
+    """with --resume: evaluate the checkpoint's agents that way and write transfer.json in the run folder, without
+    training or touching its TensorBoard events (any run; the internal swaps only with --internal sac)"""
     penalty: float = -1.0
     """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
@@ -166,25 +170,37 @@ def make_selector(config: Config, task: GraphTask, graph: ConfigurationGraph, en
     return selector.requires_grad_(False)
 
 
-def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGraph, selector, policies: dict,
-                        external: torch.nn.Module) -> dict:
+def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGraph, selector, evaluator,
+                        internal: torch.nn.Module, external: torch.nn.Module) -> dict:
     """The trained agent with its internal agents swapped for each agent the task offers in some nodes (Selector,
-    Evaluators and external agents unchanged), on the same fixed episodes; the change of mean return against
-    all-learned."""
+    Evaluators and external agents unchanged), then with its Evaluators swapped for the task's Evaluator rule
+    (the learned agents unchanged), on the same fixed episodes: the change of mean return against all-learned,
+    success and return per goal class and the task's episode metrics. The rule row tells a learned Evaluator's bad choice (the rule returns more)
+    from a reward that does not pay for success (the rule succeeds more and returns less)."""
+    def evaluate(base, evaluator, internal_agents) -> dict:
+        controller = HierarchicalController(graph, selector, evaluator, internal_agents, [external] * graph.num_nodes,
+                                            action_spec=base.action_spec).to(config.env.device)
+        env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
+        scores, episodes = evaluate_controller(controller, env, seed=TRANSFER_SEED, max_steps=base.max_episode_steps)
+        metrics = task.episode_metrics(episodes) if task.episode_metrics else {}
+        return {**scores, "success_by_goal": task.success_by_class(episodes),
+                "return_by_goal": task.mean_by_class(episodes, "episode_return"), "metrics": metrics}
+
+    learned_internal = [internal] * graph.num_nodes
     results = {}
-    for offer_name, offer in task.internal_agents.items():
+    for offer_name, offer in task.internal_agents.items() if config.internal == "sac" else ():
         swaps = task.default("transfer_swaps", {f"{offer_name}_all_nodes": tuple(range(graph.num_nodes))})
         base = make_env(task, config.env, config.transfer_episodes, seed=0, features=offer.env_features)
         agent = offer.make(base).to(config.env.device)
-        env = None
         for name, nodes in {"learned": (), **swaps}.items():
-            controller = HierarchicalController(
-                graph, selector, policies["evaluator"],
-                [agent if node in nodes else policies["internal"] for node in range(graph.num_nodes)],
-                [external] * graph.num_nodes, action_spec=base.action_spec).to(config.env.device)
-            env = env or TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
-            results[name] = evaluate_controller(controller, env, seed=TRANSFER_SEED,
-                                                max_steps=base.max_episode_steps)[0]
+            swapped = [agent if node in nodes else internal for node in range(graph.num_nodes)]
+            results[name] = evaluate(base, evaluator, swapped)
+    if task.evaluator_rule is not None:
+        base = make_env(task, config.env, config.transfer_episodes, seed=0, features=frozenset())
+        if "learned" not in results:
+            results["learned"] = evaluate(base, evaluator, learned_internal)
+        results["evaluator_rule"] = evaluate(base, task.evaluator_rule.make(base).to(config.env.device),
+                                             learned_internal)
     learned = results.get("learned", {}).get("mean_return")
     for result in results.values():
         result["return_change_percent"] = 100.0 * (result["mean_return"] - learned) / abs(learned)
@@ -193,6 +209,9 @@ def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGra
 
 def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding
+    transfer_only = config.transfer_only  # a resumed run's config.json replaces the flags
+    if transfer_only and config.resume is None:
+        raise ConfigError("--transfer-only evaluates a saved run: pass --resume <run folder>")
     config = resolve(config, load_task(config.task))
     run_dir, config, state = open_run(RECIPE, config, root=repository_runs(__file__, config.logger.root),
                                       resume=config.resume, extend_to=config.extend_to)
@@ -235,7 +254,7 @@ def main(config: Config) -> dict:
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
     schedule = make_schedule(config.collector, config.logger, config.optim)
-    logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
+    logger = None if transfer_only else TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
     if state is None:
         logger.text("config", config_markdown(dataclasses.asdict(config)))
         logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
@@ -248,6 +267,11 @@ def main(config: Config) -> dict:
                            goal_classes=task.goal_classes, episode_metrics=task.episode_metrics)
     if state is not None:
         trainer.load_state_dict(state)
+    if transfer_only:
+        transfer = transfer_experiment(config, task, graph, selector, policies["evaluator"], internal, external)
+        (run_dir / "transfer.json").write_text(json.dumps({"frames": trainer.frames, **transfer}, indent=2) + "\n")
+        print(json.dumps(transfer, indent=2))
+        return transfer
 
     # ---------------------------------------------------------------- training loop
     summary, wall_clock = train_with_progress(trainer, desc=f"{RECIPE} {task.name}", progress=config.logger.progress)
@@ -256,8 +280,9 @@ def main(config: Config) -> dict:
                "selector": config.selector, "internal": config.internal, "external": config.external, **report,
                **summary, "final_eval_success_by_goal": task.success_by_class(trainer.last_eval)}
     summary["recorded_episode"] = record_episode(trainer, task, run_dir)
-    if config.internal == "sac" and task.internal_agents and config.transfer_episodes > 0:
-        summary["transfer"] = transfer_experiment(config, task, graph, selector, policies, external)
+    if config.internal == "sac" and (task.internal_agents or task.evaluator_rule) and config.transfer_episodes > 0:
+        summary["transfer"] = transfer_experiment(config, task, graph, selector, policies["evaluator"], internal,
+                                                  external)
     write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
     print(json.dumps(summary, indent=2))
     solved = summary["steps_to_solve"]

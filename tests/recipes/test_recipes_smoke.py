@@ -149,7 +149,8 @@ def test_the_command_line_prints_the_error_without_a_traceback(tmp_path):
 
 def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
     """With SAC internal agents (warm-up with the task's Evaluator rule in half the environments) the run logs the
-    task's evaluation quantities and ends with the QP swap evaluation: four configurations, learned at 0 %."""
+    task's evaluation quantities and ends with the swap evaluation: the QP in three node sets and the Evaluator rule
+    in the Evaluators' place, each against learned (0 %), with success and return per goal class."""
     from cgraph_envs.cart_stem_contact.graph_task import METRIC_NAMES
 
     result = _run("train_graph.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8", "--collector.warmup",
@@ -160,10 +161,14 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
     metrics = {tag.removeprefix("eval/") for tag in _scalar_tags(run_dir)} & set(METRIC_NAMES)
     assert {"final_error/free", "contact_share/free", "free_goals/failed_after_contact"} <= metrics
     transfer = json.loads((run_dir / "summary.json").read_text())["transfer"]
-    assert set(transfer) == {"learned", "qp_node_1", "qp_nodes_0_2", "qp_all_nodes"}
+    assert set(transfer) == {"learned", "qp_node_1", "qp_nodes_0_2", "qp_all_nodes", "evaluator_rule"}
     assert transfer["learned"]["return_change_percent"] == 0.0
     for entry in transfer.values():
         assert -30.0 <= entry["mean_return"] <= 0.0 and 0.0 <= entry["success_rate"] <= 1.0
+        assert set(entry["success_by_goal"]) == set(entry["return_by_goal"]) == {"behind_left", "behind_right", "free"}
+        returns = [value for value in entry["return_by_goal"].values() if value is not None]  # None: no such goal
+        assert returns and all(-30.0 <= value <= 0.0 for value in returns)
+        assert min(returns) <= entry["mean_return"] + 1e-3 and entry["mean_return"] <= max(returns) + 1e-3
 
 
 def _events(run_dir: Path):
