@@ -127,6 +127,30 @@ class ConfigurationGraph(nn.Module):
             raise ValueError("goal_code: some goals are not neighbours of their start node.")
         return nn.functional.one_hot(slot, self.max_degree).to(self.identifiers.dtype)
 
+    def repeated(self, copies: int) -> ConfigurationGraph:
+        """``copies`` disjoint copies of this graph in one, for independent runs stacked in one batch (see
+        :class:`~cgraph_trl.modules.selector.BlockSelector`): copy c holds nodes [c L, (c + 1) L), named
+        ``run_<c>/<name>``, with this graph's goal-code mode and a copy of its identifiers (a Selector trained on this
+        graph keeps its meaning in every copy). One copy is this graph itself.
+
+        Example:
+            >>> ConfigurationGraph([[0, 1], [1, 0]], identifier_dim=2).repeated(2).neighbour_index.tolist()
+            [[0, 1], [1, 0], [2, 3], [3, 2]]
+        """
+        if isinstance(copies, bool) or not isinstance(copies, Integral) or copies < 1:
+            raise ValueError(f"copies must be a positive integer, got {copies!r}.")
+        if copies == 1:
+            return self
+        size = self.num_nodes
+        union = ConfigurationGraph(
+            [[copy * size + other for other in self.neighbours_of(node)] for copy in range(copies)
+             for node in range(size)], identifier_dim=self.identifier_dim,
+            names=[f"run_{copy}/{name}" for copy in range(copies) for name in self.names],
+            goal_code_mode=self.goal_code_mode).to(self.identifiers.device)
+        with torch.no_grad():
+            union.identifiers.copy_(self.identifiers.repeat(copies, 1))
+        return union
+
     def extra_repr(self) -> str:
         """Show the neighbourhoods in slot order."""
         hoods = ", ".join(f"{self.names[i]}: {self.neighbours_of(i)}" for i in range(self.num_nodes))

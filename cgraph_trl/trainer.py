@@ -416,10 +416,24 @@ class GraphTrainer:
         scalars = self.evaluations.add(self.frames, self.last_eval)
         if self.groups == 1:
             scalars.update(self._task_scalars(self.last_eval))
+        else:
+            for group, episodes in enumerate(self.group_episodes(self.last_eval)):
+                scalars.update({f"eval/group_{group}/{name.removeprefix('eval/')}": value
+                                for name, value in self._task_scalars(episodes).items()})
         self._log(scalars)
         self._log({"time/eval": time.perf_counter() - start})
         if self.logger is not None:  # a run stopped by a time limit or a signal keeps every evaluation
             self.logger.flush()
+
+    def group_episodes(self, episodes: Mapping[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
+        """Each stacked run's block of an evaluation trace, its nodes made run-local (in [0, L)), as one run's trace
+        reads to the task's goal classes and quantities."""
+        size = self.controller.num_nodes // self.groups
+        blocks = [{key: value.chunk(self.groups)[group] for key, value in episodes.items()}
+                  for group in range(self.groups)]
+        for group, block in enumerate(blocks):
+            block["node"] = block["node"] - group * size
+        return blocks
 
     def _task_scalars(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Success by goal class and the task's own quantities of one evaluation (empty classes are left out)."""

@@ -31,8 +31,9 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
 
 Every run is one recipe process with its own folder ``<root>/<method>/seed_<k>/`` (``stack_<k>x<G>/`` for G stacked
-SAC seeds), where the recipe writes ``<recipe>/<timestamp>/`` (TensorBoard events, checkpoint.pt, summary.json):
-``tensorboard --logdir <root>`` shows every run. The runner (``cgraph_trl/runner.py``) launches the recipe as a
+seeds: SAC, and the graph methods with SAC external agents and no Evaluator rule), where the recipe writes
+``<recipe>/<timestamp>/`` (TensorBoard events, checkpoint.pt, summary.json): ``tensorboard --logdir <root>`` shows
+every run. The runner (``cgraph_trl/runner.py``) launches the recipe as a
 subprocess of a Ray task (``--backend ray``, default: a local Ray instance of ``--jobs`` x ``--cpus-per-run``
 CPUs, or the cluster at ``--address``) or of a local thread pool (``--backend local``). A run whose worker dies is
 retried (``--max-retries``) and resumes from its last checkpoint; ``attempts.json`` in its folder records it and
@@ -100,10 +101,16 @@ class Method:
     def recipe(self) -> str:
         return Path(self.script).stem
 
-    @property
-    def stackable(self) -> bool:
-        """Trains several seeds in one process (``train_sac.py --stack G``)."""
-        return self.recipe == "train_sac"
+    def stackable(self, task) -> bool:
+        """Trains several seeds in one process (``--stack G``) on ``task``: the SAC baselines, and the graph methods
+        whose agents read no node number (SAC external agents, no Evaluator rule; ``train_graph.py --stack``)."""
+        if self.recipe == "train_sac":
+            return True
+        if self.recipe != "train_graph" or self.evaluator_rule:
+            return False
+        flags = list(self.flags)
+        external = flags[flags.index("--external") + 1] if "--external" in flags else task.default("external", "sac")
+        return external == "sac"
 
 
 DEMO_FRAMES = 9_600
@@ -281,7 +288,7 @@ def method_args(task: str, method: str, seeds: list[int], *, frames: int, device
                 num_cells: int | None = None, depth: int | None = None, eval_episodes: int | None = None,
                 eval_interval: int | None = None, checkpoint_interval: int | None = None,
                 updates_per_frame: float | None = None, num_envs: int | None = None) -> tuple[str, tuple[str, ...]]:
-    """The recipe and flags of one run of ``method`` (``seeds``: one seed, or the stacked seeds of a SAC process).
+    """The recipe and flags of one run of ``method`` (``seeds``: one seed, or the stacked seeds of one process).
     A None setting keeps the recipe's (or preset's) own value."""
     spec = METHODS[method]
     args = [*spec.flags, "--task", task, "--seed", str(seeds[0]), "--collector.total-frames", str(frames),
@@ -346,7 +353,8 @@ class Run:
     checkpoint_interval: int | None = None
     """env steps between checkpoints, what a lost worker loses at most (None: the recipes' 6,000)"""
     stack: int = 1
-    """seeds of the train_sac.py methods trained together in one process (the others run one seed per process)"""
+    """seeds trained together in one process, for the methods that stack (SAC; graph with SAC external agents and
+    no Evaluator rule); the others run one seed per process"""
     device: str = "cpu"
     """device of every run's simulators and networks (e.g. cuda:0: the card Ray gave the run)"""
     backend: Literal["ray", "local"] = "ray"
@@ -407,7 +415,7 @@ def make_specs(config: Run) -> list[RunSpec]:
     root = Path(config.root).resolve() if config.root else default_root(task.name)
     queue = []
     for method in methods:
-        size = config.stack if METHODS[method].stackable else 1
+        size = config.stack if METHODS[method].stackable(task) else 1
         queue += [(method, config.seeds[i:i + size]) for i in range(0, len(config.seeds), size)]
     queue.sort(key=lambda item: item[1][0])
     specs = []

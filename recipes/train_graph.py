@@ -56,9 +56,9 @@ from cgraph_trl.experiment import (
     train_with_progress,
 )
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
+from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs, write_summary
 from cgraph_trl.modules.controller import HierarchicalController
-from cgraph_trl.modules.selector import AttentionSelector
+from cgraph_trl.modules.selector import AttentionSelector, BlockSelector
 from cgraph_trl.objectives.selector import train_selector
 from cgraph_trl.task import GraphTask, env_sizes
 from cgraph_trl.trainer import GraphTrainer, seed_everything
@@ -104,6 +104,11 @@ class Config:
     option_discount: Literal["none", "smdp"] = "none"
     """Evaluator option transitions: 'none' (the reference's: the option's rewards summed, bootstrap gamma^1) or
     'smdp' (discounted within the option, bootstrap gamma^T for T actions; docs/method.md#transition-routing)"""
+    stack: int = 1
+    """independent runs trained together in this process (seeds: one stacked update steps every run's agents): the
+    graph's disjoint union, a block of num_envs training envs and eval_episodes episodes per run; the runs share
+    the Selector and the node identifiers. Internal agents 'sac' or one that reads no node, external 'sac', no rule
+    warm-up, no transfer experiment or recorded episode"""
     resume: str | None = None
     """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
     extend_to: int | None = None
@@ -139,6 +144,11 @@ def resolve(config: Config, task: GraphTask) -> Config:
         raise ConfigError(f"--optim.evaluator-huber-delta must be > 0, got {config.optim.evaluator_huber_delta}")
     if config.optim.evaluator_critic_lr is not None and not config.optim.evaluator_critic_lr > 0:
         raise ConfigError(f"--optim.evaluator-critic-lr must be > 0, got {config.optim.evaluator_critic_lr}")
+    if config.stack < 1:
+        raise ConfigError(f"--stack must be >= 1, got {config.stack}")
+    if config.stack > 1 and (config.external != "sac" or config.collector.warmup == "rule"):
+        raise ConfigError(f"--stack {config.stack} needs --external sac and no --collector.warmup rule (the task's "
+                          "expert options and Evaluator rule read one run's node numbers)")
     if not 0.0 <= config.optim.evaluator_entropy_fraction < 1.0:
         raise ConfigError(f"optim.evaluator_entropy_fraction must lie in [0, 1) (a fraction of log |N_i|), got "
                           f"{config.optim.evaluator_entropy_fraction}")
@@ -175,8 +185,9 @@ def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGra
     """The trained agent with its internal agents swapped for each agent the task offers in some nodes (Selector,
     Evaluators and external agents unchanged), then with its Evaluators swapped for the task's Evaluator rule
     (the learned agents unchanged), on the same fixed episodes: the change of mean return against all-learned,
-    success and return per goal class and the task's episode metrics. The rule row tells a learned Evaluator's bad choice (the rule returns more)
-    from a reward that does not pay for success (the rule succeeds more and returns less)."""
+    success and return per goal class and the task's episode metrics. The rule row tells a learned Evaluator's bad
+    choice (the rule returns more) from a reward that does not pay for success (the rule succeeds more and returns
+    less)."""
     def evaluate(base, evaluator, internal_agents) -> dict:
         controller = HierarchicalController(graph, selector, evaluator, internal_agents, [external] * graph.num_nodes,
                                             action_spec=base.action_spec).to(config.env.device)
@@ -220,15 +231,20 @@ def main(config: Config) -> dict:
     device = config.env.device
 
     # ---------------------------------------------------------------- environments (sizes from their specs)
+    runs = config.stack
     features = task.env_features(config.internal, config.external)
-    env = make_env(task, config.env, config.env.num_envs, seed=10 * config.seed, features=features)
-    eval_env = make_env(task, config.env, config.env.eval_episodes, seed=0, features=features)
+    env = make_env(task, config.env, config.env.num_envs * runs, seed=10 * config.seed, features=features)
+    eval_env = make_env(task, config.env, config.env.eval_episodes * runs, seed=0, features=features)
     sizes = env_sizes(env)
 
     # ---------------------------------------------------------------- modules, losses, buffers
-    graph = ConfigurationGraph(task.neighbours, identifier_dim=config.network.identifier_dim, names=task.node_names)
+    run_graph = ConfigurationGraph(task.neighbours, identifier_dim=config.network.identifier_dim,
+                                   names=task.node_names)
     report: dict = {}
-    selector = make_selector(config, task, graph, env, sizes.obs_dim, report)
+    selector = make_selector(config, task, run_graph, env, sizes.obs_dim, report)
+    graph = run_graph.repeated(runs)  # stacked runs: run g owns nodes [g L, (g + 1) L)
+    if runs > 1:
+        selector = BlockSelector(selector, groups=runs)
     settings = sac_settings(config.network, config.optim, config.buffer, observation_scale=task.observation_scale)
     learned = [name for name in ("external", "internal") if getattr(config, name) == "sac"] + ["evaluator"]
     kinds, policies = {}, {}
@@ -246,7 +262,7 @@ def main(config: Config) -> dict:
                                         **make_warmup(task, config.collector.warmup, env,
                                                        rule_share=config.collector.warmup_rule_share))
     controller.to(device)
-    router = TransitionRouter(graph, config.env.num_envs, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
+    router = TransitionRouter(graph, env.batch_size[0], obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,
                               her_rewards=config.her_rewards, gamma=config.optim.gamma,
                               option_discount=config.option_discount,
@@ -264,10 +280,12 @@ def main(config: Config) -> dict:
     trainer = GraphTrainer(env, eval_env, controller, router, list(kinds.values()), config=schedule, logger=logger,
                            checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
                            positions_label=task.positions_label, label_keys=task.label_keys,
-                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics)
+                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics, groups=runs)
     if state is not None:
         trainer.load_state_dict(state)
     if transfer_only:
+        if runs > 1:
+            raise ConfigError(f"--transfer-only evaluates one run; {run_dir} stacks {runs}")
         transfer = transfer_experiment(config, task, graph, selector, policies["evaluator"], internal, external)
         (run_dir / "transfer.json").write_text(json.dumps({"frames": trainer.frames, **transfer}, indent=2) + "\n")
         print(json.dumps(transfer, indent=2))
@@ -277,13 +295,26 @@ def main(config: Config) -> dict:
     summary, wall_clock = train_with_progress(trainer, desc=f"{RECIPE} {task.name}", progress=config.logger.progress)
     logger.close()
     summary = {"recipe": RECIPE, "task": task.name, "run_dir": str(run_dir), "seed": config.seed,
-               "selector": config.selector, "internal": config.internal, "external": config.external, **report,
-               **summary, "final_eval_success_by_goal": task.success_by_class(trainer.last_eval)}
+               "selector": config.selector, "internal": config.internal, "external": config.external, "stack": runs,
+               **report, **summary}
+    curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
+    if runs > 1:  # one learning curve and summary per run, in run_<g>/
+        for group, (run_summary, episodes) in enumerate(zip(summary["groups"], trainer.group_episodes(
+                trainer.last_eval) if trainer.last_eval else [{}] * runs, strict=True)):
+            run_summary["final_eval_success_by_goal"] = task.success_by_class(episodes)
+            write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
+        write_summary(run_dir / "summary.json", summary)
+        print(json.dumps(summary, indent=2))
+        solved = [run_summary["steps_to_solve"] for run_summary in summary["groups"]]
+        print(f"{sum(step is not None for step in solved)} of {runs} runs solved (steps to solve {solved}); trained "
+              f"{summary['frames']:,} env steps per run in {wall_clock / 60:.1f} min (this process)")
+        return summary
+    summary["final_eval_success_by_goal"] = task.success_by_class(trainer.last_eval)
     summary["recorded_episode"] = record_episode(trainer, task, run_dir)
     if config.internal == "sac" and (task.internal_agents or task.evaluator_rule) and config.transfer_episodes > 0:
         summary["transfer"] = transfer_experiment(config, task, graph, selector, policies["evaluator"], internal,
                                                   external)
-    write_run_outputs(run_dir, summary, window=schedule.solve_window, threshold=schedule.solve_threshold)
+    write_run_outputs(run_dir, summary, **curve)
     print(json.dumps(summary, indent=2))
     solved = summary["steps_to_solve"]
     print(f"{'solved' if solved else 'not solved'} (rolling success >= {schedule.solve_threshold} over "

@@ -89,3 +89,24 @@ def test_goal_code_one_hot_mode_uses_local_slot():
         graph.goal_code(torch.tensor([2]), torch.tensor([0]))
     with pytest.raises(ValueError, match="start node"):
         graph.goal_code(torch.tensor([1]))
+
+
+@pytest.mark.parametrize("mode", ["paper", "one_hot"])
+def test_repeated_graph_is_a_disjoint_union_with_the_same_codes(mode):
+    """Stacked runs: copy c of the Rod graph holds nodes [5c, 5c + 5) with the same neighbourhoods shifted, names
+    prefixed by the run, no edge between copies, and every copy's goal codes equal to the original's."""
+    graph = ConfigurationGraph(ROD, identifier_dim=3, names=list("abcde"), goal_code_mode=mode)
+    union = graph.repeated(3)
+    assert union.num_nodes == 15 and union.max_degree == graph.max_degree and union.goal_code_mode == mode
+    for copy in range(3):
+        block = slice(5 * copy, 5 * copy + 5)
+        assert torch.equal(union.neighbour_index[block], graph.neighbour_index + 5 * copy)
+        assert torch.equal(union.neighbour_mask[block], graph.neighbour_mask)
+        assert union.names[block] == tuple(f"run_{copy}/{name}" for name in "abcde")
+        start, goal = graph.edges.T
+        assert torch.equal(union.goal_code(goal + 5 * copy, start + 5 * copy), graph.goal_code(goal, start))
+    assert bool(((union.edges // 5)[:, 0] == (union.edges // 5)[:, 1]).all())  # no edge leaves its copy
+    assert union.edges.shape[0] == 3 * graph.edges.shape[0]
+    assert graph.repeated(1) is graph
+    with pytest.raises(ValueError, match="copies"):
+        graph.repeated(0)

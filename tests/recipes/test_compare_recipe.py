@@ -232,3 +232,25 @@ def test_graph_upf1_is_the_graph_method_at_one_update_per_env_step():
     assert script == "recipes/train_graph.py" and compare.METHODS["graph-upf1"].family == "graph"
     assert set(upf1) - set(graph) == {"--optim.updates-per-frame", "1"}
     assert upf1[upf1.index("--optim.updates-per-frame") + 1] == "1" and "--optim.updates-per-frame" not in graph
+
+
+def test_graph_methods_stack_where_their_agents_read_no_node_number():
+    """--stack 5 over five seeds: SAC and the graph methods with SAC external agents become one process (the
+    recipe's --stack 5), the Evaluator-rule method and RodManipulator's expert options stay one process per seed
+    (its graph with SAC external agents stacks)."""
+    compare = load_recipe("compare.py", "compare_recipe")
+    specs = compare.make_specs(compare.Run(methods=["sac", "graph-qp-upf1", "graph-upf1", "graph-upf1-rule-warmup"],
+                                           seeds=[0, 1, 2, 3, 4], stack=5, backend="local"))
+    by_method = {}
+    for spec in specs:
+        by_method.setdefault(spec.name.split("/")[0], []).append(spec)
+    for method in ("sac", "graph-qp-upf1", "graph-upf1"):
+        spec, = by_method[method]
+        assert spec.name == f"{method}/stack_0x5" and spec.args[spec.args.index("--stack") + 1] == "5"
+    assert [spec.name for spec in by_method["graph-upf1-rule-warmup"]] == [
+        f"graph-upf1-rule-warmup/seed_{seed}" for seed in range(5)]
+    assert all("--stack" not in spec.args for spec in by_method["graph-upf1-rule-warmup"])
+    rod = compare.make_specs(compare.Run(task="rod_manipulator", methods=["graph", "graph-expert", "graph-turn"],
+                                         seeds=[0, 1], stack=2, backend="local"))
+    assert sorted(spec.name for spec in rod) == ["graph-expert/seed_0", "graph-expert/seed_1", "graph-turn/seed_0",
+                                                 "graph-turn/seed_1", "graph/stack_0x2"]

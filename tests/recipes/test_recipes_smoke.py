@@ -171,6 +171,27 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
         assert min(returns) <= entry["mean_return"] + 1e-3 and entry["mean_return"] <= max(returns) + 1e-3
 
 
+def test_graph_recipe_stacks_seeds_in_one_process(tmp_path):
+    """--stack 2 (graph + QP): one process, two runs on the graph's disjoint union, each with its own learning
+    curve, summary, nodes and task quantities per group; agents that read one run's node numbers are refused."""
+    result = _run("train_graph.py", *TINY, "--stack", "2", "--logger.root", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = _only_run_dir(tmp_path, "train_graph")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["stack"] == 2 and len(summary["groups"]) == 2
+    for group in range(2):
+        run_summary = json.loads((run_dir / f"run_{group}" / "summary.json").read_text())
+        assert run_summary["eval_steps"] == [60, 100] and (run_dir / f"run_{group}" / "learning_curve.png").is_file()
+        assert set(run_summary["final_eval_success_by_goal"]) == {"behind_left", "behind_right", "free"}
+    tags = _scalar_tags(run_dir)
+    for group in range(2):
+        assert {f"eval/group_{group}/success_rate", f"node/run_{group}/free/occupancy"} <= tags
+        assert any(tag.startswith(f"eval/group_{group}/contact_share/") for tag in tags)
+    refused = _run("train_graph.py", *TINY, "--stack", "2", "--internal", "sac", "--collector.warmup", "rule",
+                   "--logger.root", str(tmp_path / "refused"))
+    assert refused.returncode != 0 and "--stack 2 needs --external sac and no --collector.warmup rule" in refused.stderr
+
+
 def _events(run_dir: Path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
