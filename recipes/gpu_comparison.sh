@@ -52,14 +52,14 @@ launch)
         start main_job_cpu timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py \
             --logger.root "$ROOT/main_job_cpu" --logger.no-progress
     fi
-    if chosen graph_qp; then  # graph + QP at the paper's network sizes (3x512), one process per seed
-        start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 \
-            --frames graph-qp=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 \
+    if chosen graph_qp; then  # graph + QP at the paper's network sizes (3x512), five stacked seeds
+        start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 --stack 5 \
+            --frames graph-qp=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 1 \
             --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     if chosen graph_qp_upf1; then  # that at 1 gradient step per env step per learned agent (Evaluators, external)
-        start cart_graph_qp_upf1 python recipes/compare.py run --methods graph-qp-upf1 --seeds 0 1 2 3 4 \
-            --frames graph-qp-upf1=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 5 \
+        start cart_graph_qp_upf1 python recipes/compare.py run --methods graph-qp-upf1 --seeds 0 1 2 3 4 --stack 5 \
+            --frames graph-qp-upf1=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 1 \
             --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     if chosen sac_sb3_defaults; then  # the project's SAC with Stable-Baselines3's defaults, five stacked seeds
@@ -68,8 +68,8 @@ launch)
             --root "$ROOT/cart_stem_contact"
     fi
     if chosen graph_upf1; then  # graph with SAC internal agents, 3x512, 1 gradient step per env step per agent
-        start cart_graph_upf1 python recipes/compare.py run --methods graph-upf1 --seeds 0 1 2 3 4 --num-cells 512 \
-            --depth 3 --frames graph-upf1=100000 --device "$DEVICE" --backend local --jobs 5 \
+        start cart_graph_upf1 python recipes/compare.py run --methods graph-upf1 --seeds 0 1 2 3 4 --stack 5 \
+            --num-cells 512 --depth 3 --frames graph-upf1=100000 --device "$DEVICE" --backend local --jobs 1 \
             --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     if chosen sac_sb3; then  # the reference's SB3-settings SAC, with and without terminal time-outs, five stacked seeds
