@@ -49,7 +49,8 @@ def evaluation_mode(controller: HierarchicalController) -> Iterator[None]:
 
 @torch.no_grad()
 def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_steps: int,
-            render_index: int | None = None) -> tuple[dict[str, float], dict[str, torch.Tensor], list[Any]]:
+            render_index: int | None = None,
+            trace_keys: Sequence[str] = ()) -> tuple[dict[str, float], dict[str, torch.Tensor], list[Any]]:
     """One batch of evaluation episodes: ``env`` reseeded with ``seed`` (the same episodes every time), run under
     :func:`evaluation_mode` until every episode ended or ``max_steps`` actions.
 
@@ -62,6 +63,8 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
         max_steps: Actions at most per episode.
         render_index: Also return the pictures of this episode (the base env's ``render(index)``), one after the
             reset and one per action until it ends.
+        trace_keys: Env entries also recorded before each action (e.g. a simulated contact label a task's
+            episode metrics read), each [episodes, steps, ...] in ``episodes``.
 
     Returns:
         ``scores``: ``mean_return``, ``success_rate`` and ``mean_length`` [actions]; ``episodes``: the trace of
@@ -77,7 +80,8 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
         n = td.batch_size[0]
         alive = torch.ones(n, dtype=torch.bool)
         returns, success, length = torch.zeros(n), torch.zeros(n, dtype=torch.bool), torch.zeros(n)
-        trace: dict[str, list[torch.Tensor]] = {"node": [], "in_option": [], "observation": []}
+        trace: dict[str, list[torch.Tensor]] = {key: [] for key in ("node", "in_option", "observation",
+                                                                      *trace_keys)}
         final = None
         if render_index is not None:
             frames.append(base.render(render_index))
@@ -86,6 +90,8 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
             trace["node"].append(td.get("node").cpu())
             trace["in_option"].append(td.get(("option", "active")).cpu())
             trace["observation"].append(td.get("observation").cpu())
+            for key in trace_keys:
+                trace[key].append(td.get(key).cpu())
             td = env.step(td)
             next_observation = td.get(("next", "observation")).cpu()
             final = next_observation.clone() if final is None else torch.where(alive[:, None], next_observation, final)
@@ -106,10 +112,10 @@ def rollout(controller: HierarchicalController, env: EnvBase, *, seed: int, max_
     return scores, episodes, frames
 
 
-def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, seed: int,
-                        max_steps: int) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
+def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, seed: int, max_steps: int,
+                        trace_keys: Sequence[str] = ()) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
     """:func:`rollout`'s scores and episode trace (no pictures)."""
-    scores, episodes, _ = rollout(controller, env, seed=seed, max_steps=max_steps)
+    scores, episodes, _ = rollout(controller, env, seed=seed, max_steps=max_steps, trace_keys=trace_keys)
     return scores, episodes
 
 

@@ -154,6 +154,8 @@ class GraphTask:
             ``episodes -> {name: float}`` from the rollout trace (``observation`` [E, T, obs_dim],
             ``final_observation`` [E, obs_dim], ``success``, ``length``), e.g. the final error by goal class.
         metric_names: The names ``episode_metrics`` returns (TensorBoard's first screen charts them).
+        trace_keys: Env entries the evaluation trace records for ``episode_metrics`` beside the controller's
+            (e.g. the simulated contact label: the SAC baselines have no graph nodes to read it from).
         episode_positions: For the node-timeline view: ``observations [T, obs_dim] -> {label: values [T]}``.
         positions_label: The y-axis label of those positions (with its unit).
         env_options: A dataclass of the task-specific environment options (passed to ``make_env`` as keywords),
@@ -183,6 +185,7 @@ class GraphTask:
     showcase_classes: tuple[str, ...] = ()
     episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None
     metric_names: tuple[str, ...] = ()
+    trace_keys: tuple[str, ...] = ()
     episode_positions: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None
     positions_label: str = "position"
     env_options: type | None = None

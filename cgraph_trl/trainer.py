@@ -145,9 +145,11 @@ class GraphTrainer:
         label_keys: Env entries that hold a node label, by TensorBoard tag (the task's ``label_keys``): each batch
             logs ``selector/<tag>``, the fraction of steps where the running Selector agrees with it.
         goal_classes: ``observation at reset [E, obs_dim] -> {class: bool mask [E]}`` (the task's): each evaluation
-            logs ``eval/success_by_goal/<class>`` (one run only).
-        episode_metrics: ``episodes -> {name: float}`` (the task's): each evaluation logs ``eval/<name>`` (one run
-            only).
+            logs ``eval/success_by_goal/<class>`` (per stacked run, as ``episode_metrics``).
+        episode_metrics: ``episodes -> {name: float}`` (the task's): each evaluation logs ``eval/<name>``
+            (``eval/group_<g>/<name>`` per stacked run, its nodes made run-local).
+        trace_keys: Env entries the evaluation trace also records for ``episode_metrics`` (the task's
+            ``trace_keys``, e.g. a simulated contact label).
         groups: Independent runs stacked in this one (e.g. seeds): the training env holds ``groups`` contiguous
             blocks of N / groups environments and the evaluation env blocks of E / groups episodes, one block per run,
             and the graph is the runs' disjoint union (a Selector that keeps each block in its run's nodes, see
@@ -182,6 +184,7 @@ class GraphTrainer:
         label_keys: Mapping[str, str] | None = None,
         goal_classes: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
         episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None,
+        trace_keys: Sequence[str] = (),
         groups: int = 1,
         capture_updates: bool | None = None,
     ) -> None:
@@ -214,6 +217,7 @@ class GraphTrainer:
         self.label_keys = dict(label_keys or {})
         self.goal_classes = goal_classes
         self.episode_metrics = episode_metrics
+        self.trace_keys = tuple(trace_keys)
         self.num_envs = int(env.batch_size[0])
         self.groups = groups
         self.capture_updates = capture_updates
@@ -398,7 +402,7 @@ class GraphTrainer:
         the goal) and ``mean_length`` [actions]. The training RNG streams are left untouched.
         """
         scores, self.last_eval, _ = rollout(self.controller, self.eval_env, seed=self.config.eval_seed,
-                                            max_steps=self.eval_steps)
+                                            max_steps=self.eval_steps, trace_keys=self.trace_keys)
         return scores
 
     def episode_frames(self, index: int) -> list[Any]:

@@ -192,7 +192,8 @@ def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGra
         controller = HierarchicalController(graph, selector, evaluator, internal_agents, [external] * graph.num_nodes,
                                             action_spec=base.action_spec).to(config.env.device)
         env = TransformedEnv(base, Compose(InitTracker(), controller.make_primer(base.device)))
-        scores, episodes = evaluate_controller(controller, env, seed=TRANSFER_SEED, max_steps=base.max_episode_steps)
+        scores, episodes = evaluate_controller(controller, env, seed=TRANSFER_SEED, max_steps=base.max_episode_steps,
+                                               trace_keys=task.trace_keys)
         metrics = task.episode_metrics(episodes) if task.episode_metrics else {}
         return {**scores, "success_by_goal": task.success_by_class(episodes),
                 "return_by_goal": task.mean_by_class(episodes, "episode_return"), "metrics": metrics}
@@ -280,7 +281,8 @@ def main(config: Config) -> dict:
     trainer = GraphTrainer(env, eval_env, controller, router, list(kinds.values()), config=schedule, logger=logger,
                            checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
                            positions_label=task.positions_label, label_keys=task.label_keys,
-                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics, groups=runs)
+                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics,
+                           trace_keys=task.trace_keys, groups=runs)
     if state is not None:
         trainer.load_state_dict(state)
     if transfer_only:

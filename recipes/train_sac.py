@@ -151,7 +151,7 @@ def main(config: Config) -> dict:
     trainer = GraphTrainer(env, eval_env, controller, router, [kind], config=schedule, logger=logger,
                            checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
                            positions_label=task.positions_label, goal_classes=task.goal_classes,
-                           episode_metrics=task.episode_metrics, groups=runs)
+                           episode_metrics=task.episode_metrics, trace_keys=task.trace_keys, groups=runs)
     if state is not None:
         trainer.load_state_dict(state)
 

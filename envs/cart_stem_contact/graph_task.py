@@ -90,18 +90,22 @@ def goal_classes(observation: torch.Tensor) -> dict[str, torch.Tensor]:
 def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
     """The task's evaluation quantities (``eval/<name>``), from the rollout trace: where the failures come from.
 
+    The configuration of each step is the env's ``config_rule`` label (the paper's geometric rule: the graph's node
+    under the rule Selector, and defined for the SAC baselines too, which have no graph nodes), recorded through the
+    task's ``trace_keys``.
     ``final_error/<class>``: mean final |x_tip - x_goal| [cm] per goal class (success: < 0.15);
-    ``contact_share/<class>``: mean share of an episode's actions taken in a contact node;
+    ``contact_share/<class>``: mean share of an episode's actions taken in a contact configuration;
     ``options_per_episode/<class>``: options started per episode (the Evaluator's moves to a neighbour);
     ``free_goals/failed_without_contact``: share of the free-goal episodes that end unsolved with every action taken
-    in the free node (every start is free: the free node's internal agent fell short on its own), with
+    in the free configuration (every start is free: for the graph, the free node's internal agent fell short on its
+    own), with
     ``free_goals/error_failed_without_contact`` their mean final error [cm];
-    ``free_goals/failed_after_contact``: share that end unsolved after an action in a contact node.
+    ``free_goals/failed_after_contact``: share that end unsolved after an action in a contact configuration.
     Rates over an empty set are left out (TensorBoard takes finite numbers only).
     """
     start, final = episodes["observation"][:, 0], episodes["final_observation"]
     length = episodes["length"].long()
-    node = episodes["node"].reshape(length.shape[0], -1)
+    node = episodes["config_rule"].reshape(length.shape[0], -1)
     valid = torch.arange(node.shape[1])[None] < length[:, None]
     contact = (node != FREE_NODE) & valid
     contact_share = contact.sum(-1) / length.clamp(min=1)
@@ -178,6 +182,7 @@ def make_task() -> GraphTask:
         showcase_classes=("behind_left", "behind_right"),
         episode_metrics=episode_metrics,
         metric_names=METRIC_NAMES,
+        trace_keys=("config_rule",),
         episode_positions=episode_positions,
         positions_label="x [cm]",
         env_options=CartStemContactOptions,

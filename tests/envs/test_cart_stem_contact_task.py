@@ -189,7 +189,9 @@ def test_one_half_diagonal_everywhere():
 def test_episode_metrics_split_the_free_goal_failures_by_contact():
     """Four hand-made episodes (obstacles at -5 and 5 cm): a solved free goal whose trace goes on past its end, a
     free goal missed without contact, one missed after two options and touching the left obstacle, a solved goal
-    behind the left obstacle reached through the right one after one option."""
+    behind the left obstacle reached through the right one after one option. The configurations are the env's
+    config_rule labels (the node argument of a graph under the rule Selector; a SAC baseline's node is its run), so
+    the controller's node does not enter."""
     from cgraph_envs.cart_stem_contact.graph_task import METRIC_NAMES, episode_metrics
 
     def observation(x_tip, x_goal):
@@ -200,7 +202,8 @@ def test_episode_metrics_split_the_free_goal_failures_by_contact():
     episodes = {
         "observation": start[:, None].expand(4, 3, 8),
         "final_observation": torch.tensor([observation(x, goal) for x, goal in zip(final_tips, goals, strict=True)]),
-        "node": torch.tensor([[1, 1, 0], [1, 1, 1], [1, 0, 1], [1, 2, 2]]),  # 0 after episode 0's end: not its own
+        "config_rule": torch.tensor([[1, 1, 0], [1, 1, 1], [1, 0, 1], [1, 2, 2]]),  # 0 after episode 0's end
+        "node": torch.zeros(4, 3, dtype=torch.long),  # a one-node SAC graph's
         "in_option": torch.tensor([[False, False, True], [False] * 3, [True, False, True], [True, True, False]]),
         "length": torch.tensor([2.0, 3.0, 3.0, 3.0]),
         "success": torch.tensor([True, False, False, True]),
