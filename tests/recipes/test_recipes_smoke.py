@@ -207,9 +207,9 @@ def _scalar_tags(run_dir: Path) -> set[str]:
 def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_path):
     """The RodManipulator graph agent (collision Selector, SAC internal agents, expert options) through the generic
     recipe: the run outputs, the expert options' counters per start node, the task's episode metrics and the
-    per-goal-class success in TensorBoard."""
+    per-goal-class success in TensorBoard, and the swap evaluation (the scripted turn, the Evaluator rule)."""
     result = _run("train_graph.py", *TINY, "--task", "rod_manipulator", "--buffer.batch-size", "8",
-                  "--logger.root", str(tmp_path))
+                  "--transfer-episodes", "8", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph")
     for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt"):
@@ -226,6 +226,8 @@ def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_pa
     classes = ("0-90", "90-180", "180-270", "270-360")
     assert by_goal and by_goal <= {f"eval/success_by_goal/{goals}" for goals in classes}
     assert {"eval/abs_error", "eval/angle_reached_max", "eval/options_per_episode"} <= tags
+    assert set(summary["transfer"]) == {"learned", "turn_all_nodes", "evaluator_rule"}
+    assert all("abs_error" in entry["metrics"] for entry in summary["transfer"].values())
 
 
 def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demonstrations(tmp_path):
