@@ -14,8 +14,7 @@
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
 # default all: main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr sac_sb3 rod_sac rod_graph rod_demo
-# rod_turn),
-# WORLDS (the bench's sizes, default "64 1024 4096 16384").
+# rod_turn), WORLDS (the bench's sizes, default "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
