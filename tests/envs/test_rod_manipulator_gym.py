@@ -30,7 +30,10 @@ def test_the_id_is_registered_on_import():
 
 
 def test_check_env_is_clean(env):
-    """Gymnasium's check_env passes (warnings are errors in this test suite)."""
+    """Gymnasium's check_env passes (warnings are errors in this test suite). Its steps take actions from the action
+    space, seeded here: about 1 in 40 uniform first actions makes the simulation diverge (a known limitation,
+    docs/envs/rod_manipulator.md), which is not what this interface check is about."""
+    env.unwrapped.action_space.seed(0)
     check_env(env.unwrapped, skip_render_check=False)
 
 
