@@ -431,13 +431,13 @@ class GraphTrainer:
 
     def group_episodes(self, episodes: Mapping[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
         """Each stacked run's block of an evaluation trace, its nodes made run-local (in [0, L)), as one run's trace
-        reads to the task's goal classes and quantities."""
+        reads to the task's goal classes and quantities (empty blocks for an empty trace)."""
+        if not episodes:
+            return [{} for _ in range(self.groups)]
         size = self.controller.num_nodes // self.groups
-        blocks = [{key: value.chunk(self.groups)[group] for key, value in episodes.items()}
-                  for group in range(self.groups)]
-        for group, block in enumerate(blocks):
-            block["node"] = block["node"] - group * size
-        return blocks
+        parts = {key: value.chunk(self.groups) for key, value in episodes.items()}
+        return [{**{key: chunks[group] for key, chunks in parts.items()}, "node": parts["node"][group] - group * size}
+                for group in range(self.groups)]
 
     def _task_scalars(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Success by goal class and the task's own quantities of one evaluation (empty classes are left out)."""

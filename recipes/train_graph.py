@@ -301,8 +301,8 @@ def main(config: Config) -> dict:
                **report, **summary}
     curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
     if runs > 1:  # one learning curve and summary per run, in run_<g>/
-        for group, (run_summary, episodes) in enumerate(zip(summary["groups"], trainer.group_episodes(
-                trainer.last_eval) if trainer.last_eval else [{}] * runs, strict=True)):
+        blocks = trainer.group_episodes(trainer.last_eval)
+        for group, (run_summary, episodes) in enumerate(zip(summary["groups"], blocks, strict=True)):
             run_summary["final_eval_success_by_goal"] = task.success_by_class(episodes)
             write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
         write_summary(run_dir / "summary.json", summary)

@@ -98,18 +98,17 @@ def episode_metrics(episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
     ``options_per_episode/<class>``: options started per episode (the Evaluator's moves to a neighbour);
     ``free_goals/failed_without_contact``: share of the free-goal episodes that end unsolved with every action taken
     in the free configuration (every start is free: for the graph, the free node's internal agent fell short on its
-    own), with
-    ``free_goals/error_failed_without_contact`` their mean final error [cm];
+    own), with ``free_goals/error_failed_without_contact`` their mean final error [cm];
     ``free_goals/failed_after_contact``: share that end unsolved after an action in a contact configuration.
     Rates over an empty set are left out (TensorBoard takes finite numbers only).
     """
     start, final = episodes["observation"][:, 0], episodes["final_observation"]
     length = episodes["length"].long()
-    node = episodes["config_rule"].reshape(length.shape[0], -1)
-    valid = torch.arange(node.shape[1])[None] < length[:, None]
-    contact = (node != FREE_NODE) & valid
+    configuration = episodes["config_rule"].reshape(length.shape[0], -1)
+    valid = torch.arange(configuration.shape[1])[None] < length[:, None]
+    contact = (configuration != FREE_NODE) & valid
     contact_share = contact.sum(-1) / length.clamp(min=1)
-    in_option = episodes["in_option"].reshape(node.shape).bool() & valid
+    in_option = episodes["in_option"].reshape(configuration.shape).bool() & valid
     options = (in_option & ~torch.nn.functional.pad(in_option[:, :-1], (1, 0))).sum(-1)
     error = (final[:, 1] - final[:, 7]).abs()
     solved, touched = episodes["success"].bool(), contact.any(-1)
