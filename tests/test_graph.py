@@ -34,7 +34,7 @@ def test_rod_graph_degree_one_nodes_and_self_added():
 
 def test_identifiers_are_standard_normal_parameters():
     """Identifiers are a learnable [num_nodes, d] parameter drawn from N(0, I) (seeded: the 0.02 bound on the mean of
-    12,800 draws is 2.3 standard errors, so an unseeded draw after other tests failed about once in 50)."""
+    12,800 draws is 2.3 standard errors: an unseeded draw misses it 2 % of the time, and did after other tests)."""
     torch.manual_seed(0)
     graph = ConfigurationGraph([[0]] * 200, identifier_dim=64)
     assert isinstance(graph.identifiers, torch.nn.Parameter) and graph.identifiers.shape == (200, 64)
