@@ -173,7 +173,8 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
 
 def test_graph_recipe_stacks_seeds_in_one_process(tmp_path):
     """--stack 2 (graph + QP): one process, two runs on the graph's disjoint union, each with its own learning
-    curve, summary, nodes and task quantities per group; agents that read one run's node numbers are refused."""
+    curve, summary, nodes, transitions and task quantities per group; agents that read one run's node numbers are
+    refused."""
     result = _run("train_graph.py", *TINY, "--stack", "2", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph")
@@ -187,6 +188,15 @@ def test_graph_recipe_stacks_seeds_in_one_process(tmp_path):
     for group in range(2):
         assert {f"eval/group_{group}/success_rate", f"node/run_{group}/free/occupancy"} <= tags
         assert any(tag.startswith(f"eval/group_{group}/contact_share/") for tag in tags)
+    checkpoint = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    for kind in ("evaluator", "external"):  # run g owns nodes 3g..3g+2: no transition crosses into the other run
+        nodes = checkpoint["agents"][kind]["buffers"]["nodes"]
+        filled = [(node, stored["data"][:stored["writer"]["_write_count"]])
+                  for node, stored in enumerate(nodes) if stored["data"] is not None]
+        assert {node // 3 for node, _ in filled} == {0, 1}, kind
+        for node, data in filled:
+            assert bool((data["node"] == node).all()), (kind, node)
+            assert bool((data["next", "node"] // 3 == node // 3).all()), (kind, node)
     refused = _run("train_graph.py", *TINY, "--stack", "2", "--internal", "sac", "--collector.warmup", "rule",
                    "--logger.root", str(tmp_path / "refused"))
     assert refused.returncode != 0 and "--stack 2 needs --external sac and no --collector.warmup rule" in refused.stderr
