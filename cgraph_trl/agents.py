@@ -105,6 +105,8 @@ class SACSettings:
         batch_size: Transitions per node per gradient step.
         observation_scale: Fixed multipliers of the first observation entries at every network's input (None: raw);
             a task declares them (:attr:`cgraph_trl.task.GraphTask.observation_scale`).
+        critic_layer_norm: Layer normalisation in the critics' hidden layers (``StackedMLP``; the actors keep
+            none), docs/method.md#decision-14-critic-layer-normalisation.
     """
 
     num_cells: int = 512
@@ -117,6 +119,7 @@ class SACSettings:
     capacity: int = 1_000_000
     batch_size: int = 128
     observation_scale: tuple[float, ...] | None = None
+    critic_layer_norm: bool = False
 
 
 def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_dim: int, action_dim: int,
@@ -156,23 +159,24 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
     loss_class, loss_options = StackedSACLoss, {}
     k = graph.num_nodes
     net = {"num_cells": settings.num_cells, "depth": settings.depth, "input_scale": settings.observation_scale}
+    critic_net = {**net, "layer_norm": settings.critic_layer_norm}
     if name == "internal":
         actor = StackedTanhGaussianActor(k, obs_dim, action_dim, **net)
-        critic = StackedTwinQ(k, obs_dim, action_dim, **net)
+        critic = StackedTwinQ(k, obs_dim, action_dim, **critic_net)
         policy = NodeSACPolicy(actor)
     elif name == "external":
         width = obs_dim + graph.goal_code_dim
         actor = StackedTanhGaussianActor(k, width, action_dim, **net)
-        critic = StackedTwinQ(k, width, action_dim, **net)
+        critic = StackedTwinQ(k, width, action_dim, **critic_net)
         policy = GoalConditionedSACPolicy(actor, graph)
     elif name == "evaluator" and evaluator.policy == "reference":
         actor = StackedEvaluatorActor(graph, obs_dim, **net)
-        critic = StackedEvaluatorCritic(graph, obs_dim, **net)
+        critic = StackedEvaluatorCritic(graph, obs_dim, **critic_net)
         policy = EvaluatorPolicy(actor)
     elif name == "evaluator":
         actor = StackedCategoricalEvaluatorActor(graph, obs_dim, target_entropy_fraction=evaluator.entropy_fraction,
                                                  **net)
-        critic = StackedCategoricalEvaluatorCritic(graph, obs_dim, **net)
+        critic = StackedCategoricalEvaluatorCritic(graph, obs_dim, **critic_net)
         policy = EvaluatorPolicy(actor)
         loss_class = StackedCategoricalSACLoss
         loss_options = {"backup_entropy": evaluator.backup_entropy, "target_twins": evaluator.target_twins,

@@ -144,6 +144,9 @@ class NetworkConfig:
     """multiply the observation by the task's fixed observation_scale at the SAC networks' and Evaluators' input
     (RodManipulator: tot_ang and the goal, in degrees, by 1/180; docs/method.md#decision-7-observation-scale);
     false: raw inputs, as the reference"""
+    critic_layer_norm: bool = False
+    """layer normalisation in every SAC and Evaluator critic's hidden layers (not the reference's), which bounds the
+    values a critic can reach (docs/method.md#decision-14-critic-layer-normalisation)"""
 
 
 RECIPE_DEFAULTS = {"network": {"num_cells": 128, "depth": 2}, "optim": {"lr": 1e-4, "updates_per_frame": 1.0 / 6.0,
@@ -174,7 +177,7 @@ def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfi
         raise ConfigError(f"{unresolved} are unresolved: the recipe must fill its defaults first (fill_defaults)")
     return SACSettings(num_cells=network.num_cells, depth=network.depth, actor_lr=optim.lr, critic_lr=optim.lr,
                        alpha_lr=optim.lr, gamma=optim.gamma, tau=optim.tau, capacity=buffer.capacity,
-                       batch_size=buffer.batch_size,
+                       batch_size=buffer.batch_size, critic_layer_norm=network.critic_layer_norm,
                        observation_scale=tuple(observation_scale) if observation_scale is not None
                        and network.scale_observation else None)
 

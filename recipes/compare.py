@@ -14,6 +14,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-upf1`` | ``graph`` at 1 gradient step per env step per agent (SB3's ratio; the paper's is 1/6) | |
 | ``graph-upf1-lr3e-4`` | ``graph-upf1`` with every agent's learning rate at 3e-4 (SB3's; the paper's is 1e-4) | |
+| ``graph-upf1-lr3e-4-ln`` | that with layer normalisation in every critic (``--network.critic-layer-norm``) | |
 | ``graph-upf1-rule-warmup`` | that, ``--collector.warmup rule`` (the Evaluator rule in half the warm-up) | a rule |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-qp-upf1`` | ``graph-qp`` at 1 gradient step per env step per learned agent (Evaluators, external) | ``qp`` |
@@ -145,6 +146,9 @@ METHODS = {
     "graph-upf1": Method("recipes/train_graph.py", UPF1_FLAGS, "graph (SAC internal, 1 update per env step)", "graph"),
     "graph-upf1-lr3e-4": Method("recipes/train_graph.py", (*UPF1_FLAGS, "--optim.lr", "3e-4"),
                                 "graph (SAC internal, 1 update per env step, lr 3e-4)", "graph"),
+    "graph-upf1-lr3e-4-ln": Method("recipes/train_graph.py", (*UPF1_FLAGS, "--optim.lr", "3e-4",
+                                                              "--network.critic-layer-norm"),
+                                   "graph (SAC internal, 1 update per env step, lr 3e-4, critic layer norm)", "graph"),
     "graph-upf1-rule-warmup": Method(
         "recipes/train_graph.py", (*UPF1_FLAGS, "--collector.warmup", "rule", "--collector.warmup-frames",
                                    str(DEMO_FRAMES)),
@@ -194,8 +198,8 @@ METHODS = {
                                 demonstrator=True),
 }
 MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-upf1", "graph-upf1-lr3e-4", "graph-upf1-rule-warmup", "graph-qp", "graph-qp-upf1",
-                     "graph-expert", "graph-turn",
+                     "graph-upf1", "graph-upf1-lr3e-4", "graph-upf1-lr3e-4-ln", "graph-upf1-rule-warmup", "graph-qp",
+                     "graph-qp-upf1", "graph-expert", "graph-turn",
                      "graph-turn-categorical", "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
                      "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
                      "graph-turn-categorical-rule-warmup",

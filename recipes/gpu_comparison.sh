@@ -13,14 +13,14 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr sac_sb3 rod_sac rod_graph rod_demo
-# rod_turn), WORLDS (the bench's sizes, default "64 1024 4096 16384").
+# default all: main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr graph_upf1_lr_ln sac_sb3 rod_sac
+# rod_graph rod_demo rod_turn), WORLDS (the bench's sizes, default "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
-RUNS=${RUNS:-main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr sac_sb3 rod_sac rod_graph rod_demo rod_turn}
+RUNS=${RUNS:-main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr graph_upf1_lr_ln sac_sb3 rod_sac rod_graph rod_demo rod_turn}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -76,6 +76,12 @@ launch)
         start cart_graph_upf1_lr python recipes/compare.py run --methods graph-upf1-lr3e-4 --seeds 0 1 2 3 4 \
             --stack 5 --num-cells 512 --depth 3 --frames graph-upf1-lr3e-4=100000 --device "$DEVICE" --backend local \
             --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
+    fi
+    if chosen graph_upf1_lr_ln; then  # that with layer normalisation in the critics (one run of graph_upf1_lr's
+        # stack diverged on an H100, 2026-12-22: docs/method.md#decision-14-critic-layer-normalisation)
+        start cart_graph_upf1_lr_ln python recipes/compare.py run --methods graph-upf1-lr3e-4-ln --seeds 0 1 2 3 4 \
+            --stack 5 --num-cells 512 --depth 3 --frames graph-upf1-lr3e-4-ln=100000 --device "$DEVICE" \
+            --backend local --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
     fi
     if chosen sac_sb3; then  # the reference's SB3-settings SAC, with and without terminal time-outs, five stacked seeds
         start cart_sac_sb3 python recipes/compare.py run --methods sac-sb3 sac-sb3-terminal --seeds 0 1 2 3 4 \

@@ -163,12 +163,13 @@ class StackedEvaluatorCritic(StackedTwinQ):
         num_cells: Hidden width.
         depth: Hidden layers.
         input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
+        layer_norm: Normalise the hidden layers (``StackedMLP``).
     """
 
     def __init__(self, graph: ConfigurationGraph, obs_dim: int, *, num_cells: int = 512, depth: int = 3,
-                 input_scale: Sequence[float] | None = None) -> None:
+                 input_scale: Sequence[float] | None = None, layer_norm: bool = False) -> None:
         super().__init__(graph.num_nodes, obs_dim, graph.max_degree, num_cells=num_cells, depth=depth,
-                         input_scale=input_scale)
+                         input_scale=input_scale, layer_norm=layer_norm)
 
 
 class StackedCategoricalEvaluatorActor(_NeighbourAttention):
@@ -255,6 +256,7 @@ class StackedCategoricalEvaluatorCritic(nn.Module):
         num_cells: Hidden width.
         depth: Hidden layers.
         input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
+        layer_norm: Normalise the hidden layers (``StackedMLP``).
 
     Example:
         >>> graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
@@ -264,13 +266,13 @@ class StackedCategoricalEvaluatorCritic(nn.Module):
     """
 
     def __init__(self, graph: ConfigurationGraph, obs_dim: int, *, num_cells: int = 512, depth: int = 3,
-                 input_scale: Sequence[float] | None = None) -> None:
+                 input_scale: Sequence[float] | None = None, layer_norm: bool = False) -> None:
         super().__init__()
         self.num_stacks = graph.num_nodes
         self.observation_dim = obs_dim
         self.action_dim = graph.max_degree
         self.net = StackedMLP(2 * graph.num_nodes, obs_dim, graph.max_degree, num_cells=num_cells, depth=depth,
-                              input_scale=input_scale)
+                              input_scale=input_scale, layer_norm=layer_norm)
 
     def slot_values(self, observation: torch.Tensor) -> torch.Tensor:
         """Q-values of every slot, [2, K, B, max_degree], for observation [K, B, obs] or [B, obs] (shared)."""

@@ -146,6 +146,7 @@ class StackedTwinQ(nn.Module):
         num_cells: Hidden width.
         depth: Hidden layers.
         input_scale: Fixed multipliers of the first observation entries (``StackedMLP``).
+        layer_norm: Normalise the hidden layers (``StackedMLP``), which bounds the values.
 
     Example:
         >>> critic = StackedTwinQ(3, 8, 1, num_cells=16)
@@ -155,14 +156,14 @@ class StackedTwinQ(nn.Module):
 
     def __init__(
         self, num_stacks: int, observation_dim: int, action_dim: int, *, num_cells: int = 512, depth: int = 3,
-        input_scale: Sequence[float] | None = None,
+        input_scale: Sequence[float] | None = None, layer_norm: bool = False,
     ) -> None:
         super().__init__()
         self.num_stacks = num_stacks
         self.observation_dim = observation_dim
         self.action_dim = action_dim
         self.net = StackedMLP(2 * num_stacks, observation_dim + action_dim, 1, num_cells=num_cells, depth=depth,
-                              input_scale=input_scale)
+                              input_scale=input_scale, layer_norm=layer_norm)
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q-values of shape [2, K, B].

@@ -33,6 +33,10 @@ class StackedMLP(nn.Module):
             before the first layer: inputs in other units than the rest (angles in degrees beside positions of order
             1) would otherwise dominate the first layer's pre-activations. Not trained, and not saved in the state
             dict (the task that declares it gives it again), so checkpoints from before it still load.
+        layer_norm: Normalise every hidden layer's pre-activations over its features (zero mean, unit variance, no
+            learned scale or shift, so the state dict is the same) before the activation. A critic built so can
+            grow no faster than its output layer's weights, whatever its input
+            (docs/method.md#decision-14-critic-layer-normalisation).
 
     Example:
         >>> mlp = StackedMLP(3, 8, 2, num_cells=16)
@@ -52,6 +56,7 @@ class StackedMLP(nn.Module):
         depth: int = 3,
         activation: type[nn.Module] = nn.ReLU,
         input_scale: Sequence[float] | None = None,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__()
         for name, value in (("num_stacks", num_stacks), ("in_features", in_features), ("out_features", out_features),
@@ -68,6 +73,7 @@ class StackedMLP(nn.Module):
         self.weights = nn.ParameterList([nn.Parameter(torch.empty(num_stacks, a, b)) for a, b in shapes])
         self.biases = nn.ParameterList([nn.Parameter(torch.empty(num_stacks, 1, fan_out)) for fan_out in widths[1:]])
         self.activation = activation()
+        self.layer_norm = layer_norm
         self.input_scale: torch.Tensor | None
         if input_scale is None:
             self.input_scale = None
@@ -114,7 +120,7 @@ class StackedMLP(nn.Module):
         for layer, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.baddbmm(bias, x, weight)
             if layer != last:
-                x = self.activation(x)
+                x = self.activation(nn.functional.layer_norm(x, x.shape[-1:]) if self.layer_norm else x)
         return x
 
     @classmethod

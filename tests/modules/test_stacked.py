@@ -85,3 +85,25 @@ def test_input_scale_multiplies_the_leading_inputs_and_stays_out_of_the_state_di
         StackedMLP(2, 4, 3, num_cells=8, input_scale=(1.0, 0.0))
     with pytest.raises(ValueError, match="input_scale"):
         StackedMLP(2, 4, 3, num_cells=8, input_scale=(1.0,) * 5)
+
+
+def test_layer_norm_normalises_hidden_layers_and_bounds_the_output():
+    """layer_norm=True: stack k computes Linear - LayerNorm (no affine) - ReLU per hidden layer of the same weights
+    (1e-5), the state dict is unchanged, and the output stays within the output layer's bound
+    sum|w_last| sqrt(h) + |b_last| however large the input, where the plain network's grows with it."""
+    torch.manual_seed(0)
+    normed = StackedMLP(3, 5, 2, num_cells=16, depth=2, layer_norm=True)
+    plain = StackedMLP(3, 5, 2, num_cells=16, depth=2)
+    plain.load_state_dict(normed.state_dict())
+    assert normed.state_dict().keys() == plain.state_dict().keys()
+    x = torch.randn(3, 7, 5)
+    for k in range(3):
+        h = x[k]
+        for layer in range(2):
+            h = torch.relu(nn.functional.layer_norm(h @ normed.weights[layer][k] + normed.biases[layer][k], (16,)))
+        torch.testing.assert_close(normed(x)[k], h @ normed.weights[2][k] + normed.biases[2][k], atol=1e-5, rtol=0)
+    with torch.no_grad():
+        bound = normed.weights[2].abs().sum(dim=1) * 16 ** 0.5 + normed.biases[2].abs().squeeze(1)  # [K, out]
+        for scale in (1.0, 1e3, 1e6):
+            assert bool((normed(x * scale).abs() <= bound[:, None, :] + 1e-4).all()), scale
+        assert float(plain(x * 1e6).abs().max()) > 1e3 * float(bound.max())

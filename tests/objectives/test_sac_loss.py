@@ -556,3 +556,24 @@ def test_behaviour_cloning_fits_each_nodes_actor_to_its_demonstrated_actions_and
         clone_behaviour(evaluator, 1, lr=1e-3)
     with pytest.raises(ValueError, match="positive integer"):
         clone_behaviour(kind, 0, lr=1e-3)
+
+
+@pytest.mark.parametrize(("name", "policy"), [("internal", "reference"), ("external", "reference"),
+                                              ("evaluator", "reference"), ("evaluator", "categorical")])
+def test_critic_layer_norm_reaches_every_critic_and_no_actor(name, policy):
+    """SACSettings(critic_layer_norm=True), as `--network.critic-layer-norm` sets it: the kind's critics and target
+    critics normalise their hidden layers, its actor does not; the default leaves every network plain."""
+    from cgraph_trl.agents import EvaluatorSettings, SACSettings, make_sac_agent_kind
+    from cgraph_trl.config import BufferConfig, NetworkConfig, OptimConfig, sac_settings
+
+    graph = ConfigurationGraph([[0, 1], [0, 1]], identifier_dim=2)
+    settings = sac_settings(NetworkConfig(num_cells=8, depth=1, critic_layer_norm=True), OptimConfig(lr=1e-3),
+                            BufferConfig(batch_size=4))
+    for layer_norm, chosen in ((True, settings), (False, SACSettings(num_cells=8, depth=1))):
+        kind, _ = make_sac_agent_kind(name, graph, obs_dim=OBS, action_dim=ACT, settings=chosen,
+                                      evaluator=EvaluatorSettings(policy=policy))
+        loss = kind.updater.loss
+        nets = {"critic": loss.critic.net, "target": loss.target_critic.net}
+        assert {key: net.layer_norm for key, net in nets.items()} == {"critic": layer_norm, "target": layer_norm}
+        actor_mlps = [module for module in loss.actor.modules() if isinstance(module, StackedMLP)]
+        assert actor_mlps and not any(mlp.layer_norm for mlp in actor_mlps)
