@@ -9,12 +9,14 @@ records, so that a resumed run is the same experiment.
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal, TypeVar
 
 from cgraph_trl.agents import SACSettings
-from cgraph_trl.errors import CheckpointError, ConfigError
+from cgraph_trl.errors import CheckpointError, ConfigError, TrainingStopped
 from cgraph_trl.trainer import TrainerConfig
 
 __all__ = [
@@ -225,9 +227,17 @@ def run_subcommand_cli(commands: Mapping[str, tuple[type, Callable[[Any], int | 
 
 
 def _run_reporting_errors(main: Callable[[Any], Any], config: Any) -> Any:
-    """``main(config)``; a configuration or checkpoint error becomes one ``error: ...`` line and exit status 2."""
+    """``main(config)``; a configuration or checkpoint error becomes one ``error: ...`` line and exit status 2; a
+    training stopped by a signal (its checkpoint written) one ``stopped: ...`` line, then the process dies by that
+    signal (its default action: no interpreter teardown, which can hang on a GPU)."""
     try:
         return main(config)
     except (ConfigError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
+    except TrainingStopped as stop:
+        print(f"stopped: {stop}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        signal.signal(stop.signum, signal.SIG_DFL)
+        os.kill(os.getpid(), stop.signum)
+        sys.exit(128 + stop.signum)  # not reached where the signal's default action ends the process

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "ConfigError"]
+__all__ = ["CheckpointError", "ConfigError", "TrainingStopped"]
 
 
 class ConfigError(ValueError):
@@ -12,3 +12,13 @@ class ConfigError(ValueError):
 
 class CheckpointError(ValueError):
     """A file that should be a checkpoint cannot be read as one; the message names the file and why."""
+
+
+class TrainingStopped(KeyboardInterrupt):
+    """Training was asked to stop by a signal (SIGINT or SIGTERM: a time limit, a scheduler, Ctrl-C) and stopped at a
+    batch boundary after writing its checkpoint, so ``--resume`` goes on from there. ``signum`` is the signal; the
+    recipes then die by it, so a runner sees the process as killed by that signal, as before."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum

@@ -358,8 +358,9 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
                      str(run_dir) if run_dir else None, detail)
 
 
-def _stop(process: subprocess.Popen, grace_s: float = 10.0) -> None:
-    """SIGINT (the recipe's events so far are kept), then SIGKILL after ``grace_s``."""
+def _stop(process: subprocess.Popen, grace_s: float = 60.0) -> None:
+    """SIGINT, then SIGKILL after ``grace_s``: the recipe's trainer stops at its next batch boundary and writes its
+    checkpoint (a large run's takes seconds to write), so the next call resumes from there."""
     with contextlib.suppress(ProcessLookupError):
         process.send_signal(signal.SIGINT)
     try:

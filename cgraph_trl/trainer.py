@@ -21,12 +21,15 @@ The SAC baseline is this trainer with a one-node graph ``[[0]]`` and only an int
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import random
+import signal
+import threading
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +49,7 @@ from cgraph_trl.checkpoint import (
     save_checkpoint,
 )
 from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.errors import TrainingStopped
 from cgraph_trl.evaluation import EvaluationRecord, rollout
 from cgraph_trl.logging import TrainingLogger, controller_scalars
 from cgraph_trl.modules.controller import HierarchicalController
@@ -121,6 +125,30 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002 (the global stream, for any library that draws from it)
     torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def _stop_requests() -> Iterator[list[int]]:
+    """While the block runs, SIGINT and SIGTERM are recorded in the yielded list instead of interrupting (the loop
+    stops where its state is whole: a signal in the middle of an update would leave a checkpoint half-stepped); a
+    second signal raises KeyboardInterrupt at once. The previous handlers come back after the block. Outside the
+    main thread nothing is installed (Python delivers signals to the main thread only)."""
+    requested: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield requested
+        return
+
+    def request(signum: int, frame: Any) -> None:
+        if requested:
+            raise KeyboardInterrupt
+        requested.append(signum)
+
+    previous = {signum: signal.signal(signum, request) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield requested
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 class GraphTrainer:
@@ -461,12 +489,35 @@ class GraphTrainer:
     def train(self, *, progress=None) -> dict[str, Any]:
         """Runs until ``total_frames`` training env steps (or early stop once solved); returns :meth:`summary`.
 
+        SIGINT or SIGTERM (a runner's time limit, a scheduler, Ctrl-C) stops it at the next batch boundary: the
+        checkpoint is written there, then :class:`~cgraph_trl.errors.TrainingStopped` is raised (a second signal
+        interrupts at once). Only in the main thread, where Python delivers signals.
+
         Keyword Args:
             progress: A tqdm-like bar (``update(n)``, ``set_postfix(dict)``), advanced by env steps.
+
+        Raises:
+            TrainingStopped: After a stop signal, once the checkpoint (when the trainer has a path) is written.
         """
         if self._iterator is None:
             self._iterator = iter(self.collector)
-        while self.frames < self.config.total_frames and not self.stopped:
+        with _stop_requests() as requested:
+            self._train_until_done(requested, progress)
+        if self.checkpoint_path is not None:
+            self.save_checkpoint()
+        if requested:
+            if self.logger is not None:
+                self.logger.flush()
+            where = f"; checkpoint {self.checkpoint_path}" if self.checkpoint_path is not None else ""
+            raise TrainingStopped(f"signal {requested[0]} at {self.frames} env steps{where}", requested[0])
+        self._log_views()
+        if self.logger is not None:
+            self.logger.flush()
+        return self.summary()
+
+    def _train_until_done(self, requested: list[int], progress) -> None:
+        """The collection, update, evaluation and checkpoint loop of :meth:`train`, until done or ``requested``."""
+        while self.frames < self.config.total_frames and not self.stopped and not requested:
             self.controller.random_phase = self.frames < self.config.warmup_frames
             if not self.controller.random_phase and self.config.cloning_steps and not self.cloned:
                 self._clone_warmup()
@@ -487,12 +538,6 @@ class GraphTrainer:
                 interval = self.config.checkpoint_interval
                 self.next_checkpoint = (self.frames // interval + 1) * interval
                 self.save_checkpoint()
-        if self.checkpoint_path is not None:
-            self.save_checkpoint()
-        self._log_views()
-        if self.logger is not None:
-            self.logger.flush()
-        return self.summary()
 
     def _log_views(self) -> None:
         """The interpretability pictures: the Evaluator's moves (training, cumulative) and the node along the first

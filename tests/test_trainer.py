@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
 
 import pytest
 import torch
@@ -12,7 +14,7 @@ from torchrl.envs.utils import step_mdp
 
 from cgraph_trl.agents import SACSettings, make_sac_agent_kind
 from cgraph_trl.data.router import TransitionRouter
-from cgraph_trl.errors import CheckpointError
+from cgraph_trl.errors import CheckpointError, TrainingStopped
 from cgraph_trl.evaluation import steps_to_solve
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger
@@ -120,6 +122,46 @@ def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):
         for (name, a), (_, b) in zip(kind_a.updater.loss.state_dict().items(),
                                      kind_b.updater.loss.state_dict().items(), strict=True):
             assert torch.equal(a, b), name
+
+
+class _SignalsAt:
+    """A progress-bar stand-in that sends this process ``count`` signals once the trainer has passed ``frames``."""
+
+    def __init__(self, trainer: GraphTrainer, frames: int, signum: int, count: int = 1) -> None:
+        self.trainer, self.frames, self.signum, self.left = trainer, frames, signum, count
+
+    def update(self, steps: int) -> None:
+        while self.left and self.trainer.frames >= self.frames:
+            self.left -= 1
+            os.kill(os.getpid(), self.signum)
+
+    def set_postfix(self, postfix: dict) -> None:
+        pass
+
+
+def test_a_stop_signal_checkpoints_at_a_batch_boundary_and_the_resumed_run_continues_the_same_curve(tmp_path):
+    """SIGTERM after the batch that reaches 40 env steps: training stops there, writes its checkpoint and raises
+    TrainingStopped naming the signal and the step; the previous handler is back; the run resumed from that
+    checkpoint logs the numbers of an uninterrupted run. Two SIGINTs interrupt at once (KeyboardInterrupt)."""
+    config = dict(steps_per_batch=10, warmup_frames=20, eval_interval=20)
+    straight = _graph_trainer(tmp_path / "straight", seed=3, config=TrainerConfig(total_frames=80, **config))
+    straight.train()
+    stopped = _graph_trainer(tmp_path / "stopped", seed=3, config=TrainerConfig(total_frames=80, **config))
+    handler = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(TrainingStopped, match=f"signal {int(signal.SIGTERM)} at 40 env steps; checkpoint") as stop:
+        stopped.train(progress=_SignalsAt(stopped, 40, signal.SIGTERM))
+    assert stop.value.signum == signal.SIGTERM and stopped.frames == 40
+    assert signal.getsignal(signal.SIGTERM) is handler
+    resumed = _graph_trainer(tmp_path / "resumed", seed=99, config=TrainerConfig(total_frames=80, **config))
+    resumed.load_checkpoint(tmp_path / "stopped" / "checkpoint.pt")
+    assert resumed.frames == 40
+    resumed.train()
+    assert _numbers(resumed) == _numbers(straight)
+    twice = _graph_trainer(tmp_path / "twice", seed=3, config=TrainerConfig(total_frames=80, **config), log=False)
+    with pytest.raises(KeyboardInterrupt) as interrupt:
+        twice.train(progress=_SignalsAt(twice, 20, signal.SIGINT, count=2))
+    assert not isinstance(interrupt.value, TrainingStopped) and twice.frames == 20
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def _random_policy_return(eval_env: CartStemContactEnv, seed: int) -> float:

@@ -293,3 +293,28 @@ def test_graph_recipe_trains_and_evaluates_on_cuda(tmp_path, internal):
     resumed = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "140")
     assert resumed.returncode == 0, resumed.stderr[-5000:]
     assert json.loads((run_dir / "summary.json").read_text())["frames"] == 140
+
+
+def test_a_graph_run_stopped_by_sigint_leaves_its_checkpoint_and_dies_by_the_signal(tmp_path):
+    """SIGINT once training runs (its first interval checkpoint written): the recipe stops at a batch boundary,
+    writes the checkpoint there, prints one `stopped:` line naming the step and dies by SIGINT, as a runner's time
+    limit expects."""
+    import signal
+    import time
+
+    process = subprocess.Popen([sys.executable, str(RECIPES / "train_graph.py"), *TINY, "--internal", "qp",
+                                "--collector.total-frames", "100000", "--logger.checkpoint-interval", "20",
+                                "--logger.root", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+    deadline = time.monotonic() + 240
+    while not list(tmp_path.glob("train_graph/*/checkpoint.pt")) and time.monotonic() < deadline:
+        assert process.poll() is None, process.communicate()[1][-3000:]
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == -signal.SIGINT, stderr[-3000:]
+    (line,) = [line for line in stderr.splitlines() if line.startswith("stopped: ")]
+    frames = int(line.split(" at ")[1].split(" env steps")[0])
+    checkpoint = torch.load(_only_run_dir(tmp_path, "train_graph") / "checkpoint.pt", weights_only=False)
+    assert checkpoint["frames"] == frames and frames >= 20 and frames % 10 == 0  # batches of 10 env steps
+    assert "Traceback" not in stderr
