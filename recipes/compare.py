@@ -14,8 +14,8 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 | ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
 | ``graph-upf1`` | ``graph`` at 1 gradient step per env step per agent (SB3's ratio; the paper's is 1/6) | |
 | ``graph-upf1-lr3e-4`` | ``graph-upf1`` with every agent's learning rate at 3e-4 (SB3's; the paper's is 1e-4) | |
-| ``graph-upf1-lr3e-4-ln`` | that with layer normalisation in every critic (``--network.critic-layer-norm``) | |
-| ``graph-upf1-rule-warmup`` | that, ``--collector.warmup rule`` (the Evaluator rule in half the warm-up) | a rule |
+| ``graph-upf1-lr3e-4-ln`` | ``graph-upf1-lr3e-4``, ``--network.critic-layer-norm`` (layer norm in the critics) | |
+| ``graph-upf1-rule-warmup`` | ``graph-upf1``, ``--collector.warmup rule`` (the rule in half the warm-up) | a rule |
 | ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
 | ``graph-qp-upf1`` | ``graph-qp`` at 1 gradient step per env step per learned agent (Evaluators, external) | ``qp`` |
 | ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
