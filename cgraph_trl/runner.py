@@ -230,9 +230,12 @@ def read_evaluations(run_dir: str | Path) -> dict[str, dict[str, list]]:
 
 # ---------------------------------------------------------------------------------------------- one run
 def _die_with_parent(nice: int) -> Callable[[], None]:
-    """The child's pre-exec hook: SIGKILL when the launching thread's process dies (Linux), then the niceness."""
+    """The child's pre-exec hook: SIGKILL when the launching thread's process dies (Linux), SIGINT's default
+    action back (a runner started in the background, `nohup ... &`, ignores SIGINT and its children would inherit
+    that, so the time limit's SIGINT would go unheard until the SIGKILL), then the niceness."""
 
     def hook() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
         if sys.platform.startswith("linux"):
             import ctypes
 

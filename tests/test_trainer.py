@@ -158,10 +158,11 @@ def test_a_stop_signal_checkpoints_at_a_batch_boundary_and_the_resumed_run_conti
     resumed.train()
     assert _numbers(resumed) == _numbers(straight)
     twice = _graph_trainer(tmp_path / "twice", seed=3, config=TrainerConfig(total_frames=80, **config), log=False)
+    handler = signal.getsignal(signal.SIGINT)  # SIG_IGN where pytest runs in the background (nohup ... &)
     with pytest.raises(KeyboardInterrupt) as interrupt:
         twice.train(progress=_SignalsAt(twice, 20, signal.SIGINT, count=2))
     assert not isinstance(interrupt.value, TrainingStopped) and twice.frames == 20
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler
 
 
 def _random_policy_return(eval_env: CartStemContactEnv, seed: int) -> float:
