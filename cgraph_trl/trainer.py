@@ -505,14 +505,13 @@ class GraphTrainer:
             self._train_until_done(requested, progress)
         if self.checkpoint_path is not None:
             self.save_checkpoint()
-        if requested:
-            if self.logger is not None:
-                self.logger.flush()
-            where = f"; checkpoint {self.checkpoint_path}" if self.checkpoint_path is not None else ""
-            raise TrainingStopped(f"signal {requested[0]} at {self.frames} env steps{where}", requested[0])
-        self._log_views()
+        if not requested:
+            self._log_views()
         if self.logger is not None:
             self.logger.flush()
+        if requested:
+            where = f"; checkpoint {self.checkpoint_path}" if self.checkpoint_path is not None else ""
+            raise TrainingStopped(f"signal {requested[0]} at {self.frames} env steps{where}", requested[0])
         return self.summary()
 
     def _train_until_done(self, requested: list[int], progress) -> None:

@@ -52,37 +52,25 @@ launch)
         start main_job_cpu timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py \
             --logger.root "$ROOT/main_job_cpu" --logger.no-progress
     fi
-    if chosen graph_qp; then  # graph + QP at the paper's network sizes (3x512), five stacked seeds
-        start cart_graph_qp python recipes/compare.py run --methods graph-qp --seeds 0 1 2 3 4 --stack 5 \
-            --frames graph-qp=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 1 \
-            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
-    fi
-    if chosen graph_qp_upf1; then  # that at 1 gradient step per env step per learned agent (Evaluators, external)
-        start cart_graph_qp_upf1 python recipes/compare.py run --methods graph-qp-upf1 --seeds 0 1 2 3 4 --stack 5 \
-            --frames graph-qp-upf1=100000 --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 1 \
-            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
-    fi
+    cart_graph() {  # cart_graph NAME METHOD: a CartStemContact graph row at the paper's sizes (3x512), 5 stacked seeds
+        start "cart_$1" python recipes/compare.py run --methods "$2" --seeds 0 1 2 3 4 --stack 5 --frames "$2=100000" \
+            --num-cells 512 --depth 3 --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" \
+            --root "$ROOT/cart_stem_contact"
+    }
+    chosen graph_qp && cart_graph graph_qp graph-qp  # graph + QP at the method's 1/6 update per env step per agent
+    # that at 1 gradient step per env step per learned agent (Evaluators, external)
+    chosen graph_qp_upf1 && cart_graph graph_qp_upf1 graph-qp-upf1
     if chosen sac_sb3_defaults; then  # the project's SAC with Stable-Baselines3's defaults, five stacked seeds
         start cart_sac_sb3_defaults python recipes/compare.py run --methods sac-sb3-defaults --seeds 0 1 2 3 4 \
             --stack 5 --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" \
             --root "$ROOT/cart_stem_contact"
     fi
-    if chosen graph_upf1; then  # graph with SAC internal agents, 3x512, 1 gradient step per env step per agent
-        start cart_graph_upf1 python recipes/compare.py run --methods graph-upf1 --seeds 0 1 2 3 4 --stack 5 \
-            --num-cells 512 --depth 3 --frames graph-upf1=100000 --device "$DEVICE" --backend local --jobs 1 \
-            --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
-    fi
-    if chosen graph_upf1_lr; then  # that with every agent's learning rate at SB3's 3e-4 (solved on the CPU at 2x128)
-        start cart_graph_upf1_lr python recipes/compare.py run --methods graph-upf1-lr3e-4 --seeds 0 1 2 3 4 \
-            --stack 5 --num-cells 512 --depth 3 --frames graph-upf1-lr3e-4=100000 --device "$DEVICE" --backend local \
-            --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
-    fi
-    if chosen graph_upf1_lr_ln; then  # that with layer normalisation in the critics (one run of graph_upf1_lr's
-        # stack diverged on an H100, 2026-12-22: docs/method.md#decision-14-critic-layer-normalisation)
-        start cart_graph_upf1_lr_ln python recipes/compare.py run --methods graph-upf1-lr3e-4-ln --seeds 0 1 2 3 4 \
-            --stack 5 --num-cells 512 --depth 3 --frames graph-upf1-lr3e-4-ln=100000 --device "$DEVICE" \
-            --backend local --jobs 1 --time-limit "$TIME_LIMIT" --root "$ROOT/cart_stem_contact"
-    fi
+    # graph with SAC internal agents, 1 gradient step per env step per agent; that with every agent's learning rate
+    # at SB3's 3e-4 (solved on the CPU at 2x128); that with layer normalisation in the critics (one run of
+    # graph_upf1_lr's stack diverged on an H100, 2026-12-22: docs/method.md#decision-14-critic-layer-normalisation)
+    chosen graph_upf1 && cart_graph graph_upf1 graph-upf1
+    chosen graph_upf1_lr && cart_graph graph_upf1_lr graph-upf1-lr3e-4
+    chosen graph_upf1_lr_ln && cart_graph graph_upf1_lr_ln graph-upf1-lr3e-4-ln
     if chosen sac_sb3; then  # the reference's SB3-settings SAC, with and without terminal time-outs, five stacked seeds
         start cart_sac_sb3 python recipes/compare.py run --methods sac-sb3 sac-sb3-terminal --seeds 0 1 2 3 4 \
             --frames sac-sb3=150000 sac-sb3-terminal=150000 --stack 5 --device "$DEVICE" --backend local --jobs 2 \
