@@ -22,6 +22,12 @@ dies with the worker that launched it, so a retry never races an orphan in the s
   initialised Ray (a test's) is used as it is and left running.
 - ``"local"``: ``jobs`` threads of this process, each running :func:`execute` (the same retry rule, no Ray).
 
+A signal to the runner (SIGINT or SIGTERM: Ctrl-C, ``kill``, a scheduler's preemption) stops the runs, not the
+runner alone: each recipe gets one SIGINT (its process has a session of its own, so a terminal's Ctrl-C reaches it
+only through the runner), stops at its next batch boundary with its checkpoint written, nothing new starts or is
+retried, and :func:`run_all` raises ``TrainingStopped``; a second signal kills the recipes at once. Running the same
+command again resumes them.
+
 This module names no environment and no method: the callers (``recipes/compare.py``, ``recipes/sweep.py``) build
 the specs.
 """
@@ -37,8 +43,9 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -123,8 +130,8 @@ class RunResult:
         name: The spec's name.
         folder: The spec's folder.
         status: ``"finished"`` (exit 0), ``"failed"`` (a non-zero exit: not retried), ``"stopped-early"`` (the stop
-            rule), ``"time-limit"`` (the deadline), ``"skipped"`` (already finished), or ``"lost"`` (no attempt
-            left; set by :func:`run_all`).
+            rule), ``"time-limit"`` (the deadline), ``"stopped"`` (a signal to the runner), ``"skipped"`` (already
+            finished), or ``"lost"`` (no attempt left; set by :func:`run_all`).
         returncode: The recipe's exit status of the last attempt (negative: killed by that signal).
         attempts: Attempts made in this invocation (1 without a fault).
         run_dir: The recipe's run folder, or None.
@@ -138,6 +145,45 @@ class RunResult:
     attempts: int
     run_dir: str | None
     detail: str = ""
+
+
+class RunnerStop:
+    """A stop asked of the runner by SIGINT or SIGTERM (Ctrl-C, ``kill``, a scheduler's preemption), shared by the
+    local pool's threads: after the first signal each run's recipe gets one SIGINT, stops at its next batch boundary
+    with its checkpoint written, and no run starts or is retried; a second signal kills the recipes at once.
+
+    Attributes:
+        signum: The first signal, or None while none came.
+        force: A second signal came.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.force = False
+
+    def __call__(self, signum: int, frame: Any = None) -> None:
+        """The signal handler."""
+        if self.signum is None:
+            self.signum = signum
+        else:
+            self.force = True
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[RunnerStop]:
+    """While the block runs, SIGINT and SIGTERM go to a :class:`RunnerStop` (also where SIGINT was ignored: a runner
+    started with ``nohup ... &`` still stops on ``kill -INT``); the previous handlers come back after it. Outside the
+    main thread nothing is installed (Python delivers signals to the main thread only)."""
+    stop = RunnerStop()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {signum: signal.signal(signum, stop) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 class RunInterrupted(RuntimeError):
@@ -272,7 +318,7 @@ def _stop_decision(run_dir: Path | None, rule: StopRule) -> tuple[bool, str] | N
 
 
 def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = None, poll_s: float = 1.0,
-            on_ray: bool = False) -> RunResult:
+            on_ray: bool = False, stop: RunnerStop | None = None) -> RunResult:
     """Runs (or resumes) one run to its end; the function a Ray task or a local thread runs.
 
     Args:
@@ -284,6 +330,9 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
             ``"time-limit"``; None: no limit.
         poll_s: Seconds between two checks of the deadline.
         on_ray: Running as a Ray task (the attempt records the Ray node's id).
+        stop: The runner's stop (local backend): once it has a signal the recipe is stopped (SIGINT, then SIGKILL
+            on a second signal or after the grace) and the run reported as ``"stopped"``. A Ray task is stopped by
+            ``ray.cancel`` instead, which raises KeyboardInterrupt here.
 
     Raises:
         RunInterrupted: The recipe was killed by a signal the runner did not send (retry: it resumes).
@@ -292,6 +341,9 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
     folder.mkdir(parents=True, exist_ok=True)
     if deadline is not None and time.time() > deadline:
         return RunResult(spec.name, str(folder), "time-limit", None, 0, None, "not started before the time limit")
+    if stop is not None and stop.signum is not None:
+        return RunResult(spec.name, str(folder), "stopped", None, 0, None,
+                         f"not started: signal {stop.signum} to the runner")
     record = read_attempts(folder)
     attempts = record["attempts"]
     if attempts and "returncode" not in attempts[-1]:
@@ -319,8 +371,10 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
         log.write(f"=== {spec.name}: attempt {attempt['attempt']} on {attempt['host']} at {attempt['started']}"
                   f"{f', resumed from {resumed}' if resumed else ''}\n")
         log.flush()
+        # a session of its own: a terminal's Ctrl-C reaches the runner alone, which passes one SIGINT on (a second
+        # one would interrupt the recipe before its checkpoint)
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=str(repo),
-                                   preexec_fn=_die_with_parent(spec.nice))
+                                   preexec_fn=_die_with_parent(spec.nice), start_new_session=True)
     attempt["pid"] = process.pid
     _write_attempts(folder, record)
     status, detail, next_check = None, "", time.monotonic() + (spec.stop.poll_s if spec.stop else 0.0)
@@ -330,18 +384,27 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
             break
         except subprocess.TimeoutExpired:
             pass
+        except KeyboardInterrupt:  # ray.cancel of this task (the runner's stop on Ray): one SIGINT, then wait
+            if status is None:
+                status, detail = "stopped", "stopped by the runner (its Ray task cancelled)"
+                with contextlib.suppress(ProcessLookupError):
+                    process.send_signal(signal.SIGINT)
+            continue
+        if status is None and stop is not None and stop.signum is not None:
+            status, detail = "stopped", f"stopped by signal {stop.signum} to the runner"
+            _stop(process, stop)
         if status is None and deadline is not None and time.time() > deadline:
             status, detail = "time-limit", "stopped at the runner's time limit"
-            _stop(process)
+            _stop(process, stop)
         if status is None and spec.stop is not None and time.monotonic() >= next_check:
             next_check = time.monotonic() + spec.stop.poll_s
             decision = _stop_decision(latest_run(folder, spec.recipe), spec.stop)
             if decision is not None:
-                stop, why = decision
+                stop_now, why = decision
                 attempt["stop_rule"] = why
-                if stop:
+                if stop_now:
                     status, detail = "stopped-early", why
-                    _stop(process)
+                    _stop(process, stop)
                 else:
                     spec = dataclasses.replace(spec, stop=None)  # decided: the run goes on to its end
     if status is None:
@@ -361,15 +424,19 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
                      str(run_dir) if run_dir else None, detail)
 
 
-def _stop(process: subprocess.Popen, grace_s: float = 60.0) -> None:
-    """SIGINT, then SIGKILL after ``grace_s``: the recipe's trainer stops at its next batch boundary and writes its
-    checkpoint (a large run's takes seconds to write), so the next call resumes from there."""
+def _stop(process: subprocess.Popen, stop: RunnerStop | None = None, grace_s: float = 60.0) -> None:
+    """SIGINT, then SIGKILL after ``grace_s`` or at the runner's second signal: the recipe's trainer stops at its
+    next batch boundary and writes its checkpoint (a large run's takes seconds to write), so the next call resumes
+    from there."""
     with contextlib.suppress(ProcessLookupError):
         process.send_signal(signal.SIGINT)
-    try:
-        process.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
+    give_up = time.monotonic() + grace_s
+    while process.poll() is None:
+        if time.monotonic() > give_up or (stop is not None and stop.force):
+            process.kill()
+            return
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(timeout=0.2)
 
 
 def _attempts_of(record: dict[str, Any], invocation: str) -> int:
@@ -377,11 +444,13 @@ def _attempts_of(record: dict[str, Any], invocation: str) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- many runs
-def _execute_with_retries(spec: RunSpec, *, invocation: str, deadline: float | None, max_retries: int) -> RunResult:
-    """The local backend's retry rule (Ray's ``retry_exceptions=[RunInterrupted]`` without Ray)."""
+def _execute_with_retries(spec: RunSpec, *, invocation: str, deadline: float | None, max_retries: int,
+                          stop: RunnerStop) -> RunResult:
+    """The local backend's retry rule (Ray's ``retry_exceptions=[RunInterrupted]`` without Ray); a stopped runner
+    retries nothing (:func:`execute` does not start a run after the stop)."""
     for _ in range(max_retries + 1):
         try:
-            return execute(spec, invocation=invocation, deadline=deadline)
+            return execute(spec, invocation=invocation, deadline=deadline, stop=stop)
         except RunInterrupted as error:
             detail = str(error)
     return RunResult(spec.name, spec.folder, "lost", None, _attempts_of(read_attempts(spec.folder), invocation),
@@ -426,58 +495,94 @@ def run_all(specs: Sequence[RunSpec], *, backend: str = "ray", jobs: int = 2, ad
             report(f"skipped {spec.name}: {results[spec.folder].detail}")
         else:
             todo.append(spec)
-    if backend == "local":
-        with ThreadPoolExecutor(max_workers=jobs) as pool:
-            futures = {}
-            for spec in todo:
-                futures[pool.submit(_execute_with_retries, spec, invocation=invocation, deadline=deadline,
-                                    max_retries=max_retries)] = spec
-                report(f"submitted {spec.name}")
-            for future in as_completed(futures):
-                spec = futures[future]
-                try:
-                    finished(future.result())
-                except Exception as error:  # noqa: BLE001 (reported, the other runs go on)
-                    finished(RunResult(spec.name, spec.folder, "failed", None, 1, None,
-                                       f"{type(error).__name__}: {error}"))
-    elif todo:
-        import ray
+    with _stop_on_signals() as stop:
+        if backend == "local":
+            _run_local(todo, jobs=jobs, invocation=invocation, deadline=deadline, max_retries=max_retries, stop=stop,
+                       finished=finished, report=report)
+        elif todo:
+            _run_ray(todo, jobs=jobs, address=address, invocation=invocation, deadline=deadline,
+                     max_retries=max_retries, stop=stop, finished=finished, report=report)
+    if stop.signum is not None:
+        from cgraph_trl.errors import TrainingStopped  # the driver's side only: the kit's import loads torch
 
-        started_here = not ray.is_initialized()
-        if started_here:
-            if address is None:
-                cpus = jobs * max(1, max(spec.cpus for spec in todo))
-                ray.init(address="local", num_cpus=int(cpus), include_dashboard=False, log_to_driver=False,
-                         logging_level="WARNING")
-            else:
-                ray.init(address=address, log_to_driver=False, logging_level="WARNING")
-        try:
-            # The workers get this module by value: they need no import of the kit (cgraph_trl's package import
-            # loads torch and torchrl, seconds per worker), only the standard library and, for a stop rule,
-            # tensorboard.
-            ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-            task = ray.remote(execute)
-            pending = {}
-            for spec in todo:
-                ref = task.options(num_cpus=spec.cpus, num_gpus=spec.gpus, max_retries=max_retries,
-                                   retry_exceptions=[RunInterrupted], name=spec.name).remote(
-                    spec, invocation=invocation, deadline=deadline, on_ray=True)
-                pending[ref] = spec
-                report(f"submitted {spec.name}")
-            while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                spec = pending.pop(done[0])
-                try:
-                    finished(ray.get(done[0]))
-                except ray.exceptions.RayError as error:
-                    cause = getattr(error, "cause", None)
-                    lost = not isinstance(error, ray.exceptions.RayTaskError) or isinstance(cause, RunInterrupted)
-                    reason = str(cause if cause is not None else error).strip().splitlines() or [type(error).__name__]
-                    finished(RunResult(spec.name, spec.folder, "lost" if lost else "failed", None,
-                                       _attempts_of(read_attempts(spec.folder), invocation), None,
-                                       f"{'no retry left: ' if lost else ''}{type(cause or error).__name__}: "
-                                       f"{reason[-1][:300]}"))
-        finally:
-            if started_here:
-                ray.shutdown()
+        stopped = sum(result.status == "stopped" for result in results.values())
+        raise TrainingStopped(f"signal {stop.signum} to the runner: {stopped} of {len(specs)} runs stopped with "
+                              "their checkpoints; the same command resumes them", stop.signum)
     return [results[spec.folder] for spec in specs]
+
+
+def _run_local(todo: Sequence[RunSpec], *, jobs: int, invocation: str, deadline: float | None, max_retries: int,
+               stop: RunnerStop, finished: Callable[[RunResult], None], report: Callable[[str], None]) -> None:
+    """:func:`run_all`'s local backend: ``jobs`` threads of this process, each running :func:`execute`."""
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = {}
+        for spec in todo:
+            futures[pool.submit(_execute_with_retries, spec, invocation=invocation, deadline=deadline,
+                                max_retries=max_retries, stop=stop)] = spec
+            report(f"submitted {spec.name}")
+        for future in as_completed(futures):
+            spec = futures[future]
+            try:
+                finished(future.result())
+            except Exception as error:  # noqa: BLE001 (reported, the other runs go on)
+                finished(RunResult(spec.name, spec.folder, "failed", None, 1, None, f"{type(error).__name__}: {error}"))
+
+
+def _run_ray(todo: Sequence[RunSpec], *, jobs: int, address: str | None, invocation: str, deadline: float | None,
+             max_retries: int, stop: RunnerStop, finished: Callable[[RunResult], None],
+             report: Callable[[str], None]) -> None:
+    """:func:`run_all`'s Ray backend: one task per run; the runner's stop cancels them (``ray.cancel``: the task's
+    :func:`execute` stops its recipe; a second signal cancels with ``force``, killing the workers)."""
+    import ray
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address is None:
+            cpus = jobs * max(1, max(spec.cpus for spec in todo))
+            ray.init(address="local", num_cpus=int(cpus), include_dashboard=False, log_to_driver=False,
+                     logging_level="WARNING")
+        else:
+            ray.init(address=address, log_to_driver=False, logging_level="WARNING")
+    try:
+        # The workers get this module by value: they need no import of the kit (cgraph_trl's package import
+        # loads torch and torchrl, seconds per worker), only the standard library and, for a stop rule,
+        # tensorboard.
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        task = ray.remote(execute)
+        pending = {}
+        for spec in todo:
+            ref = task.options(num_cpus=spec.cpus, num_gpus=spec.gpus, max_retries=max_retries,
+                               retry_exceptions=[RunInterrupted], name=spec.name).remote(
+                spec, invocation=invocation, deadline=deadline, on_ray=True)
+            pending[ref] = spec
+            report(f"submitted {spec.name}")
+        cancelled = None  # None, "cancel" or "force": how far the stop has gone
+        while pending:
+            wanted = None if stop.signum is None else "force" if stop.force else "cancel"
+            if wanted is not None and wanted != cancelled:
+                for ref in pending:
+                    ray.cancel(ref, force=wanted == "force")
+                cancelled = wanted
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # a timeout: signals are handled between
+            if not done:
+                continue
+            spec = pending.pop(done[0])
+            try:
+                finished(ray.get(done[0]))
+            except ray.exceptions.TaskCancelledError:
+                attempts = read_attempts(spec.folder)["attempts"]
+                last = attempts[-1] if attempts else {}
+                finished(RunResult(spec.name, spec.folder, "stopped", last.get("returncode"),
+                                   _attempts_of(read_attempts(spec.folder), invocation), None,
+                                   last.get("detail", f"signal {stop.signum} to the runner")))
+            except ray.exceptions.RayError as error:
+                cause = getattr(error, "cause", None)
+                lost = not isinstance(error, ray.exceptions.RayTaskError) or isinstance(cause, RunInterrupted)
+                reason = str(cause if cause is not None else error).strip().splitlines() or [type(error).__name__]
+                finished(RunResult(spec.name, spec.folder, "lost" if lost else "failed", None,
+                                   _attempts_of(read_attempts(spec.folder), invocation), None,
+                                   f"{'no retry left: ' if lost else ''}{type(cause or error).__name__}: "
+                                   f"{reason[-1][:300]}"))
+    finally:
+        if started_here:
+            ray.shutdown()

@@ -190,3 +190,32 @@ def test_a_run_killed_at_every_attempt_is_lost_after_its_retries(ray_instance, t
     assert result.status == "lost" and "no retry left" in result.detail and "RunInterrupted" in result.detail
     attempts = runner.read_attempts(spec.folder)["attempts"]
     assert [attempt["status"] for attempt in attempts] == ["killed", "killed"]
+
+
+def test_a_signal_to_the_runner_cancels_its_ray_tasks_and_they_stop_with_their_checkpoints(ray_instance, tmp_path):
+    """SIGINT to the driver once a tiny SAC run on Ray has checkpointed: its task is cancelled, the task's worker
+    stops the recipe (one SIGINT: checkpoint written, exit -2), run_all raises TrainingStopped naming the signal;
+    the next call resumes the run and finishes it with the uninterrupted run's evaluations."""
+    from cgraph_trl.errors import TrainingStopped
+
+    compare = load_recipe("compare.py", "compare_recipe")
+    config = compare.Run(methods=["sac"], seeds=[0], root=str(tmp_path / "runs"), **TINY)
+    (spec,) = compare.make_specs(config)
+    signaller = threading.Thread(target=lambda: (_wait_for(
+        lambda: runner.latest_run(spec.folder, "train_sac", checkpointed=True), 300, "the first checkpoint"),
+        os.kill(os.getpid(), signal.SIGINT)))
+    signaller.start()
+    with pytest.raises(TrainingStopped, match="signal 2 to the runner: 1 of 1 runs stopped") as stop:
+        runner.run_all([spec], backend="ray", report=lambda line: None)
+    signaller.join()
+    assert stop.value.signum == signal.SIGINT
+    (attempt,) = runner.read_attempts(spec.folder)["attempts"]
+    assert attempt["status"] == "stopped" and attempt["returncode"] == -signal.SIGINT, attempt
+    log = (Path(spec.folder) / "log.txt").read_text()
+    assert log.count("stopped: signal 2 at ") == 1 and "KeyboardInterrupt" not in log, log[-3000:]
+    (result,) = runner.run_all([spec], backend="ray", report=lambda line: None)
+    assert result.status == "finished" and runner.resume_marks(spec.folder) == {"lost_worker": 0,
+                                                                                   "later_invocation": 1}
+    uninterrupted = compare.Run(methods=["sac"], seeds=[0], root=str(tmp_path / "reference"), **TINY)
+    (reference,) = runner.run_all(compare.make_specs(uninterrupted), backend="ray", report=lambda line: None)
+    assert _curve(Path(result.run_dir)) == _curve(Path(reference.run_dir))

@@ -1,10 +1,13 @@
 """The runner's rules on its local backend with stand-in recipes (no training, no Ray): a killed recipe is retried
-with --resume of its checkpointed folder, an error exit is not retried, the time limit stops a run, and a finished
-run is skipped by the next call."""
+with --resume of its checkpointed folder, an error exit is not retried, the time limit stops a run, a finished
+run is skipped by the next call, and a second signal to the runner kills a recipe that does not stop."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,6 +33,10 @@ if mode == "die":
 if mode == "error":
     sys.exit(3)
 if mode == "sleep":
+    time.sleep(120)
+if mode == "stubborn":  # deaf to SIGINT, as a recipe stuck in a long step
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    (run / "started").write_text("")
     time.sleep(120)
 (run / "summary.json").write_text("{}")
 '''
@@ -72,3 +79,40 @@ def test_the_time_limit_stops_a_run_and_a_later_call_resumes_it(tmp_path):
     record = json.loads((Path(spec.folder) / runner.ATTEMPTS_FILE).read_text())
     assert record["name"] == "fake/sleep" and record["attempts"][0]["status"] == "time-limit"
     assert sys.executable in record["attempts"][0]["command"][0]
+
+
+DRIVER = """
+import sys
+from cgraph_trl import runner
+from cgraph_trl.errors import TrainingStopped
+spec = runner.RunSpec(name="fake/stubborn", folder=sys.argv[1], script=sys.argv[2], args=("stubborn",))
+try:
+    runner.run_all([spec], backend="local", report=lambda line: print(line, flush=True))
+except TrainingStopped as stop:
+    print(f"raised: {stop} ({stop.signum})", flush=True)
+"""
+
+
+def test_a_second_signal_to_the_runner_kills_a_recipe_that_does_not_stop(tmp_path):
+    """A recipe that ignores SIGINT: the runner's first SIGINT asks it to stop (the grace would be 60 s), the second
+    kills it at once; the run is reported stopped (exit -9) and run_all raises TrainingStopped naming the signal."""
+    spec = _spec(tmp_path, "stubborn")
+    driver = subprocess.Popen([sys.executable, "-c", DRIVER, spec.folder, spec.script], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    started = Path(spec.folder) / "fake_recipe" / "20261216-000000" / "started"
+    deadline = time.monotonic() + 60
+    while not started.exists() and time.monotonic() < deadline:
+        assert driver.poll() is None, driver.communicate()
+        time.sleep(0.1)
+    driver.send_signal(signal.SIGINT)
+    time.sleep(1.5)
+    assert driver.poll() is None, "the first signal waits for the recipe"
+    asked = time.monotonic()
+    os.kill(driver.pid, signal.SIGTERM)
+    stdout, stderr = driver.communicate(timeout=30)
+    assert time.monotonic() - asked < 10, "the second signal does not wait for the grace"
+    assert driver.returncode == 0, stderr[-3000:]
+    assert "stopped fake/stubborn (exit -9" in stdout and "stopped by signal 2 to the runner" in stdout, stdout
+    assert "raised: signal 2 to the runner: 1 of 1 runs stopped with their checkpoints" in stdout and "(2)" in stdout
+    (attempt,) = runner.read_attempts(spec.folder)["attempts"]
+    assert attempt["status"] == "stopped" and attempt["returncode"] == -9

@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 from recipe_loader import load_recipe
 
+from cgraph_trl.runner import read_attempts
+
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "recipes" / "compare.py"
 TINY = ["--num-cells", "16", "--depth", "1", "--eval-episodes", "10"]
@@ -83,6 +85,38 @@ def test_stacked_sac_seeds_on_a_ray_instance_of_its_own(tmp_path):
     curves = json.loads((tmp_path / "figures" / "cart_stem_contact_comparison.json").read_text())
     assert [run["seed"] for run in curves["sac"]] == ["0.0", "0.1"]
     assert curves["sac"][0]["steps"] == [720] and curves["sac"][0]["device"] == "cpu"
+
+
+def test_ctrl_c_stops_the_runs_with_their_checkpoints_and_the_same_command_resumes_them(tmp_path):
+    """SIGINT to the runner's process group (a terminal's Ctrl-C) once the first run has checkpointed: the recipe
+    gets one SIGINT (its own session: the runner passes the signal on), writes its checkpoint and dies by it; the
+    queued run does not start; the runner prints one `stopped:` line and dies by SIGINT. The same command then
+    resumes the stopped run and runs the other to the end."""
+    import signal
+
+    runs = tmp_path / "runs"
+    command = [sys.executable, str(SCRIPT), "run", "--backend", "local", "--methods", "sac", "--seeds", "0", "1",
+               "--jobs", "1", "--root", str(runs), "--frames", "sac=2400", "--checkpoint-interval", "600", *TINY]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    deadline = time.monotonic() + 240
+    while not list(runs.glob("sac/seed_0/train_sac/*/checkpoint.pt")) and time.monotonic() < deadline:
+        assert process.poll() is None, process.communicate()[1][-3000:]
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == -signal.SIGINT, stdout[-2000:] + stderr[-3000:]
+    assert "stopped: signal 2 to the runner: 2 of 2 runs stopped" in stderr and "Traceback" not in stderr, stderr
+    assert "stopped sac/seed_0 (exit -2" in stdout and "stopped sac/seed_1" in stdout and "not started" in stdout
+    (attempt,) = read_attempts(runs / "sac" / "seed_0")["attempts"]
+    assert attempt["status"] == "stopped" and attempt["returncode"] == -signal.SIGINT
+    log = (runs / "sac" / "seed_0" / "log.txt").read_text()
+    assert log.count("stopped: signal 2 at ") == 1 and "KeyboardInterrupt" not in log, log[-3000:]
+    assert not (runs / "sac" / "seed_1").exists() or not list((runs / "sac" / "seed_1").glob("train_sac/*"))
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert again.returncode == 0, again.stderr[-3000:]
+    _, second = read_attempts(runs / "sac" / "seed_0")["attempts"]
+    assert second["status"] == "finished" and second["resumed_from"] and "finished sac/seed_1" in again.stdout
 
 
 def _commands_with(text: str) -> list[str]:
