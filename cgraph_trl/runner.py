@@ -43,12 +43,13 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
+
+from cgraph_trl.stopping import on_stop_signals
 
 __all__ = [
     "ATTEMPTS_FILE",
@@ -167,23 +168,6 @@ class RunnerStop:
             self.signum = signum
         else:
             self.force = True
-
-
-@contextlib.contextmanager
-def _stop_on_signals() -> Iterator[RunnerStop]:
-    """While the block runs, SIGINT and SIGTERM go to a :class:`RunnerStop` (also where SIGINT was ignored: a runner
-    started with ``nohup ... &`` still stops on ``kill -INT``); the previous handlers come back after it. Outside the
-    main thread nothing is installed (Python delivers signals to the main thread only)."""
-    stop = RunnerStop()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    previous = {signum: signal.signal(signum, stop) for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
 
 
 class RunInterrupted(RuntimeError):
@@ -495,7 +479,8 @@ def run_all(specs: Sequence[RunSpec], *, backend: str = "ray", jobs: int = 2, ad
             report(f"skipped {spec.name}: {results[spec.folder].detail}")
         else:
             todo.append(spec)
-    with _stop_on_signals() as stop:
+    stop = RunnerStop()
+    with on_stop_signals(stop):
         if backend == "local":
             _run_local(todo, jobs=jobs, invocation=invocation, deadline=deadline, max_retries=max_retries, stop=stop,
                        finished=finished, report=report)

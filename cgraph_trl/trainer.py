@@ -25,8 +25,6 @@ import contextlib
 import dataclasses
 import math
 import random
-import signal
-import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -53,6 +51,7 @@ from cgraph_trl.errors import TrainingStopped
 from cgraph_trl.evaluation import EvaluationRecord, rollout
 from cgraph_trl.logging import TrainingLogger, controller_scalars
 from cgraph_trl.modules.controller import HierarchicalController
+from cgraph_trl.stopping import on_stop_signals
 from cgraph_trl.views import episode_nodes_figure, evaluator_moves_figure
 
 with warnings.catch_warnings():
@@ -131,24 +130,17 @@ def seed_everything(seed: int) -> None:
 def _stop_requests() -> Iterator[list[int]]:
     """While the block runs, SIGINT and SIGTERM are recorded in the yielded list instead of interrupting (the loop
     stops where its state is whole: a signal in the middle of an update would leave a checkpoint half-stepped); a
-    second signal raises KeyboardInterrupt at once. The previous handlers come back after the block. Outside the
-    main thread nothing is installed (Python delivers signals to the main thread only)."""
+    second signal raises KeyboardInterrupt at once (:func:`~cgraph_trl.stopping.on_stop_signals`: main thread only,
+    the previous handlers back after the block)."""
     requested: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield requested
-        return
 
     def request(signum: int, frame: Any) -> None:
         if requested:
             raise KeyboardInterrupt
         requested.append(signum)
 
-    previous = {signum: signal.signal(signum, request) for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with on_stop_signals(request):
         yield requested
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
 
 
 class GraphTrainer:
