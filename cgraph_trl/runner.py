@@ -25,8 +25,9 @@ dies with the worker that launched it, so a retry never races an orphan in the s
 A signal to the runner (SIGINT or SIGTERM: Ctrl-C, ``kill``, a scheduler's preemption) stops the runs, not the
 runner alone: each recipe gets one SIGINT (its process has a session of its own, so a terminal's Ctrl-C reaches it
 only through the runner), stops at its next batch boundary with its checkpoint written, nothing new starts or is
-retried, and :func:`run_all` raises ``TrainingStopped``; a second signal kills the recipes at once. Running the same
-command again resumes them.
+retried, and :func:`run_all` raises ``TrainingStopped``; a second signal kills the recipes at once. The requests
+travel as a file in each run folder (:data:`STOP_FILE`), so a Ray task on another node reads them as a local thread
+does. Running the same command again resumes the runs.
 
 This module names no environment and no method: the callers (``recipes/compare.py``, ``recipes/sweep.py``) build
 the specs.
@@ -68,6 +69,8 @@ __all__ = [
 
 ATTEMPTS_FILE = "attempts.json"
 LOG_FILE = "log.txt"
+STOP_FILE = "stop.json"
+"""A run folder's stop request from its runner (:class:`RunnerStop`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,16 +152,19 @@ class RunResult:
 
 
 class RunnerStop:
-    """A stop asked of the runner by SIGINT or SIGTERM (Ctrl-C, ``kill``, a scheduler's preemption), shared by the
-    local pool's threads: after the first signal each run's recipe gets one SIGINT, stops at its next batch boundary
-    with its checkpoint written, and no run starts or is retried; a second signal kills the recipes at once.
+    """The signal handler of :func:`run_all` (SIGINT or SIGTERM: Ctrl-C, ``kill``, a scheduler's preemption): it
+    writes a stop request into every run's folder (:data:`STOP_FILE`, tagged with the invocation), which the run's
+    :func:`execute` reads at its next poll wherever it runs (a thread here or a Ray task on another node: the
+    folders are on storage every worker sees). At the first signal each recipe gets one SIGINT and stops at its next
+    batch boundary with its checkpoint written, and no run starts or is retried; a second signal asks for SIGKILL.
 
     Attributes:
         signum: The first signal, or None while none came.
         force: A second signal came.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, folders: Sequence[str], invocation: str) -> None:
+        self.folders, self.invocation = list(folders), invocation
         self.signum: int | None = None
         self.force = False
 
@@ -168,6 +174,20 @@ class RunnerStop:
             self.signum = signum
         else:
             self.force = True
+        request = json.dumps({"invocation": self.invocation, "signum": self.signum, "force": self.force})
+        for folder in self.folders:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+            (Path(folder) / STOP_FILE).write_text(request)
+
+
+def _stop_request(folder: Path, invocation: str) -> dict[str, Any] | None:
+    """The stop request of this invocation in ``folder`` ({"signum", "force"}), or None; another invocation's
+    (a stopped runner's, read by the next one) is ignored."""
+    try:
+        request = json.loads((folder / STOP_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return request if request.get("invocation") == invocation else None
 
 
 class RunInterrupted(RuntimeError):
@@ -302,7 +322,7 @@ def _stop_decision(run_dir: Path | None, rule: StopRule) -> tuple[bool, str] | N
 
 
 def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = None, poll_s: float = 1.0,
-            on_ray: bool = False, stop: RunnerStop | None = None) -> RunResult:
+            on_ray: bool = False, grace_s: float = 60.0) -> RunResult:
     """Runs (or resumes) one run to its end; the function a Ray task or a local thread runs.
 
     Args:
@@ -314,9 +334,9 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
             ``"time-limit"``; None: no limit.
         poll_s: Seconds between two checks of the deadline.
         on_ray: Running as a Ray task (the attempt records the Ray node's id).
-        stop: The runner's stop (local backend): once it has a signal the recipe is stopped (SIGINT, then SIGKILL
-            on a second signal or after the grace) and the run reported as ``"stopped"``. A Ray task is stopped by
-            ``ray.cancel`` instead, which raises KeyboardInterrupt here.
+        grace_s: Seconds a stopped recipe (the deadline, the stop rule, a stop request of the runner in the run's
+            :data:`STOP_FILE`) gets to write its checkpoint after its SIGINT, before SIGKILL; a forced stop request
+            (the runner's second signal) kills at once.
 
     Raises:
         RunInterrupted: The recipe was killed by a signal the runner did not send (retry: it resumes).
@@ -325,9 +345,10 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
     folder.mkdir(parents=True, exist_ok=True)
     if deadline is not None and time.time() > deadline:
         return RunResult(spec.name, str(folder), "time-limit", None, 0, None, "not started before the time limit")
-    if stop is not None and stop.signum is not None:
+    request = _stop_request(folder, invocation)
+    if request is not None:
         return RunResult(spec.name, str(folder), "stopped", None, 0, None,
-                         f"not started: signal {stop.signum} to the runner")
+                         f"not started: signal {request['signum']} to the runner")
     record = read_attempts(folder)
     attempts = record["attempts"]
     if attempts and "returncode" not in attempts[-1]:
@@ -362,35 +383,37 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
     attempt["pid"] = process.pid
     _write_attempts(folder, record)
     status, detail, next_check = None, "", time.monotonic() + (spec.stop.poll_s if spec.stop else 0.0)
+    signalled = None  # when the recipe got its SIGINT
     while True:
         try:
             returncode = process.wait(timeout=poll_s)
             break
         except subprocess.TimeoutExpired:
             pass
-        except KeyboardInterrupt:  # ray.cancel of this task (the runner's stop on Ray): one SIGINT, then wait
-            if status is None:
-                status, detail = "stopped", "stopped by the runner (its Ray task cancelled)"
-                with contextlib.suppress(ProcessLookupError):
-                    process.send_signal(signal.SIGINT)
-            continue
-        if status is None and stop is not None and stop.signum is not None:
-            status, detail = "stopped", f"stopped by signal {stop.signum} to the runner"
-            _stop(process, stop)
+        request = _stop_request(folder, invocation)
+        if status is None and request is not None:
+            status, detail = "stopped", f"stopped by signal {request['signum']} to the runner"
         if status is None and deadline is not None and time.time() > deadline:
             status, detail = "time-limit", "stopped at the runner's time limit"
-            _stop(process, stop)
         if status is None and spec.stop is not None and time.monotonic() >= next_check:
             next_check = time.monotonic() + spec.stop.poll_s
             decision = _stop_decision(latest_run(folder, spec.recipe), spec.stop)
             if decision is not None:
-                stop_now, why = decision
+                stop, why = decision
                 attempt["stop_rule"] = why
-                if stop_now:
+                if stop:
                     status, detail = "stopped-early", why
-                    _stop(process, stop)
                 else:
                     spec = dataclasses.replace(spec, stop=None)  # decided: the run goes on to its end
+        if status is not None and signalled is None:
+            # the trainer stops at its next batch boundary and writes its checkpoint (a large run's takes seconds),
+            # so the next call resumes from there
+            with contextlib.suppress(ProcessLookupError):
+                process.send_signal(signal.SIGINT)
+            signalled = time.monotonic()
+        elif signalled is not None and (time.monotonic() - signalled > grace_s
+                                        or (request is not None and request["force"])):
+            process.kill()
     if status is None:
         status = "finished" if returncode == 0 else "failed" if returncode > 0 else "killed"
         if status == "failed":
@@ -408,33 +431,17 @@ def execute(spec: RunSpec, *, invocation: str = "", deadline: float | None = Non
                      str(run_dir) if run_dir else None, detail)
 
 
-def _stop(process: subprocess.Popen, stop: RunnerStop | None = None, grace_s: float = 60.0) -> None:
-    """SIGINT, then SIGKILL after ``grace_s`` or at the runner's second signal: the recipe's trainer stops at its
-    next batch boundary and writes its checkpoint (a large run's takes seconds to write), so the next call resumes
-    from there."""
-    with contextlib.suppress(ProcessLookupError):
-        process.send_signal(signal.SIGINT)
-    give_up = time.monotonic() + grace_s
-    while process.poll() is None:
-        if time.monotonic() > give_up or (stop is not None and stop.force):
-            process.kill()
-            return
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            process.wait(timeout=0.2)
-
-
 def _attempts_of(record: dict[str, Any], invocation: str) -> int:
     return sum(1 for attempt in record["attempts"] if attempt.get("invocation") == invocation)
 
 
 # ---------------------------------------------------------------------------------------------- many runs
-def _execute_with_retries(spec: RunSpec, *, invocation: str, deadline: float | None, max_retries: int,
-                          stop: RunnerStop) -> RunResult:
+def _execute_with_retries(spec: RunSpec, *, invocation: str, deadline: float | None, max_retries: int) -> RunResult:
     """The local backend's retry rule (Ray's ``retry_exceptions=[RunInterrupted]`` without Ray); a stopped runner
-    retries nothing (:func:`execute` does not start a run after the stop)."""
+    retries nothing (:func:`execute` does not start a run after a stop request)."""
     for _ in range(max_retries + 1):
         try:
-            return execute(spec, invocation=invocation, deadline=deadline, stop=stop)
+            return execute(spec, invocation=invocation, deadline=deadline)
         except RunInterrupted as error:
             detail = str(error)
     return RunResult(spec.name, spec.folder, "lost", None, _attempts_of(read_attempts(spec.folder), invocation),
@@ -479,14 +486,14 @@ def run_all(specs: Sequence[RunSpec], *, backend: str = "ray", jobs: int = 2, ad
             report(f"skipped {spec.name}: {results[spec.folder].detail}")
         else:
             todo.append(spec)
-    stop = RunnerStop()
+    stop = RunnerStop([spec.folder for spec in todo], invocation)
     with on_stop_signals(stop):
         if backend == "local":
-            _run_local(todo, jobs=jobs, invocation=invocation, deadline=deadline, max_retries=max_retries, stop=stop,
+            _run_local(todo, jobs=jobs, invocation=invocation, deadline=deadline, max_retries=max_retries,
                        finished=finished, report=report)
         elif todo:
             _run_ray(todo, jobs=jobs, address=address, invocation=invocation, deadline=deadline,
-                     max_retries=max_retries, stop=stop, finished=finished, report=report)
+                     max_retries=max_retries, finished=finished, report=report)
     if stop.signum is not None:
         from cgraph_trl.errors import TrainingStopped  # the driver's side only: the kit's import loads torch
 
@@ -497,13 +504,13 @@ def run_all(specs: Sequence[RunSpec], *, backend: str = "ray", jobs: int = 2, ad
 
 
 def _run_local(todo: Sequence[RunSpec], *, jobs: int, invocation: str, deadline: float | None, max_retries: int,
-               stop: RunnerStop, finished: Callable[[RunResult], None], report: Callable[[str], None]) -> None:
+               finished: Callable[[RunResult], None], report: Callable[[str], None]) -> None:
     """:func:`run_all`'s local backend: ``jobs`` threads of this process, each running :func:`execute`."""
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         futures = {}
         for spec in todo:
             futures[pool.submit(_execute_with_retries, spec, invocation=invocation, deadline=deadline,
-                                max_retries=max_retries, stop=stop)] = spec
+                                max_retries=max_retries)] = spec
             report(f"submitted {spec.name}")
         for future in as_completed(futures):
             spec = futures[future]
@@ -514,10 +521,9 @@ def _run_local(todo: Sequence[RunSpec], *, jobs: int, invocation: str, deadline:
 
 
 def _run_ray(todo: Sequence[RunSpec], *, jobs: int, address: str | None, invocation: str, deadline: float | None,
-             max_retries: int, stop: RunnerStop, finished: Callable[[RunResult], None],
-             report: Callable[[str], None]) -> None:
-    """:func:`run_all`'s Ray backend: one task per run; the runner's stop cancels them (``ray.cancel``: the task's
-    :func:`execute` stops its recipe; a second signal cancels with ``force``, killing the workers)."""
+             max_retries: int, finished: Callable[[RunResult], None], report: Callable[[str], None]) -> None:
+    """:func:`run_all`'s Ray backend: one task per run (each reads the runner's stop requests from its run folder
+    like a local thread)."""
     import ray
 
     started_here = not ray.is_initialized()
@@ -541,25 +547,13 @@ def _run_ray(todo: Sequence[RunSpec], *, jobs: int, address: str | None, invocat
                 spec, invocation=invocation, deadline=deadline, on_ray=True)
             pending[ref] = spec
             report(f"submitted {spec.name}")
-        cancelled = None  # None, "cancel" or "force": how far the stop has gone
         while pending:
-            wanted = None if stop.signum is None else "force" if stop.force else "cancel"
-            if wanted is not None and wanted != cancelled:
-                for ref in pending:
-                    ray.cancel(ref, force=wanted == "force")
-                cancelled = wanted
-            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # a timeout: signals are handled between
-            if not done:
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # returns each second: signal handlers
+            if not done:  # run between Python's bytecodes, not inside a blocking wait
                 continue
             spec = pending.pop(done[0])
             try:
                 finished(ray.get(done[0]))
-            except ray.exceptions.TaskCancelledError:
-                attempts = read_attempts(spec.folder)["attempts"]
-                last = attempts[-1] if attempts else {}
-                finished(RunResult(spec.name, spec.folder, "stopped", last.get("returncode"),
-                                   _attempts_of(read_attempts(spec.folder), invocation), None,
-                                   last.get("detail", f"signal {stop.signum} to the runner")))
             except ray.exceptions.RayError as error:
                 cause = getattr(error, "cause", None)
                 lost = not isinstance(error, ray.exceptions.RayTaskError) or isinstance(cause, RunInterrupted)

@@ -193,9 +193,10 @@ def test_a_run_killed_at_every_attempt_is_lost_after_its_retries(ray_instance, t
 
 
 def test_a_signal_to_the_runner_cancels_its_ray_tasks_and_they_stop_with_their_checkpoints(ray_instance, tmp_path):
-    """SIGINT to the driver once a tiny SAC run on Ray has checkpointed: its task is cancelled, the task's worker
-    stops the recipe (one SIGINT: checkpoint written, exit -2), run_all raises TrainingStopped naming the signal;
-    the next call resumes the run and finishes it with the uninterrupted run's evaluations."""
+    """SIGINT to the driver once a tiny SAC run on Ray has checkpointed: the task reads the stop request in the run
+    folder and stops the recipe (one SIGINT: checkpoint written, exit -2), run_all raises TrainingStopped naming the
+    signal; the next call (the old request ignored) resumes the run and finishes it with the uninterrupted run's
+    evaluations."""
     from cgraph_trl.errors import TrainingStopped
 
     compare = load_recipe("compare.py", "compare_recipe")
