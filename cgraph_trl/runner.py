@@ -548,8 +548,10 @@ def _run_ray(todo: Sequence[RunSpec], *, jobs: int, address: str | None, invocat
             pending[ref] = spec
             report(f"submitted {spec.name}")
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # returns each second: signal handlers
-            if not done:  # run between Python's bytecodes, not inside a blocking wait
+            # a timeout, so that the runner's signal handler runs: Python runs handlers between bytecodes, not
+            # inside a blocking call
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            if not done:
                 continue
             spec = pending.pop(done[0])
             try:
