@@ -43,8 +43,13 @@ bench)
     bench || { echo "the CUDA-graph run failed: again with --no-capture"; bench --no-capture; }
     ;;
 launch)
-    setsid nohup nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 \
-        >"$LOGS/nvidia_smi.csv" 2>&1 </dev/null &
+    # one GPU sampler per machine: a second `launch` (resuming) leaves the first sampling and appending
+    sampler=$(cat "$LOGS/nvidia_smi.pid" 2>/dev/null || true)
+    if [[ -z $sampler ]] || ! kill -0 "$sampler" 2>/dev/null; then
+        setsid nohup nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 30 \
+            >>"$LOGS/nvidia_smi.csv" 2>&1 </dev/null &
+        echo "$!" >"$LOGS/nvidia_smi.pid"
+    fi
     chosen() { [[ " $RUNS " == *" $1 "* ]]; }
     if chosen main; then  # CartStemContact: the README's main job on the GPU and the same command on the host's CPU
         start main_job_cuda timeout -s INT -k 60 "$TIME_LIMIT" python recipes/train_graph.py --env.device "$DEVICE" \
