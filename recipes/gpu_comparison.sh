@@ -13,14 +13,14 @@
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
-# default all: main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr graph_upf1_lr_ln sac_sb3 rod_sac
+# default all: main graph_qp graph_qp_upf1 sac_sb3_defaults graph graph_upf1 graph_upf1_lr graph_upf1_lr_ln sac_sb3 rod_sac
 # rod_graph rod_demo rod_turn), WORLDS (the bench's sizes, default "64 1024 4096 16384").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu/out}
 TIME_LIMIT=${TIME_LIMIT:-1100}
 DEVICE=${DEVICE:-cuda:0}
-RUNS=${RUNS:-main graph_qp graph_qp_upf1 sac_sb3_defaults graph_upf1 graph_upf1_lr graph_upf1_lr_ln sac_sb3 rod_sac rod_graph rod_demo rod_turn}
+RUNS=${RUNS:-main graph_qp graph_qp_upf1 sac_sb3_defaults graph graph_upf1 graph_upf1_lr graph_upf1_lr_ln sac_sb3 rod_sac rod_graph rod_demo rod_turn}
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 mkdir -p "$OUT" "$LOGS"
@@ -70,7 +70,8 @@ launch)
             --stack 5 --device "$DEVICE" --backend local --jobs 1 --time-limit "$TIME_LIMIT" \
             --root "$ROOT/cart_stem_contact"
     fi
-    # graph with SAC internal agents, 1 gradient step per env step per agent; that with every agent's learning rate
+    chosen graph && cart_graph graph graph  # graph with SAC internal agents at the method's 1/6
+    # that at 1 gradient step per env step per agent; that with every agent's learning rate
     # at SB3's 3e-4 (solved on the CPU at 2x128); that with layer normalisation in the critics (one run of
     # graph_upf1_lr's stack diverged on an H100, 2026-12-22: docs/method.md#decision-14-critic-layer-normalisation)
     chosen graph_upf1 && cart_graph graph_upf1 graph-upf1

@@ -123,7 +123,7 @@ class CartStemContactEnv(EnvBase):
 
         self.sim = CartStemContactSim(num_envs, device=str(device), params=params)
         self._warp = WarpTorchBridge(self.sim, device)
-        self._generator = torch.Generator(device=device)
+        self._generator = torch.Generator()  # on the CPU on every device: one seed, one set of episodes
         self._x_goal = torch.zeros(num_envs, device=device)
         self._max_move = torch.ones(num_envs, device=device)
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)

@@ -146,7 +146,9 @@ def sample_reset(
     scene is sampled consistently; a pinned ``x_cart`` or ``x_goal`` replaces the final value.
 
     Args:
-        generator: The environment's own generator, on the device of the result.
+        generator: The environment's own generator. It may live on another device than the result (the env keeps it
+            on the CPU, so that a seed gives the same episodes on every device); the draws move to
+            ``lagged_goal_x``'s device.
         num_envs: Number of environments drawn.
 
     Keyword Args:
@@ -166,6 +168,7 @@ def sample_reset(
     if pins:
         _validate_pins(pins, num_envs)
     draws = torch.rand((5, num_envs), generator=generator, device=generator.device, dtype=torch.float32)
+    draws = draws.to(lagged_goal_x.device)
     x_left = _resolve_pin(pins, "x_left", -6.0 + 2.0 * draws[0])
     x_right = _resolve_pin(pins, "x_right", 6.0 - 2.0 * draws[1])
     lowest_start = x_left + START_MARGIN

@@ -25,6 +25,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from cgraph_trl.checkpoint import restore_generator
+
 from ..warp_torch import WarpTorchBridge, import_warp, warp_stream
 from .task import (
     ACTION_DIM,
@@ -133,7 +135,7 @@ class RodManipulatorEnv(EnvBase):
         with warp_stream(device):
             self.sim = RodManipulatorSim(num_envs, device=str(device), params=params, capture=capture)
         self._warp = WarpTorchBridge(self.sim, device)
-        self._generator = torch.Generator(device=device)
+        self._generator = torch.Generator()  # on the CPU on every device: one seed, one set of goals
         self._goal = torch.ones(num_envs, device=device)
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
         self._make_specs()
@@ -247,7 +249,7 @@ class RodManipulatorEnv(EnvBase):
 
     def _reset_masked(self, mask: torch.Tensor, goal: torch.Tensor | None) -> None:
         """Restore the settled state where ``mask`` is True, with a fresh goal; the other envs keep every bit."""
-        sampled = sample_goal(self._generator, self.num_envs)
+        sampled = sample_goal(self._generator, self.num_envs, device=self.device)
         if goal is not None:
             sampled = torch.where(torch.isnan(goal), sampled, goal)
         with self._warp.stream():
@@ -345,7 +347,7 @@ class RodManipulatorEnv(EnvBase):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Bring back a :meth:`state_dict` (the episodes in progress and the goal generator)."""
         self.restore_state(state["episodes"])
-        self._generator.set_state(state["generator"])
+        restore_generator(self._generator, state["generator"])  # a checkpoint from a CUDA generator: reseeded
 
     def render(self, env_index: int = 0, *, width: int = 480, height: int = 360) -> np.ndarray:
         """RGB picture of one environment (see :func:`~cgraph_envs.rod_manipulator.render.render_frame`).

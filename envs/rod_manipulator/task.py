@@ -141,8 +141,10 @@ def compute_success(bar_angle: torch.Tensor, goal: torch.Tensor) -> torch.Tensor
     return (goal - rounded).abs() < SUCCESS_TOLERANCE
 
 
-def sample_goal(generator: torch.Generator, num_envs: int) -> torch.Tensor:
-    """Integer goals in [1, 359] degrees, float32 [num_envs], drawn for every environment at once (so which
-    environments are reset never changes the stream)."""
+def sample_goal(generator: torch.Generator, num_envs: int, *, device: torch.device | str | None = None) -> torch.Tensor:
+    """Integer goals in [1, 359] degrees, float32 [num_envs] on ``device`` (default: the generator's), drawn for
+    every environment at once (so which environments are reset never changes the stream) on the generator's device
+    (so a CPU generator gives the same goals whatever device the env runs on)."""
     low, high = GOAL_RANGE
-    return torch.randint(low, high + 1, (num_envs,), generator=generator, device=generator.device).float()
+    goals = torch.randint(low, high + 1, (num_envs,), generator=generator, device=generator.device).float()
+    return goals if device is None else goals.to(device)

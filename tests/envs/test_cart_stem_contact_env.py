@@ -283,3 +283,16 @@ def test_cpu_and_cuda_agree():
             td = env.step(td)["next"].clone()
         observations.append(td["observation"].cpu())
     torch.testing.assert_close(observations[0], observations[1], atol=1e-3, rtol=0)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_seed_draws_the_same_episodes_on_cpu_and_cuda():
+    """The reset generator lives on the CPU whatever the env's device, so a seed fixes one set of scenes (fixed
+    evaluation episodes included): three rounds of resets agree between the devices to float32 rounding."""
+    rounds = []
+    for device in ("cpu", "cuda:0"):
+        env = CartStemContactEnv(64, device=device, seed=1_000_003)
+        rounds.append(torch.stack([torch.cat([out["observation"], out["max_move"]], dim=-1).cpu()
+                                   for out in (env.reset_tensors() for _ in range(3))]))
+    torch.testing.assert_close(rounds[0], rounds[1], atol=1e-5, rtol=0)

@@ -112,3 +112,11 @@ def test_specs_pass_torchrl_check_on_cuda():
     check_env_specs(env)
     out = env.rand_step(env.reset())
     assert all(value.device == env.device for value in out.values(True, True))
+
+
+def test_a_seed_draws_the_same_goals_on_cpu_and_cuda():
+    """The goal generator lives on the CPU whatever the env's device, so a seed fixes one set of goals (the fixed
+    evaluation episodes included) on both devices."""
+    goals = [torch.stack([env.reset_tensors()["goal"].cpu() for _ in range(3)])
+             for env in (RodManipulatorEnv(50, device=device, seed=1_000_003) for device in ("cpu", DEVICE))]
+    assert torch.equal(goals[0], goals[1])
