@@ -50,10 +50,11 @@ def check_choices(task: GraphTask, *, selector: str | None = None, internal: str
 
 
 def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
-             features: frozenset[str] | tuple[str, ...] = frozenset()) -> EnvBase:
+             features: frozenset[str] | tuple[str, ...] = frozenset(), blocks: int = 1) -> EnvBase:
     """One batched env of the task with the recipe's device and the task's options, and the env features the chosen
     agents read. Recipes make the training env with seed 10 x run seed (the reference's) and the evaluation env with
-    seed 0 (the trainer reseeds it before every evaluation).
+    seed 0 (the trainer reseeds it before every evaluation) and one block per stacked run, so that every run plays
+    the same fixed episodes (those of an unstacked run).
 
     Raises:
         ConfigError: A non-positive size, or an env option the task does not have or of the wrong type.
@@ -64,7 +65,8 @@ def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
         options = parse_env_options(task, env.options)
     except ValueError as error:
         raise ConfigError(str(error)) from None
-    return task.make_env(num_envs, device=env.device, seed=seed, features=frozenset(features), **options)
+    return task.make_env(num_envs, device=env.device, seed=seed, features=frozenset(features), blocks=blocks,
+                         **options)
 
 
 def make_warmup(task: GraphTask, warmup: str, env: EnvBase, *, rule_share: float = 1.0) -> dict[str, Any]:

@@ -45,15 +45,17 @@ __all__ = [
 class EnvFactory(Protocol):
     """Builds a task's batched TorchRL environment.
 
-    Called as ``make_env(num_envs, device=..., seed=..., features=..., **options)``: ``features`` are optional env
-    behaviours: outputs that the chosen agents read (:attr:`AgentOffer.env_features`, e.g. ``"linearisation"``) and
-    ``"reset_nonfinite"`` (a diverged environment is reset and flagged inside the step instead of raising, for long
-    data-collection runs); ``options`` are the fields of the task's :attr:`GraphTask.env_options` dataclass. An env
-    raises ValueError for a feature it does not offer.
+    Called as ``make_env(num_envs, device=..., seed=..., features=..., blocks=..., **options)``: ``features`` are
+    optional env behaviours: outputs that the chosen agents read (:attr:`AgentOffer.env_features`, e.g.
+    ``"linearisation"``) and ``"reset_nonfinite"`` (a diverged environment is reset and flagged inside the step
+    instead of raising, for long data-collection runs); ``blocks`` splits the batch into that many equal blocks that
+    draw the same episodes, block 0 those of an env of ``num_envs / blocks`` with the same seed (stacked runs evaluate
+    on one set of fixed episodes); ``options`` are the fields of the task's :attr:`GraphTask.env_options` dataclass.
+    An env raises ValueError for a feature it does not offer or a ``blocks`` that does not divide ``num_envs``.
     """
 
     def __call__(self, num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
-                 features: frozenset[str] = frozenset(), **options: Any) -> EnvBase: ...
+                 features: frozenset[str] = frozenset(), blocks: int = 1, **options: Any) -> EnvBase: ...
 
 
 class ExplorationPolicy(Protocol):

@@ -235,7 +235,7 @@ def main(config: Config) -> dict:
     runs = config.stack
     features = task.env_features(config.internal, config.external)
     env = make_env(task, config.env, config.env.num_envs * runs, seed=10 * config.seed, features=features)
-    eval_env = make_env(task, config.env, config.env.eval_episodes * runs, seed=0, features=features)
+    eval_env = make_env(task, config.env, config.env.eval_episodes * runs, seed=0, features=features, blocks=runs)
     sizes = env_sizes(env)
 
     # ---------------------------------------------------------------- modules, losses, buffers

@@ -122,7 +122,7 @@ def main(config: Config) -> dict:
     # ---------------------------------------------------------------- environments (sizes from their specs)
     runs = config.stack
     env = make_env(task, config.env, config.env.num_envs * runs, seed=10 * config.seed)
-    eval_env = make_env(task, config.env, config.env.eval_episodes * runs, seed=0)
+    eval_env = make_env(task, config.env, config.env.eval_episodes * runs, seed=0, blocks=runs)
     sizes = env_sizes(env)
 
     # ---------------------------------------------------------------- modules, losses, buffer

@@ -11,8 +11,9 @@ import torch
 from cgraph_envs import TASKS, make_task
 from tensordict import TensorDict
 
+from cgraph_trl.config import EnvConfig
 from cgraph_trl.errors import ConfigError
-from cgraph_trl.experiment import make_warmup
+from cgraph_trl.experiment import make_env, make_warmup
 from cgraph_trl.task import (
     AgentOffer,
     GraphTask,
@@ -114,6 +115,19 @@ def test_the_registry_and_env_sizes_from_specs():
         make_task("cgraph_envs.cart_stem_contact.graph_task:no_such_function")
     with pytest.raises(ValueError, match="offers the env features"):
         task.make_env(1, seed=0, features=frozenset({"teleport"}))
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_a_stacked_evaluation_env_plays_an_unstacked_runs_episodes_in_every_block(name):
+    """The recipes' evaluation env for 3 stacked runs (make_env with blocks=3) starts, in each block, the episodes of
+    the evaluation env of one run (same seed, reseeded as the trainer does), so stacked and single runs are evaluated
+    on the same fixed episodes."""
+    task = make_task(name)
+    single, stacked = (make_env(task, EnvConfig(), 2 * runs, seed=0, blocks=runs) for runs in (1, 3))
+    for env in (single, stacked):
+        env.set_seed(1_000_003)
+    expected, observed = single.reset()["observation"], stacked.reset()["observation"]
+    assert torch.equal(observed.view(3, 2, -1), expected.expand(3, 2, -1))
 
 
 def test_cart_stem_contact_task_selectors_agree_with_the_env_labels():

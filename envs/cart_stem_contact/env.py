@@ -74,6 +74,9 @@ class CartStemContactEnv(EnvBase):
         linearisation: Also output ``tip_sensitivity`` after every reset and step (for the QP internal agent).
         params: Simulator parameters (``CartStemContactParams``); the defaults are the paper's V2 scene.
         seed: Seed of the env's own generator; ``None`` draws one from the OS.
+        blocks: The batch is this many equal blocks of environments that draw the same scenes (obstacles, start,
+            goal) at every reset (block ``b`` is environments ``b * num_envs / blocks`` onward; block 0 draws what an
+            env of ``num_envs / blocks`` draws with the same seed): stacked runs evaluate on the same fixed episodes.
         on_nonfinite: "raise" (default): a step that leaves some simulation non-finite raises ``RuntimeError``
             naming the environments (reset them to go on). "reset": those environments are reset inside the step,
             returned with ``truncated`` and a ``nonfinite`` [num_envs, 1] flag, so no NaN ever reaches the output
@@ -99,9 +102,12 @@ class CartStemContactEnv(EnvBase):
         params: Any = None,
         seed: int | None = None,
         on_nonfinite: Literal["raise", "reset"] = "raise",
+        blocks: int = 1,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1 or num_envs % blocks:
+            raise ValueError(f"blocks must be a positive int dividing num_envs={num_envs}, got {blocks!r}")
         if reset_mode not in RESET_MODES:
             raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {reset_mode!r}")
         if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
@@ -117,6 +123,7 @@ class CartStemContactEnv(EnvBase):
         self.max_episode_steps = max_episode_steps
         self.linearisation = linearisation
         self.on_nonfinite = on_nonfinite
+        self.blocks = blocks
 
         import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import CartStemContactSim
@@ -238,7 +245,7 @@ class CartStemContactEnv(EnvBase):
     def _reset_masked(self, mask: torch.Tensor, pins: dict[str, torch.Tensor] | None) -> None:
         """Sample a scene for every env, apply it where ``mask`` is True; the other envs keep every bit."""
         sample = sample_reset(self._generator, self.num_envs, mode=self.reset_mode, lagged_goal_x=self._lagged_goal_x,
-                              pins=pins)
+                              pins=pins, blocks=self.blocks)
         if pins:
             crossed = mask & ~(sample.x_left < sample.x_right)
             if bool(crossed.any()):

@@ -44,7 +44,7 @@ class CartStemContactOptions:
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
-             features: frozenset[str] = frozenset(), reset_mode: str = "fixed"):
+             features: frozenset[str] = frozenset(), blocks: int = 1, reset_mode: str = "fixed"):
     """A batched ``CartStemContactEnv``. Features: ``"linearisation"`` adds the tip sensitivity (QP agent);
     ``"reset_nonfinite"`` resets a diverged environment inside the step instead of raising (long data runs)."""
     from .env import CartStemContactEnv
@@ -53,7 +53,7 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
     if unknown:
         raise ValueError(f"CartStemContact offers the env features 'linearisation' and 'reset_nonfinite', got "
                          f"{sorted(unknown)}")
-    return CartStemContactEnv(num_envs, device=device, seed=seed, reset_mode=reset_mode,
+    return CartStemContactEnv(num_envs, device=device, seed=seed, blocks=blocks, reset_mode=reset_mode,
                               linearisation="linearisation" in features,
                               on_nonfinite="reset" if "reset_nonfinite" in features else "raise")
 

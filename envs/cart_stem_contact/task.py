@@ -131,6 +131,7 @@ def sample_reset(
     mode: ResetMode,
     lagged_goal_x: torch.Tensor,
     pins: dict[str, torch.Tensor] | None = None,
+    blocks: int = 1,
 ) -> ResetSample:
     """Draw the SofaGym reset for every environment, honouring pinned values
     (docs/envs/cart_stem_contact.md#reset-distribution).
@@ -156,6 +157,8 @@ def sample_reset(
         lagged_goal_x: Goal drawn at each environment's previous reset [cm], shape [num_envs]; used only in
             "sofagym2022" mode.
         pins: Optional ``{name: tensor [num_envs] or scalar}`` for names in :data:`PIN_KEYS` [cm]; NaN = sample.
+        blocks: Draw for ``num_envs / blocks`` environments and repeat the draws this many times (equal blocks of
+            environments get the same scenes; block 0 gets the draw of ``num_envs / blocks`` environments).
 
     Returns:
         The draw for all ``num_envs`` environments (the caller applies its reset mask).
@@ -167,8 +170,8 @@ def sample_reset(
         raise ValueError(f"reset mode must be one of {RESET_MODES}, got {mode!r}")
     if pins:
         _validate_pins(pins, num_envs)
-    draws = torch.rand((5, num_envs), generator=generator, device=generator.device, dtype=torch.float32)
-    draws = draws.to(lagged_goal_x.device)
+    draws = torch.rand((5, num_envs // blocks), generator=generator, device=generator.device, dtype=torch.float32)
+    draws = draws.repeat(1, blocks).to(lagged_goal_x.device)
     x_left = _resolve_pin(pins, "x_left", -6.0 + 2.0 * draws[0])
     x_right = _resolve_pin(pins, "x_right", 6.0 - 2.0 * draws[1])
     lowest_start = x_left + START_MARGIN

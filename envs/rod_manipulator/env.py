@@ -75,6 +75,9 @@ class RodManipulatorEnv(EnvBase):
         max_episode_steps: Actions per episode before ``truncated``.
         params: Simulator parameters (``RodManipulatorParams``); the defaults are the reference scene.
         seed: Seed of the env's own generator; ``None`` draws one from the OS.
+        blocks: The batch is this many equal blocks of environments that draw the same goals at every reset
+            (block ``b`` is environments ``b * num_envs / blocks`` onward; block 0 draws what an env of
+            ``num_envs / blocks`` draws with the same seed): stacked runs evaluate on the same fixed episodes.
         on_diverged: "reset" (default): an environment whose simulation diverges (non-finite or runaway state) is
             reset inside the step and returned, reset, with ``truncated`` and ``diverged`` set, so no NaN reaches the
             outputs (this draws goals every step, so its random stream differs from "raise"); "raise": the step raises
@@ -110,9 +113,12 @@ class RodManipulatorEnv(EnvBase):
         distance_term: bool = True,
         clip_angle_reward: bool = False,
         start: Literal["rest", "grasped"] = "rest",
+        blocks: int = 1,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1 or num_envs % blocks:
+            raise ValueError(f"blocks must be a positive int dividing num_envs={num_envs}, got {blocks!r}")
         if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
         if on_diverged not in DIVERGED_POLICIES:
@@ -128,6 +134,7 @@ class RodManipulatorEnv(EnvBase):
         self.on_diverged = on_diverged
         self.distance_term = bool(distance_term)
         self.clip_angle_reward = bool(clip_angle_reward)
+        self.blocks = blocks
 
         import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import RodManipulatorSim
@@ -249,7 +256,7 @@ class RodManipulatorEnv(EnvBase):
 
     def _reset_masked(self, mask: torch.Tensor, goal: torch.Tensor | None) -> None:
         """Restore the settled state where ``mask`` is True, with a fresh goal; the other envs keep every bit."""
-        sampled = sample_goal(self._generator, self.num_envs, device=self.device)
+        sampled = sample_goal(self._generator, self.num_envs, device=self.device, blocks=self.blocks)
         if goal is not None:
             sampled = torch.where(torch.isnan(goal), sampled, goal)
         with self._warp.stream():

@@ -61,7 +61,7 @@ class RodManipulatorOptions:
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
-             features: frozenset[str] = frozenset(), reference_floor_grouping: bool = False,
+             features: frozenset[str] = frozenset(), blocks: int = 1, reference_floor_grouping: bool = False,
              distance_term: bool = True, clip_angle_reward: bool = False,
              start: Literal["rest", "grasped"] = "rest"):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
@@ -73,7 +73,7 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
     if unknown:
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
     params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping)
-    return RodManipulatorEnv(num_envs, device=device, seed=seed, params=params, on_diverged="reset",
+    return RodManipulatorEnv(num_envs, device=device, seed=seed, blocks=blocks, params=params, on_diverged="reset",
                              distance_term=distance_term, clip_angle_reward=clip_angle_reward, start=start)
 
 

@@ -141,10 +141,13 @@ def compute_success(bar_angle: torch.Tensor, goal: torch.Tensor) -> torch.Tensor
     return (goal - rounded).abs() < SUCCESS_TOLERANCE
 
 
-def sample_goal(generator: torch.Generator, num_envs: int, *, device: torch.device | str | None = None) -> torch.Tensor:
+def sample_goal(generator: torch.Generator, num_envs: int, *, device: torch.device | str | None = None,
+                blocks: int = 1) -> torch.Tensor:
     """Integer goals in [1, 359] degrees, float32 [num_envs] on ``device`` (default: the generator's), drawn for
     every environment at once (so which environments are reset never changes the stream) on the generator's device
-    (so a CPU generator gives the same goals whatever device the env runs on)."""
+    (so a CPU generator gives the same goals whatever device the env runs on). With ``blocks`` > 1 the draw for
+    ``num_envs / blocks`` environments is repeated: equal blocks of environments get the same goals."""
     low, high = GOAL_RANGE
-    goals = torch.randint(low, high + 1, (num_envs,), generator=generator, device=generator.device).float()
+    goals = torch.randint(low, high + 1, (num_envs // blocks,), generator=generator, device=generator.device)
+    goals = goals.float().repeat(blocks)
     return goals if device is None else goals.to(device)

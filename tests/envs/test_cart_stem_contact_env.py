@@ -68,6 +68,18 @@ def test_same_seed_same_episode_bit_for_bit():
     assert not torch.equal(other, rollouts[0][0]["observation"])
 
 
+def test_blocks_draw_the_same_scenes_as_an_env_of_one_block():
+    """With blocks=3 every block of the batch draws, reset after reset, the scenes of a 4-env env with the same seed
+    (what a stacked run's evaluation relies on); a blocks that does not divide num_envs is refused by name."""
+    single, blocked = CartStemContactEnv(4, seed=5), CartStemContactEnv(12, seed=5, blocks=3)
+    for _ in range(3):
+        expected, out = single.reset_tensors(), blocked.reset_tensors()
+        for key in ("observation", "max_move"):
+            assert torch.equal(out[key].view(3, 4, -1), expected[key].expand(3, 4, -1)), key
+    with pytest.raises(ValueError, match="blocks must be a positive int dividing num_envs=12"):
+        CartStemContactEnv(12, blocks=5)
+
+
 def test_reward_termination_truncation_follow_their_formulas():
     """Reward, success, terminated and truncated match the task formulas at every step; truncation after 30."""
     env = CartStemContactEnv(8, seed=3)

@@ -79,6 +79,19 @@ def test_goals_are_seeded_and_can_be_pinned(env):
         env.reset_tensors(goal=torch.tensor([0.0, 10.0, 20.0]))
 
 
+def test_blocks_draw_the_goals_of_an_env_of_one_block(env):
+    """With blocks=2 both halves of a 6-env batch draw, reset after reset, the goals of the 3-env env with the same
+    seed; a blocks that does not divide num_envs is refused by name."""
+    blocked = RodManipulatorEnv(2 * NUM_ENVS, blocks=2)
+    env.set_seed(11)
+    blocked.set_seed(11)
+    for _ in range(3):
+        expected, goals = env.reset_tensors()["goal"], blocked.reset_tensors()["goal"]
+        assert torch.equal(goals.view(2, NUM_ENVS), expected.view(1, NUM_ENVS).expand(2, NUM_ENVS))
+    with pytest.raises(ValueError, match="blocks must be a positive int dividing num_envs=6"):
+        RodManipulatorEnv(6, blocks=4)
+
+
 def test_nan_action_raises_and_changes_nothing(env):
     """A NaN or infinite action raises ValueError naming the environment, before any state changes."""
     env.reset()
