@@ -10,6 +10,10 @@
 #   bash recipes/gpu_comparison.sh tests    # python -m pytest -m gpu, beside the runs
 #   bash recipes/gpu_comparison.sh wait     # until every run `launch` started has stopped (or WAIT seconds passed)
 #   bash recipes/gpu_comparison.sh collect  # $OUT/gpu_runs.tar.gz (no checkpoints) and the logs
+#   bash recipes/gpu_comparison.sh pack     # the checkpoints as $OUT/checkpoints.tgz.part-NN, 15 MiB each
+#   bash recipes/gpu_comparison.sh unpack DIR   # on a fresh machine: DIR's collect archive and pack parts into
+#                                               # runs/gpu, so that `launch` resumes where the last lease stopped
+#                                               # (DIR absolute or relative to the repository root)
 #
 # Knobs (environment): OUT (where results go, default runs/gpu/out), TIME_LIMIT (seconds each run may train, default
 # 1100), DEVICE (default cuda:0), WAIT (seconds `wait` waits at most, default 600), RUNS (the groups `launch` starts,
@@ -33,7 +37,7 @@ start() {  # start NAME COMMAND...: a run in its own session, single-threaded, l
     echo "started $name (pid $!)"
 }
 
-case ${1:?phase: bench, launch, tests, wait or collect} in
+case ${1:?phase: bench, launch, tests, wait, collect, pack or unpack} in
 bench)
     bench() {
         # shellcheck disable=SC2086  # WORLDS is a list of numbers
@@ -114,6 +118,16 @@ wait)
 collect)
     tar -czf "$OUT/gpu_runs.tar.gz" --exclude=checkpoint.pt --exclude=out "$ROOT" || [ $? -eq 1 ]  # 1: a file grew
     ls -la "$OUT"
+    ;;
+pack)  # files come back from the device machine up to 16 MiB each: the checkpoints (replay buffers included), split
+    find "$ROOT" -name checkpoint.pt -print0 | tar -czf - --null -T - | split -b 15M -d - "$OUT/checkpoints.tgz.part-"
+    ls -la "$OUT"
+    ;;
+unpack)
+    from=${2:?unpack needs the folder that holds gpu_runs.tar.gz and the checkpoints.tgz.part-NN files}
+    tar -xzf "$from/gpu_runs.tar.gz"
+    cat "$from"/checkpoints.tgz.part-* | tar -xzf -
+    find "$ROOT" -name checkpoint.pt | wc -l | xargs echo "checkpoints unpacked:"
     ;;
 *)
     echo "unknown phase $1" >&2; exit 2
