@@ -86,7 +86,9 @@ class CartStemContactEnv(EnvBase):
         ValueError: A bad argument (non-positive sizes, unknown mode or policy).
 
     Host syncs: a step reads one flag to reject NaN/inf actions (the contract's ``ValueError``) and, with
-    ``on_nonfinite="raise"``, one flag for the divergence check; nothing else leaves the device.
+    ``on_nonfinite="raise"``, one flag for the divergence check; nothing else leaves the device. On CUDA every
+    reset (every step with ``on_nonfinite="reset"``) copies its draws from the CPU generator to the device, a
+    blocking copy (its cost is not measured).
     """
 
     batch_locked = True

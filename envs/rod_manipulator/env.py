@@ -95,7 +95,9 @@ class RodManipulatorEnv(EnvBase):
         ValueError: A bad argument (non-positive sizes, unknown policy).
 
     Host syncs: a step reads one flag to reject NaN/inf actions (the contract's ``ValueError``) and, with
-    ``on_diverged="raise"``, one flag for the divergence check; nothing else leaves the device.
+    ``on_diverged="raise"``, one flag for the divergence check; nothing else leaves the device. On CUDA every
+    reset (every step with ``on_diverged="reset"``, the default) copies its goals from the CPU generator to the
+    device, a blocking copy (its cost is not measured).
     """
 
     batch_locked = True
