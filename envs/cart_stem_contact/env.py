@@ -196,10 +196,12 @@ class CartStemContactEnv(EnvBase):
     def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         """Advance every environment by one action and return the outputs, without a TensorDict.
 
-        This is what :meth:`step` does. A NaN/inf action raises before anything changes.
+        This is what :meth:`step` does. A NaN/inf action raises before anything changes. The action is cast to
+        float32 (the simulator's dtype: a float64 or integer action steps as its float32 rounding) and moved to the
+        env's device, as RodManipulator does.
 
         Args:
-            action: Actions in [-1, 1] (clipped), shape [num_envs, 1].
+            action: Actions in [-1, 1] (clipped), shape [num_envs, 1], any real dtype, on any device.
 
         Returns:
             The output entries, including ``reward`` and the done flags.
@@ -212,7 +214,7 @@ class CartStemContactEnv(EnvBase):
         if tuple(action.shape) not in ((self.num_envs, 1), (self.num_envs,)):
             raise ValueError(f"'action' must have shape [{self.num_envs}, 1] (num_envs, cart target), got "
                              f"{list(action.shape)}")
-        action = action.to(self.device)
+        action = action.to(self.device, torch.float32)
         command = action_to_command(action, self._max_move)
         with self._warp.stream():
             self.sim.step(self._warp.to_warp(command, "base_x"))

@@ -186,6 +186,26 @@ def test_out_of_range_actions_are_clipped():
     assert torch.equal(results[0], results[1])
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.int64])
+def test_an_action_of_another_dtype_steps_as_its_float32_cast(dtype):
+    """The TorchRL face casts the action to float32 (the simulator's dtype), as RodManipulator does: a float64,
+    float16 or integer action gives bit for bit the transition of the same values cast to float32 (the same
+    computation after the cast), where a float64 tensor once reached Warp and raised its RuntimeError."""
+    values = torch.tensor([[0.1], [-0.7], [1.0]], dtype=torch.float64)
+    action = values.round() if dtype == torch.int64 else values  # integers: -1, 0 or 1
+    results = []
+    for given in (action.to(dtype), action.to(dtype).to(torch.float32)):
+        env = CartStemContactEnv(3, seed=5)
+        td = env.reset()
+        td["action"] = given
+        outputs = env.step(td)["next"]
+        results.append((outputs["observation"], outputs["reward"]))
+    assert results[0][0].dtype == torch.float32
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+    moved = results[1][0][:, 0] - CartStemContactEnv(3, seed=5).reset()["observation"][:, 0]
+    assert bool((moved.abs() > 0).any())  # the actions moved the cart: the comparison is not of two still states
+
+
 def test_pinned_reset_options():
     """Pinned x_left, x_right, x_cart, x_goal are used; NaN samples; crossed obstacles raise."""
     env = CartStemContactEnv(2, seed=0)
@@ -278,6 +298,23 @@ def test_render_frame_paints_known_colours_at_known_places():
     assert pixel(0.0, 20.0).tolist() == [31, 119, 180]  # beam
     assert pixel(-6.0, 12.0).tolist() == [150, 160, 175]  # left diamond centre
     assert pixel(11.0, 5.0).tolist() == [250, 250, 247]  # background (off the 5 cm grid lines)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_an_action_on_another_device_is_moved_to_the_envs():
+    """An action on the CPU for a CUDA env, or on CUDA for a CPU env, is moved to the env's device (documented in
+    step_tensors): the transition equals the one of the action given on the env's own device."""
+    action = torch.tensor([[0.4], [-0.6]])
+    for env_device, other in (("cpu", "cuda:0"), ("cuda:0", "cpu")):
+        results = []
+        for given in (action.to(other), action.to(env_device)):
+            env = CartStemContactEnv(2, device=env_device, seed=3)
+            td = env.reset()
+            td["action"] = given
+            results.append(env.step(td)["next", "observation"])
+        assert results[0].device == env.device
+        assert torch.equal(results[0], results[1]), env_device
 
 
 @pytest.mark.gpu

@@ -112,6 +112,19 @@ def test_wrongly_shaped_action_names_the_expected_shape(env):
         env.step_tensors(torch.zeros(NUM_ENVS, 4))
 
 
+def test_an_action_of_another_dtype_steps_as_its_float32_cast(env):
+    """A float64 action is cast to float32 (check_action), as CartStemContact does: it drives the simulator bit for
+    bit as the same values cast to float32 (the same computation after the cast)."""
+    env.reset()
+    start = env.save_state()
+    action = torch.rand(NUM_ENVS, 9, generator=torch.Generator().manual_seed(4), dtype=torch.float64) * 2 - 1
+    wide = env.step_tensors(action)
+    env.restore_state(start)
+    narrow = env.step_tensors(action.to(torch.float32))
+    assert wide["observation"].dtype == torch.float32
+    assert torch.equal(wide["observation"], narrow["observation"]) and torch.equal(wide["reward"], narrow["reward"])
+
+
 def test_out_of_range_actions_are_clipped(env):
     """An action of 3 drives the simulator exactly as an action of 1."""
     env.reset()
