@@ -48,14 +48,25 @@ def test_init_matches_nn_linear_distribution():
 
 
 def test_gather_stacks_picks_each_samples_stack():
-    """gather_stacks(values, index)[s] = values[index[s], s], for flat and 2-D sample shapes."""
+    """gather_stacks(values, index)[s] = values[index[s], s], checked against a per-sample loop for flat and 2-D sample
+    shapes, with and without feature dims; the values encode (stack, sample, feature) as 100 k + 10 a + b + f / 10,
+    so a pick of the wrong stack, sample or feature shows as a wrong number."""
     values = torch.randn(3, 5, 2)
     index = torch.tensor([2, 0, 1, 1, 0])
     expected = torch.stack([values[index[s], s] for s in range(5)])
     assert torch.equal(gather_stacks(values, index), expected)
-    values = torch.randn(3, 2, 4)
+    stacks, rows, cols, features = 3, 2, 4, 3
+    code = (100.0 * torch.arange(stacks).view(-1, 1, 1, 1) + 10.0 * torch.arange(rows).view(1, -1, 1, 1)
+            + torch.arange(cols).view(1, 1, -1, 1) + 0.1 * torch.arange(features).view(1, 1, 1, -1))
     index = torch.tensor([[0, 2, 1, 2], [1, 1, 0, 0]])
-    assert torch.equal(gather_stacks(values, index), values.gather(0, index[None])[0])
+    for values in (code, code[..., 0]):  # [K, 2, 4, 3] and [K, 2, 4]
+        picked = gather_stacks(values, index)
+        assert picked.shape == values.shape[1:]
+        for a in range(rows):
+            for b in range(cols):
+                assert torch.equal(picked[a, b], values[index[a, b], a, b]), (a, b)
+    picked = gather_stacks(code, index)
+    torch.testing.assert_close(picked, 100.0 * index[..., None] + code[0], atol=1e-4, rtol=0)
 
 
 def test_bad_input_shapes_raise():
