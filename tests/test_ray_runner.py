@@ -18,11 +18,12 @@ import time
 from pathlib import Path
 
 import pytest
+import ray  # a hard import: a broken Ray install (the README's brings Ray) fails here, it is not skipped
 from recipe_loader import load_recipe
 
 from cgraph_trl import runner
 
-ray = pytest.importorskip("ray")
+pytestmark = pytest.mark.slow  # a Ray instance and recipe processes: minutes
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"frames": ["sac=2400"], "eval_episodes": 10, "checkpoint_interval": 600, "num_cells": 16, "depth": 1}
@@ -193,23 +194,32 @@ def test_a_run_killed_at_every_attempt_is_lost_after_its_retries(ray_instance, t
 
 
 def test_a_signal_to_the_runner_cancels_its_ray_tasks_and_they_stop_with_their_checkpoints(ray_instance, tmp_path):
-    """SIGINT to the driver once a tiny SAC run on Ray has checkpointed: the task reads the stop request in the run
-    folder and stops the recipe (one SIGINT: checkpoint written, exit -2), run_all raises TrainingStopped naming the
-    signal; the next call (the old request ignored) resumes the run and finishes it with the uninterrupted run's
-    evaluations."""
-    from cgraph_trl.errors import TrainingStopped
-
+    """SIGINT to a runner (`compare.py run`, its own process, on this module's Ray instance) once its tiny SAC run
+    has checkpointed: the task reads the stop request in the run folder and stops the recipe (one SIGINT: checkpoint
+    written, exit -2), the runner prints `stopped: signal 2 to the runner: 1 of 1 runs stopped` and dies by SIGINT;
+    the next call (the old request ignored) resumes the run and finishes it with the uninterrupted run's evaluations.
+    The signal goes to the runner's process, never to pytest's: however late it comes, it cannot stop the session."""
     compare = load_recipe("compare.py", "compare_recipe")
-    config = compare.Run(methods=["sac"], seeds=[0], root=str(tmp_path / "runs"), **TINY)
+    root = tmp_path / "runs"
+    config = compare.Run(methods=["sac"], seeds=[0], root=str(root), **TINY)
     (spec,) = compare.make_specs(config)
-    signaller = threading.Thread(target=lambda: (_wait_for(
-        lambda: runner.latest_run(spec.folder, "train_sac", checkpointed=True), 300, "the first checkpoint"),
-        os.kill(os.getpid(), signal.SIGINT)))
-    signaller.start()
-    with pytest.raises(TrainingStopped, match="signal 2 to the runner: 1 of 1 runs stopped") as stop:
-        runner.run_all([spec], backend="ray", report=lambda line: None)
-    signaller.join()
-    assert stop.value.signum == signal.SIGINT
+    frames = TINY["frames"][0]
+    command = [sys.executable, str(REPO / "recipes" / "compare.py"), "run", "--methods", "sac", "--seeds", "0",
+               "--root", str(root), "--frames", frames, "--eval-episodes", str(TINY["eval_episodes"]),
+               "--checkpoint-interval", str(TINY["checkpoint_interval"]), "--num-cells", str(TINY["num_cells"]),
+               "--depth", str(TINY["depth"]), "--address", ray_instance.address_info["address"]]
+    driver = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: driver.poll() is not None or runner.latest_run(spec.folder, "train_sac", checkpointed=True),
+                  300, "the first checkpoint")
+        assert driver.poll() is None, driver.communicate()[1][-3000:]  # the runner still runs: the signal is on time
+        driver.send_signal(signal.SIGINT)
+        stdout, stderr = driver.communicate(timeout=300)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == -signal.SIGINT, stdout[-2000:] + stderr[-3000:]
+    assert "stopped: signal 2 to the runner: 1 of 1 runs stopped" in stderr, stderr[-3000:]
     (attempt,) = runner.read_attempts(spec.folder)["attempts"]
     assert attempt["status"] == "stopped" and attempt["returncode"] == -signal.SIGINT, attempt
     log = (Path(spec.folder) / "log.txt").read_text()
