@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal, TypeVar
 
-from cgraph_trl.agents import SACSettings
+from cgraph_trl.agents import EvaluatorSettings, SACSettings
 from cgraph_trl.errors import CheckpointError, ConfigError, TrainingStopped
 from cgraph_trl.trainer import TrainerConfig
 
@@ -28,6 +28,7 @@ __all__ = [
     "NetworkConfig",
     "OptimConfig",
     "RECIPE_DEFAULTS",
+    "evaluator_settings",
     "fill_defaults",
     "make_schedule",
     "run_cli",
@@ -182,6 +183,13 @@ def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfi
                        batch_size=buffer.batch_size, critic_layer_norm=network.critic_layer_norm,
                        observation_scale=tuple(observation_scale) if observation_scale is not None
                        and network.scale_observation else None)
+
+
+def evaluator_settings(policy: Literal["reference", "categorical"], optim: OptimConfig) -> EvaluatorSettings:
+    """The Evaluator kind's policy (the graph recipe's ``--evaluator``) and its loss options from the optimiser
+    group."""
+    return EvaluatorSettings(policy, optim.evaluator_entropy_fraction, optim.evaluator_backup_entropy,
+                             optim.evaluator_target_twins, optim.evaluator_critic_loss, optim.evaluator_huber_delta)
 
 
 def make_schedule(collector: CollectorConfig, logger: LoggerConfig, optim: OptimConfig) -> TrainerConfig:

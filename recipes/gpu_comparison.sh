@@ -41,7 +41,7 @@ case ${1:?phase: bench, launch, tests, wait, collect, pack or unpack} in
 bench)
     bench() {
         # shellcheck disable=SC2086  # WORLDS is a list of numbers
-        python recipes/bench_rod_manipulator.py --device "$DEVICE" --worlds ${WORLDS:-64 1024 4096 16384} "$@" \
+        python recipes/bench/bench_rod_manipulator.py --device "$DEVICE" --worlds ${WORLDS:-64 1024 4096 16384} "$@" \
             --output "$OUT/rod_manipulator_gpu.json" 2>&1 | tee -a "$OUT/rod_manipulator_gpu.txt"
     }
     bench || { echo "the CUDA-graph run failed: again with --no-capture"; bench --no-capture; }

@@ -29,23 +29,22 @@ from typing import Literal
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from compare import (  # noqa: E402 (the comparison recipe beside this one)
+from cgraph_trl.config import run_subcommand_cli
+from cgraph_trl.errors import ConfigError
+from cgraph_trl.experiment import load_task
+from cgraph_trl.experiments.methods import (
     METHODS,
-    REPO,
     THRESHOLD,
     WINDOW,
     MethodName,
     check_methods,
     default_frames,
-    load_task,
     method_args,
     steps_to_reach,
 )
+from cgraph_trl.runner import RunSpec, StopRule, latest_run, read_attempts, read_evaluations, run_all
 
-from cgraph_trl.config import run_subcommand_cli  # noqa: E402
-from cgraph_trl.errors import ConfigError  # noqa: E402
-from cgraph_trl.runner import RunSpec, StopRule, latest_run, read_attempts, read_evaluations, run_all  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 SWEEP_FILE = "sweep.json"
 

@@ -29,7 +29,7 @@ from typing import Literal
 import torch
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from cgraph_trl.agents import EvaluatorSettings, make_sac_agent_kind
+from cgraph_trl.agents import make_sac_agent_kind
 from cgraph_trl.config import (
     BufferConfig,
     CollectorConfig,
@@ -38,6 +38,7 @@ from cgraph_trl.config import (
     LoggerConfig,
     NetworkConfig,
     OptimConfig,
+    evaluator_settings,
     fill_defaults,
     make_schedule,
     run_cli,
@@ -155,13 +156,6 @@ def resolve(config: Config, task: GraphTask) -> Config:
     return config
 
 
-def evaluator_settings(config: Config) -> EvaluatorSettings:
-    """The Evaluator kind's policy and loss options from the config (also how inspect_critics.py rebuilds them)."""
-    return EvaluatorSettings(config.evaluator, config.optim.evaluator_entropy_fraction,
-                             config.optim.evaluator_backup_entropy, config.optim.evaluator_target_twins,
-                             config.optim.evaluator_critic_loss, config.optim.evaluator_huber_delta)
-
-
 def make_selector(config: Config, task: GraphTask, graph: ConfigurationGraph, env, obs_dim: int,
                   report: dict) -> torch.nn.Module:
     """The Selector; the learned one is trained here on labelled states of the task's exploration policy."""
@@ -255,7 +249,7 @@ def main(config: Config) -> dict:
             critic_lr=config.optim.evaluator_critic_lr or settings.critic_lr) if name == "evaluator" else settings
         kinds[name], policies[name] = make_sac_agent_kind(
             name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
-            evaluator=evaluator_settings(config), device=device)
+            evaluator=evaluator_settings(config.evaluator, config.optim), device=device)
     internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,

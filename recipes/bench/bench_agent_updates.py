@@ -9,14 +9,13 @@ The random batches have a realistic ``--boundary-fraction`` of next nodes that d
 On a CPU shared with another job, ``--threads 1`` avoids the stalls of two threads waiting for a busy core.
 
 Run:
-    python recipes/bench_agent_updates.py --device cpu --iterations 20
-    python recipes/bench_agent_updates.py --device cpu --iterations 20 --bootstrap dense  # the capturable path
-    python recipes/bench_agent_updates.py --device cuda:0 --iterations 200  # adds the CUDA-graph replay
+    python recipes/bench/bench_agent_updates.py --device cpu --iterations 20
+    python recipes/bench/bench_agent_updates.py --device cpu --iterations 20 --bootstrap dense  # the capturable path
+    python recipes/bench/bench_agent_updates.py --device cuda:0 --iterations 200  # adds the CUDA-graph replay
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -29,6 +28,7 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from cgraph_trl.experiments.bench import random_batch, seconds_per_call
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.evaluator import StackedEvaluatorActor, StackedEvaluatorCritic
 from cgraph_trl.modules.sac import StackedTanhGaussianActor, StackedTwinQ
@@ -37,6 +37,7 @@ from cgraph_trl.objectives.sac import BOOTSTRAP_PATHS, StackedSACLoss, StackedSA
 
 CART_STEM_CONTACT = [[0, 1], [0, 1, 2], [1, 2]]
 OBS_DIM, ACTION_DIM = 8, 1
+"""CartStemContact's observation and action sizes."""
 
 
 @dataclass
@@ -63,31 +64,6 @@ class Config:
     """torch intra-op threads (0 keeps torch's default)."""
     seed: int = 0
     """Torch seed."""
-
-
-def random_next_node(num_stacks: int, batch: int, boundary_fraction: float) -> torch.Tensor:
-    """Next nodes [K, B]: the own node, except a boundary_fraction of samples moved to a uniform other node."""
-    own = torch.arange(num_stacks)[:, None].expand(num_stacks, batch)
-    moved = torch.rand(num_stacks, batch) < boundary_fraction
-    other = (own + torch.randint(1, max(num_stacks, 2), (num_stacks, batch))) % num_stacks
-    return torch.where(moved, other, own)
-
-
-def random_batch(
-    num_stacks: int, batch: int, obs_dim: int, action: torch.Tensor, device: str, boundary_fraction: float
-) -> TensorDict:
-    """A stacked batch [K, B] of random transitions, a boundary_fraction of them crossing to another node."""
-    return TensorDict(
-        {
-            "observation": torch.randn(num_stacks, batch, obs_dim),
-            "action": action,
-            "reward": torch.randn(num_stacks, batch, 1),
-            ("next", "observation"): torch.randn(num_stacks, batch, obs_dim),
-            ("next", "done"): torch.rand(num_stacks, batch, 1) < 0.05,
-            ("next", "node"): random_next_node(num_stacks, batch, boundary_fraction),
-        },
-        [num_stacks, batch],
-    ).to(device)
 
 
 def stacked_round(cfg: Config, *, cuda_graph: bool = False) -> tuple[Callable[[], None], list[str]]:
@@ -157,19 +133,6 @@ def torchrl_step(cfg: Config) -> Callable[[], None]:
         target_updater.step()
 
     return run
-
-
-def seconds_per_call(fn: Callable[[], None], iterations: int, warmup: int, device: str) -> float:
-    """Mean wall-clock seconds of fn (device synchronised around the timed loop)."""
-    synchronize = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    for _ in range(warmup):
-        fn()
-    synchronize()
-    start = time.perf_counter()
-    for _ in range(iterations):
-        fn()
-    synchronize()
-    return (time.perf_counter() - start) / iterations
 
 
 def main(cfg: Config) -> None:

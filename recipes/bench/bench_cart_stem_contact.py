@@ -6,9 +6,9 @@ ratios to it, so the figures say what the wrappers cost on the same machine in t
 before timing, and GPU work is synchronised (torch and Warp) at both ends of every timed block.
 
 Run:
-    python recipes/bench_cart_stem_contact.py                                   # CPU, 1 .. 4096 envs
-    python recipes/bench_cart_stem_contact.py --device cuda:0 --max-envs 262144
-    python recipes/bench_cart_stem_contact.py --max-envs 4 --steps 3 --gym-steps 3   # smoke test
+    python recipes/bench/bench_cart_stem_contact.py                                   # CPU, 1 .. 4096 envs
+    python recipes/bench/bench_cart_stem_contact.py --device cuda:0 --max-envs 262144
+    python recipes/bench/bench_cart_stem_contact.py --max-envs 4 --steps 3 --gym-steps 3   # smoke test
 
 Prints a markdown table and writes ``bench.json`` (config, machine, results) to
 ``runs/bench_cart_stem_contact/<timestamp>/`` (or ``--output``).

@@ -6,7 +6,7 @@ the graph recipe's learned ones (stacked SAC actors, Evaluators) with the chosen
 CartStemContactEnv reset, so the environments sit in different nodes.
 
 Run:
-    python recipes/bench_controller.py --num-envs 1 8 64 1024 --num-cells 512 --depth 3
+    python recipes/bench/bench_controller.py --num-envs 1 8 64 1024 --num-cells 512 --depth 3
 """
 
 from __future__ import annotations

@@ -9,10 +9,10 @@ meaningful on a shared machine. A separate, synchronised pass splits one env ste
 collision detection, our kernels (drivers, measurements) and the torch glue around them.
 
 Run:
-    python recipes/bench_rod_manipulator.py                                        # CPU, 1 16 64 256 worlds
-    taskset -c 0 env OMP_NUM_THREADS=1 python recipes/bench_rod_manipulator.py --worlds 64
-    python recipes/bench_rod_manipulator.py --device cuda:0 --worlds 64 1024 4096 16384
-    python recipes/bench_rod_manipulator.py --worlds 2 --steps 2 --warmup 1 --profile-steps 1   # smoke test
+    python recipes/bench/bench_rod_manipulator.py                                        # CPU, 1 16 64 256 worlds
+    taskset -c 0 env OMP_NUM_THREADS=1 python recipes/bench/bench_rod_manipulator.py --worlds 64
+    python recipes/bench/bench_rod_manipulator.py --device cuda:0 --worlds 64 1024 4096 16384
+    python recipes/bench/bench_rod_manipulator.py --worlds 2 --steps 2 --warmup 1 --profile-steps 1   # smoke test
 
 Prints a markdown table and writes ``bench.json`` (config, machine, results) to
 ``runs/bench_rod_manipulator/<timestamp>/`` (or ``--output``).

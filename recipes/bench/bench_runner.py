@@ -8,7 +8,7 @@ Two measurements, both backends alternating, ``--repeats`` times:
   cost of each backend; for Ray also split into ``ray.init``, the 4 runs, and ``ray.shutdown``.
 
 Run:
-    python recipes/bench_runner.py --output docs/bench/runner_overhead.json
+    python recipes/bench/bench_runner.py --output docs/bench/runner_overhead.json
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import tyro
 
 from cgraph_trl.runner import RunSpec, read_attempts, run_all
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @dataclasses.dataclass

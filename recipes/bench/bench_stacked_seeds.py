@@ -7,8 +7,8 @@ baseline's graph having no edges), eager and, on CUDA, as a captured CUDA graph;
 path in the same run.
 
 Run:
-    python recipes/bench_stacked_seeds.py --device cpu --threads 1
-    python recipes/bench_stacked_seeds.py --device cuda:0
+    python recipes/bench/bench_stacked_seeds.py --device cpu --threads 1
+    python recipes/bench/bench_stacked_seeds.py --device cuda:0
 """
 
 from __future__ import annotations
@@ -18,11 +18,14 @@ from dataclasses import dataclass, field
 
 import torch
 import tyro
-from bench_agent_updates import ACTION_DIM, OBS_DIM, random_batch, seconds_per_call
 
+from cgraph_trl.experiments.bench import random_batch, seconds_per_call
 from cgraph_trl.modules.sac import StackedTanhGaussianActor, StackedTwinQ
 from cgraph_trl.objectives.capture import CudaGraphUpdater
 from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
+
+OBS_DIM, ACTION_DIM = 8, 1
+"""CartStemContact's observation and action sizes."""
 
 
 @dataclass

@@ -1,4 +1,6 @@
-"""The RodManipulator physics checks with their measured values (the tests assert them; this prints them).
+"""Backs docs/envs/rod_manipulator.md, "Checks" and "Solver settings".
+
+The RodManipulator physics checks with their measured values (the tests assert them; this prints them).
 
 Runs the scenes of ``tests/envs/test_rod_manipulator_physics.py`` on the CPU and prints each measured quantity beside
 its target: the rest state, the imposed frames, free bending against constant curvature, the squeeze grasp, turning
@@ -7,8 +9,8 @@ collision groups, CPU determinism, and (``--calibration``) the finger's complian
 adds random-action statistics (diverged worlds, deepest contact violations) over many worlds.
 
 Run:
-    python recipes/check_rod_manipulator.py
-    python recipes/check_rod_manipulator.py --calibration --stress-worlds 32 --stress-steps 90
+    python recipes/studies/check_rod_manipulator.py
+    python recipes/studies/check_rod_manipulator.py --calibration --stress-worlds 32 --stress-steps 90
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""What the Evaluator critics of a graph run believe, read from its checkpoint (no env, no training).
+"""Backs docs/method.md, "Decision 11: twin-mean target", and docs/results.md's critic diagnoses.
+
+What the Evaluator critics of a graph run believe, read from its checkpoint (no env, no training).
 
 Per node, on its last ``--last`` stored transitions: the stored rewards, Q at the stored choices and its Bellman
 residual against the loss's own target (``StackedSACLoss.target_value``: the same neighbour bootstrap as training),
@@ -9,29 +11,45 @@ r_max / (1 - gamma) with non-terminal time-outs); values far outside that range,
 critic, not the task, makes an Evaluator prefer one slot (docs/results.md, "Why two seeds of three wait").
 
 Run:
-    python recipes/inspect_critics.py runs/train_graph/<timestamp>
-    python recipes/inspect_critics.py runs/train_graph/<timestamp> --last 5000 --output critics.json
+    python recipes/studies/inspect_critics.py runs/train_graph/<timestamp>
+    python recipes/studies/inspect_critics.py runs/train_graph/<timestamp> --last 5000 --output critics.json
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
+from typing import Literal
 
 import torch
 import tyro
 
 from cgraph_trl.agents import make_sac_agent_kind
 from cgraph_trl.checkpoint import load_checkpoint
-from cgraph_trl.config import ConfigError, run_cli, sac_settings
+from cgraph_trl.config import (
+    BufferConfig,
+    ConfigError,
+    NetworkConfig,
+    OptimConfig,
+    evaluator_settings,
+    run_cli,
+    sac_settings,
+)
 from cgraph_trl.experiment import load_task
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import load_config
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import train_graph  # noqa: E402  (the run's config class)
+
+@dataclasses.dataclass
+class SavedRun:
+    """The part of a train_graph.py run's config.json that rebuilds its Evaluator kind (the other keys are not read)."""
+
+    task: str
+    evaluator: Literal["reference", "categorical"]
+    network: NetworkConfig
+    optim: OptimConfig
+    buffer: BufferConfig
 
 
 @dataclasses.dataclass
@@ -83,7 +101,7 @@ def main(config: Config) -> dict:
         raise ConfigError(f"{config.run} is not a train_graph.py run folder (needs config.json and checkpoint.pt)")
     if config.last < 1:
         raise ConfigError(f"--last must be a positive number of transitions, got {config.last}")
-    run = load_config(train_graph.Config, config.run / "config.json")
+    run = load_config(SavedRun, config.run / "config.json")
     task = load_task(run.task)
     state = load_checkpoint(config.run / "checkpoint.pt", required=("frames", "agents"))
     saved = state["agents"]["evaluator"]
@@ -93,7 +111,7 @@ def main(config: Config) -> dict:
     settings = sac_settings(run.network, run.optim, run.buffer, observation_scale=task.observation_scale)
     kind, _ = make_sac_agent_kind(
         "evaluator", graph, obs_dim=obs_dim, action_dim=graph.max_degree, settings=settings,
-        evaluator=train_graph.evaluator_settings(run))
+        evaluator=evaluator_settings(run.evaluator, run.optim))
     loss = kind.updater.loss
     loss.load_state_dict(saved["loss"])
     names = graph.names

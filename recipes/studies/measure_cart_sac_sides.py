@@ -1,4 +1,6 @@
-"""Which obstacle a trained CartStemContact SAC policy uses, per goal class, and where the reset puts the cart.
+"""Backs docs/results.md, "Stable-Baselines3 SAC (its own defaults): the strongest SAC row".
+
+Which obstacle a trained CartStemContact SAC policy uses, per goal class, and where the reset puts the cart.
 
 For each run folder given (a ``train_sac.py`` run with one stack), its checkpoint's policy acts deterministically on
 the trainer's 100 fixed evaluation episodes; per goal class (behind the left obstacle, behind the right one, free)
@@ -9,7 +11,7 @@ of the run's replay buffer (its first 20,000 transitions, and all) past each mar
 the two obstacles (docs/results.md, the SAC with SB3's defaults).
 
 Run:
-    OMP_NUM_THREADS=2 python recipes/measure_cart_sac_sides.py \
+    OMP_NUM_THREADS=2 python recipes/studies/measure_cart_sac_sides.py \
         --runs runs/compare_cart_stem_contact/sac-sb3-defaults/seed_*/train_sac/*
 """
 

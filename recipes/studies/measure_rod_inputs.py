@@ -1,4 +1,6 @@
-"""What raw degrees do to a RodManipulator network's first layer, and what letting go of the grasp does to the bar.
+"""Backs docs/method.md, "Decision 7: observation scale".
+
+What raw degrees do to a RodManipulator network's first layer, and what letting go of the grasp does to the bar.
 
 For 50 rest states (goals 1-359 degrees, seed 0): the mean |pre-activation| of the first layer from the goal entry
 alone and from the 21 position entries together, for a freshly initialised 2x128 actor (seed 0) and for the actors of
@@ -6,7 +8,7 @@ the SAC runs saved under runs/rod_grasped/sac (raw inputs; docs/results.md, "Why
 the bar turn of one all-zero action from the grasped start (the fingers straighten and let go).
 
 Run:
-    OMP_NUM_THREADS=1 python recipes/measure_rod_inputs.py
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_inputs.py
 """
 
 import glob

@@ -1,4 +1,6 @@
-"""The largest single-grasp rotation of RodManipulator, measured on the simulator: grasp, then turn until the bar
+"""Backs docs/envs/rod_manipulator.md, "Limitations" and "Scripted controller and demonstrator".
+
+The largest single-grasp rotation of RodManipulator, measured on the simulator: grasp, then turn until the bar
 stops following or the contact is lost.
 
 Every world plays the checks' squeeze grasp (``experts.SQUEEZE_GRASP``: both fingers over the bar's centre, finger 0
@@ -28,16 +30,17 @@ scripted internal agents around the reference's expert option: they say the goal
 one reconfiguration, not that a learned agent finds it.
 
 Run:
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --output docs/bench/rod_manipulator_single_grasp.json
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp --output \
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py \
+        --output docs/bench/rod_manipulator_single_grasp.json
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --regrasp --output \
         docs/bench/rod_manipulator_regrasp.json --gif docs/figures/rod_manipulator_regrasp_280.gif --gif-world 30
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp --regrasp-by squeeze \
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --regrasp --regrasp-by squeeze \
         --output docs/bench/rod_manipulator_regrasp_squeeze.json
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --release-study \
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --release-study \
         --output docs/bench/rod_manipulator_release.json
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --demonstrator \
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --demonstrator \
         --output docs/bench/rod_manipulator_demonstrator.json
-    OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --turn-rule \
+    OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --turn-rule \
         --output docs/bench/rod_manipulator_turn_rule.json
 ``--release-study`` compares ways of letting go of the bar right after the grasp and after a few turn actions;
 ``--demonstrator`` plays the task's demonstrator (the same script, ``envs/rod_manipulator/scripted.py``) on the
@@ -209,7 +212,7 @@ def measure(config: Config) -> dict:
     best_episode = max(worlds, key=lambda w: w[f"within_{config.episode_actions}_actions_deg"])
     return {
         "date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
-        "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py", "config": {
+        "command": "OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py", "config": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
         "tip_map": tip_map, "grasp_actions": grasp_actions,
         "largest_single_grasp_rotation_deg": best_world["single_grasp_rotation_deg"],
@@ -297,7 +300,7 @@ def measure_regrasp(config: Config) -> dict:
         write_episode(frames, config.gif, fps=4.0)
     return {
         "date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
-        "command": f"OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --regrasp --regrasp-by "
+        "command": f"OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --regrasp --regrasp-by "
                    f"{config.regrasp_by}", "config": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
         "tip_map": tip_map, "goal_deg": config.regrasp_goal, "solved_worlds": len(solved), "worlds_run": len(worlds),
@@ -310,7 +313,7 @@ def _evaluation_header(config: Config, flag: str, started: float) -> dict:
     episodes = "" if config.demonstrator_episodes == Config.demonstrator_episodes else \
         f" --demonstrator-episodes {config.demonstrator_episodes}"
     return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
-            "command": f"OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py {flag}{episodes}",
+            "command": f"OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py {flag}{episodes}",
             "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
             "seconds": round(time.perf_counter() - started, 1)}
 
@@ -404,7 +407,7 @@ def measure_release(config: Config) -> dict:
                          "peak_angular_speed_rad_s": round(float(peak[world]), 1),
                          "bar_moved_mm": round(float(moved[world]), 1)})
     return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
-            "command": "OMP_NUM_THREADS=1 python recipes/measure_rod_single_grasp.py --release-study",
+            "command": "OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --release-study",
             "rows": rows}
 
 

@@ -1,4 +1,6 @@
-"""How well conditioned the checks' grasp-and-turn is: the bar angle after each action, on the CPU and on CUDA, and how
+"""Backs docs/envs/rod_manipulator.md, "Limitations", and docs/benchmarks.md's GPU section.
+
+How well conditioned the checks' grasp-and-turn is: the bar angle after each action, on the CPU and on CUDA, and how
 far it spreads when nothing a policy could control changes.
 
 Every world plays ``experts.SQUEEZE_GRASP`` then ``experts.SQUEEZE_TURN`` from a reset (goal 90 degrees). Printed:
@@ -11,8 +13,8 @@ Every world plays ``experts.SQUEEZE_GRASP`` then ``experts.SQUEEZE_TURN`` from a
 ``tests/envs/test_rod_manipulator_cuda.py`` checks CUDA against the CPU's 1e-6 band with the same worlds.
 
 Run:
-    OMP_NUM_THREADS=1 python recipes/probe_rod_turn_sensitivity.py                       # the CPU (and cuda:0 if any)
-    OMP_NUM_THREADS=1 python recipes/probe_rod_turn_sensitivity.py --jitter 1e-6 1e-5 1e-4
+    OMP_NUM_THREADS=1 python recipes/studies/probe_rod_turn_sensitivity.py               # the CPU (and cuda:0 if any)
+    OMP_NUM_THREADS=1 python recipes/studies/probe_rod_turn_sensitivity.py --jitter 1e-6 1e-5 1e-4
 """
 
 from __future__ import annotations

@@ -15,9 +15,9 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_benchmark_recipe_writes_rates_and_a_profile_split(tmp_path):
     """Two worlds, one timed step: positive env-steps/s for both paths and a profile split summing to one."""
     output = tmp_path / "bench.json"
-    subprocess.run([sys.executable, str(ROOT / "recipes" / "bench_rod_manipulator.py"), "--worlds", "2", "--steps", "1",
-                    "--warmup", "1", "--profile-steps", "1", "--output", str(output)], check=True, timeout=600,
-                   capture_output=True, text=True)
+    subprocess.run([sys.executable, str(ROOT / "recipes" / "bench" / "bench_rod_manipulator.py"), "--worlds", "2",
+                    "--steps", "1", "--warmup", "1", "--profile-steps", "1", "--output", str(output)], check=True,
+                   timeout=600, capture_output=True, text=True)
     result = json.loads(output.read_text())
     row = result["results"][0]
     assert row["num_worlds"] == 2 and row["sim_env_steps_per_s"] > 0 and row["torchrl_env_steps_per_s"] > 0

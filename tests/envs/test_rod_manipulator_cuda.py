@@ -59,7 +59,7 @@ def test_cpu_and_cuda_agree_on_a_grasp_and_turn():
     CPU, and identical CUDA worlds differ by the order of their atomic sums (docs/envs/rod_manipulator.md). So every
     CUDA world must keep the bar, turn it by more than 10 degrees in the turn, and end within the spread of CPU worlds
     whose actions differ by at most 1e-6 (widened by 1 degree); the fingers agree within 1 mm."""
-    probe = load_recipe("probe_rod_turn_sensitivity.py")
+    probe = load_recipe("studies/probe_rod_turn_sensitivity.py")
     cpu = probe.grasp_then_turn("cpu", probe.cpu_jitter(16, 1e-6))
     gpu = probe.grasp_then_turn(DEVICE, torch.zeros(8, 9))
 

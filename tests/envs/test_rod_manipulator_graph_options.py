@@ -29,7 +29,7 @@ from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.controller import HierarchicalController
 
 TURN_LEAD, TURN_RADIUS = 60.0, 18.0
-"""The scripted turn (recipes/measure_rod_single_grasp.py's best lead [deg] and radius [mm])."""
+"""The scripted turn (recipes/studies/measure_rod_single_grasp.py's best lead [deg] and radius [mm])."""
 
 
 class MoveWhenTold(TensorDictModuleBase):

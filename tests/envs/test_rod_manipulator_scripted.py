@@ -127,7 +127,7 @@ def test_the_recorded_tip_map_is_the_simulators():
 def test_the_demonstrator_solves_most_evaluation_goals_and_reconfigures_for_the_far_ones():
     """On the trainer's first 24 fixed evaluation episodes the task's demonstrator solves at least 60 % (0.79
     measured on the AMD VM; 0.76 on 100 episodes, docs/results.md) and its solved episodes include reconfigurations."""
-    recipe = load_recipe("measure_rod_single_grasp.py")
+    recipe = load_recipe("studies/measure_rod_single_grasp.py")
     result = recipe.measure_demonstrator(recipe.Config(demonstrator=True, demonstrator_episodes=24))
     assert result["success_rate"] >= 0.6, result
     assert result["metrics"]["reconfigurations_per_solved_episode"] > 0.0, result["metrics"]
@@ -138,7 +138,7 @@ def test_the_turn_agent_with_the_hand_set_rule_solves_most_evaluation_goals_thro
     """The graph agent of ``--internal turn`` with ``ReconfigureOnce`` (release 150 degrees) in the Evaluators' place,
     on the same 24 episodes: at least 60 % solved (0.81 on 100 episodes, docs/results.md), at least one option per
     episode on average (the approach), and the far goals solved by reconfiguring."""
-    recipe = load_recipe("measure_rod_single_grasp.py")
+    recipe = load_recipe("studies/measure_rod_single_grasp.py")
     result = recipe.measure_turn_rule(recipe.Config(turn_rule=True, turn_rule_releases=(150.0,),
                                                     demonstrator_episodes=24))
     (row,) = result["rows"]

@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 from recipe_loader import load_recipe
 
+from cgraph_trl.errors import ConfigError
+from cgraph_trl.experiments import methods
 from cgraph_trl.runner import read_attempts
 
 REPO = Path(__file__).resolve().parents[2]
@@ -200,8 +202,6 @@ def test_the_last_evaluation_table_lists_goal_classes_in_order_and_the_task_metr
 
 def test_method_availability_follows_the_task_offers():
     """A task without "qp" but with "expert": graph-qp is refused, graph-expert offered (and a default method)."""
-    compare = load_recipe("compare.py", "compare_recipe")
-
     class Task:
         name = "fake"
         internal_agents: dict = {}
@@ -215,28 +215,28 @@ def test_method_availability_follows_the_task_offers():
         def default(key, fallback):
             return {"total_frames": 1_000}.get(key, fallback)
 
-    why = compare.available_methods(Task)
+    why = methods.available_methods(Task)
     assert why["graph-qp"] and why["graph-expert"] is None and why["sb3"]
     assert "offers no internal agent 'turn'" in why["graph-turn"]
     assert "has no env option 'clip_angle_reward'" in why["graph-turn-categorical-clipped"]
     assert "offers no demonstrator" in why["sac-sb3-defaults-demo"] and why["graph-expert-demo"]
     Task.demonstrator = object()
-    why = compare.available_methods(Task)
+    why = methods.available_methods(Task)
     assert why["sac-sb3-defaults-demo"] is None and why["graph-expert-demo"] is None
     Task.internal_agents = {"turn": None}
-    why = compare.available_methods(Task)
+    why = methods.available_methods(Task)
     assert "offers no Evaluator rule" in why["graph-turn-categorical-rule-warmup"]
     assert "offers no Evaluator rule" in why["graph-expert-categorical-rule-warmup-huber"]
     assert "offers no Evaluator rule" in why["graph-upf1-rule-warmup"]
     Task.evaluator_rule = object()
-    why = compare.available_methods(Task)
+    why = methods.available_methods(Task)
     assert why["graph-turn-categorical-rule-warmup"] is None
     assert why["graph-expert-categorical-rule-warmup-huber"] is None and why["graph-upf1-rule-warmup"] is None
-    assert compare.default_methods(Task) == ["sac", "graph", "graph-expert"]
-    caps = compare.default_frames(Task)
+    assert methods.default_methods(Task) == ["sac", "graph", "graph-expert"]
+    caps = methods.default_frames(Task)
     assert caps["graph-expert"] == 1_000 and caps["sac"] == 250_000
-    with pytest.raises(compare.ConfigError, match="graph-qp"):
-        compare.check_methods(Task, ["sac", "graph-qp"])
+    with pytest.raises(ConfigError, match="graph-qp"):
+        methods.check_methods(Task, ["sac", "graph-qp"])
 
 
 def test_the_transfer_table_is_labelled_from_the_task(tmp_path):

@@ -1,5 +1,5 @@
-"""The RodManipulator grasp measurements (recipes/measure_rod_single_grasp.py) on the real simulator: how to let go
-of the bar, and a reconfiguration by the expert option that reaches 280 degrees."""
+"""The RodManipulator grasp measurements (recipes/studies/measure_rod_single_grasp.py) on the real simulator: how to
+let go of the bar, and a reconfiguration by the expert option that reaches 280 degrees."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from recipe_loader import load_recipe
 
 @pytest.fixture(scope="module")
 def recipe():
-    return load_recipe("measure_rod_single_grasp.py")
+    return load_recipe("studies/measure_rod_single_grasp.py")
 
 
 def test_letting_go_leaves_the_bar_in_place_after_the_grasp_and_when_lifted_in_the_closed_pose(recipe):
@@ -45,11 +45,11 @@ def test_the_expert_option_reconfigures_the_grasp_and_the_bar_turns_on_to_280_de
 
 
 def test_first_layer_share_splits_the_goal_entry_from_the_positions():
-    """recipes/measure_rod_inputs.py's split on a known layer: goal row 0.1 and goal 300 give |pre-activation| 30 per
-    unit; positions all 1 and position rows 0.01 give 0.21 per unit."""
+    """recipes/studies/measure_rod_inputs.py's split on a known layer: goal row 0.1 and goal 300 give |pre-activation|
+    30 per unit; positions all 1 and position rows 0.01 give 0.21 per unit."""
     import torch
 
-    share = load_recipe("measure_rod_inputs.py").first_layer_share
+    share = load_recipe("studies/measure_rod_inputs.py").first_layer_share
     weight = torch.full((23, 2), 0.01)
     weight[21] = 5.0  # tot_ang's row is left out of both sums
     weight[22] = 0.1

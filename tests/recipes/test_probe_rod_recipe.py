@@ -1,4 +1,4 @@
-"""The grasp-and-turn sensitivity probe (recipes/probe_rod_turn_sensitivity.py) on the real simulator, CPU: the
+"""The grasp-and-turn sensitivity probe (recipes/studies/probe_rod_turn_sensitivity.py) on the real simulator, CPU: the
 offsets it draws and where the fingers close on the bar (the reference point of the CUDA agreement test)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from recipe_loader import load_recipe
 
 
 def test_the_jitter_spares_world_0_and_the_base_and_stays_within_its_scale():
-    probe = load_recipe("probe_rod_turn_sensitivity.py")
+    probe = load_recipe("studies/probe_rod_turn_sensitivity.py")
     offsets = probe.cpu_jitter(5, 1e-6)
     assert offsets.shape == (5, 9) and (offsets[0] == 0).all() and (offsets[:, 8] == 0).all()
     assert (offsets[1:, :8] != 0).all() and offsets.abs().max() <= 1e-6
@@ -19,7 +19,7 @@ def test_the_jitter_spares_world_0_and_the_base_and_stays_within_its_scale():
 def test_the_fingers_close_on_the_bar_at_the_grasps_sixth_action_and_the_turn_drags_it_round():
     """Two worlds, one shifted by 1e-6: both close on the bar at the same action (index 5, a grasp node, the bar
     turned by a few degrees), keep it to the end and end the turn more than 10 degrees below the grasp's end."""
-    probe = load_recipe("probe_rod_turn_sensitivity.py")
+    probe = load_recipe("studies/probe_rod_turn_sensitivity.py")
     outputs = probe.grasp_then_turn("cpu", probe.cpu_jitter(2, 1e-6))
     assert len(outputs) == len(SQUEEZE_GRASP) + len(SQUEEZE_TURN)
     assert probe.first_grasp(outputs).tolist() == [5, 5]

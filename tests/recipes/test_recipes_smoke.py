@@ -70,7 +70,8 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     lowered = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "100")
     assert lowered.returncode != 0 and "would lower the run's cap of 140" in lowered.stderr
 
-    inspected = _run("inspect_critics.py", str(run_dir), "--last", "30", "--output", str(tmp_path / "critics.json"))
+    inspected = _run("studies/inspect_critics.py", str(run_dir), "--last", "30", "--output",
+                     str(tmp_path / "critics.json"))
     assert inspected.returncode == 0, inspected.stderr[-3000:]
     report = json.loads((tmp_path / "critics.json").read_text())
     buffers = torch.load(run_dir / "checkpoint.pt", weights_only=False)["agents"]["evaluator"]["buffers"]["nodes"]
@@ -85,7 +86,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
         assert sum(figures["share_of_transitions"].values()) == pytest.approx(1.0)
         assert figures["residual_rms"] >= abs(figures["residual_mean"])
         assert set(figures["q_by_goal_class"]) <= {"behind_left", "behind_right", "free"}
-    missing = _run("inspect_critics.py", str(tmp_path))
+    missing = _run("studies/inspect_critics.py", str(tmp_path))
     assert missing.returncode == 2 and "is not a train_graph.py run folder" in missing.stderr
 
 
