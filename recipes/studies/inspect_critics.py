@@ -1,4 +1,5 @@
-"""Backs docs/method.md, "Decision 11: twin-mean target", and docs/results.md's critic diagnoses.
+"""Backs docs/method.md, "Decision 11: twin-mean target", and the critic diagnoses of docs/studies/rod_critics.md and
+rod_rule_warmup_huber.md.
 
 What the Evaluator critics of a graph run believe, read from its checkpoint (no env, no training).
 
@@ -8,7 +9,7 @@ the target twins' disagreement |Q1 - Q2| / 2 (what a clipped double-Q bootstrap 
 categorical Evaluators, every slot's Q by the task's goal class (read from each stored state: the tasks keep the goal
 in every observation). Why: the rewards bound the values a critic should hold (between r_min / (1 - gamma) and
 r_max / (1 - gamma) with non-terminal time-outs); values far outside that range, or a large residual, say that the
-critic, not the task, makes an Evaluator prefer one slot (docs/results.md, "Why two seeds of three wait").
+critic, not the task, makes an Evaluator prefer one slot (docs/studies/rod_critics.md, "Why two seeds of three wait").
 
 Run:
     python recipes/studies/inspect_critics.py runs/train_graph/<timestamp>

@@ -1,4 +1,4 @@
-"""Backs docs/results.md, "Stable-Baselines3 SAC (its own defaults): the strongest SAC row".
+"""Backs docs/studies/cart_sb3_sac.md, "Stable-Baselines3 SAC (its own defaults): the strongest SAC row".
 
 Which obstacle a trained CartStemContact SAC policy uses, per goal class, and where the reset puts the cart.
 
@@ -8,7 +8,7 @@ the success rate, the share of episodes in which the cart passes the paper's rul
 obstacle (rule label 0 / 2), the final |tip - goal| [cm] and the cart's mean lowest and highest x [cm]; and the share
 of the run's replay buffer (its first 20,000 transitions, and all) past each margin. Then, over
 100,000 resets of the env, how often the start is clamped to 3 cm from the right obstacle and the mean distances to
-the two obstacles (docs/results.md, the SAC with SB3's defaults).
+the two obstacles (docs/studies/cart_sb3_sac.md).
 
 Run:
     OMP_NUM_THREADS=2 python recipes/studies/measure_cart_sac_sides.py \

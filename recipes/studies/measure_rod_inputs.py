@@ -4,7 +4,7 @@ What raw degrees do to a RodManipulator network's first layer, and what letting 
 
 For 50 rest states (goals 1-359 degrees, seed 0): the mean |pre-activation| of the first layer from the goal entry
 alone and from the 21 position entries together, for a freshly initialised 2x128 actor (seed 0) and for the actors of
-the SAC runs saved under runs/rod_grasped/sac (raw inputs; docs/results.md, "Why the learners leave the bar"). Then
+the SAC runs saved under runs/rod_grasped/sac (raw inputs; docs/studies/rod_why_learners_leave.md). Then
 the bar turn of one all-zero action from the grasped start (the fingers straighten and let go).
 
 Run:

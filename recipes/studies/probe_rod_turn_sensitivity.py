@@ -1,4 +1,4 @@
-"""Backs docs/envs/rod_manipulator.md, "Limitations", and docs/benchmarks.md's GPU section.
+"""Backs docs/envs/rod_manipulator.md, "Limitations", and docs/studies/bench_rod_cuda_tests.md.
 
 How well conditioned the checks' grasp-and-turn is: the bar angle after each action, on the CPU and on CUDA, and how
 far it spreads when nothing a policy could control changes.
