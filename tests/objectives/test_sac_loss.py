@@ -430,7 +430,11 @@ def test_updater_resumes_from_state_dicts():
 
 
 def test_evaluator_agents_share_the_loss():
-    """Evaluators go through the same loss: action p on the padded simplex, target entropy -|N_i|, finite losses."""
+    """The README's default Evaluators (p = softmax(tanh z), SAC) go through the same loss, and one update does what
+    SAC's steps do: p lies on each node's simplex (|N_i| entries >= 0 summing to 1, zero padding); the target entropy
+    is -|N_i|; the critic step descends (the critic loss on the same batch and draws is lower after it); and each
+    node's log alpha moves by Adam's first step, -alpha_lr sign(entropy - target entropy) (the temperature loss's
+    gradient is entropy - target), so a sign error in the temperature loss fails here."""
     torch.manual_seed(0)
     graph = ConfigurationGraph([[0, 1], [0, 1, 2], [1, 2]], identifier_dim=8)
     actor = StackedEvaluatorActor(graph, OBS, num_cells=CELLS, depth=2)
@@ -438,11 +442,26 @@ def test_evaluator_agents_share_the_loss():
                           neighbour_bootstrap=True)
     assert loss.target_entropy.tolist() == [-2.0, -3.0, -2.0]
     probs, _ = actor(torch.randn(3, 8, OBS))
+    for node, size in enumerate((2, 3, 2)):
+        assert bool((probs[node, :, :size] >= 0).all()) and bool((probs[node, :, size:] == 0).all())
+        torch.testing.assert_close(probs[node, :, :size].sum(-1), torch.ones(8), atol=1e-6, rtol=0)
     batch = make_batch(3, 8, action=probs.detach())
-    updater = StackedSACUpdater(loss, alpha_lr=3e-4)
+    alpha_lr = 3e-4
+    updater = StackedSACUpdater(loss, critic_lr=1e-3, alpha_lr=alpha_lr)
+    log_alpha = loss.log_alpha.detach().clone()
+    torch.manual_seed(5)
+    before = loss.qvalue_loss(batch, None).detach()
+    torch.manual_seed(5)
     metrics = updater.update(batch)
+    torch.manual_seed(5)
+    after = loss.qvalue_loss(batch, None).detach()
     assert metrics.batch_size == (3,)
     assert all(bool(torch.isfinite(metrics[key]).all()) for key in metrics.keys())
+    torch.testing.assert_close(metrics["loss_qvalue"], before, atol=1e-6, rtol=1e-6)
+    assert bool((after < before).all()), (before, after)
+    gap = metrics["entropy"] - loss.target_entropy
+    assert bool((gap.abs() > 1e-3).all())  # a clear sign
+    torch.testing.assert_close(loss.log_alpha.detach() - log_alpha, -alpha_lr * gap.sign(), atol=1e-8, rtol=1e-3)
     assert graph.identifiers.grad is None  # the Evaluator reads the identifiers detached
 
 
@@ -564,7 +583,7 @@ def test_critic_layer_norm_reaches_every_critic_and_no_actor(name, policy):
     """SACSettings(critic_layer_norm=True), as `--network.critic-layer-norm` sets it: the kind's critics and target
     critics normalise their hidden layers, its actor does not; the default leaves every network plain."""
     from cgraph_trl.agents import EvaluatorSettings, SACSettings, make_sac_agent_kind
-    from cgraph_trl.config import BufferConfig, NetworkConfig, OptimConfig, sac_settings
+    from cgraph_trl.experiments.config import BufferConfig, NetworkConfig, OptimConfig, sac_settings
 
     graph = ConfigurationGraph([[0, 1], [0, 1]], identifier_dim=2)
     settings = sac_settings(NetworkConfig(num_cells=8, depth=1, critic_layer_norm=True), OptimConfig(lr=1e-3),
