@@ -132,10 +132,11 @@ class RodManipulatorParams:
         contact_gap: Extra distance at which Newton starts reporting contacts, ahead of touching [mm].
         contacts_per_world: Contact slots per world in Newton's contact buffer (a busy grasp uses about 30).
         finger1_floor_contact: Whether finger 1 collides with the floor (False: the reference's collision groups).
-        dt: Substep [s].
-        substeps: Substeps per action.
-        iterations: VBD iterations per substep.
-        settle_substeps: Substeps run once at construction to let the bar settle; resets restore that state.
+        action_time: Simulated time of one action [s] (the task's control period).
+        substeps: Substeps per action: the time step :attr:`dt` is ``action_time / substeps``, so doubling
+            ``substeps`` halves the step and leaves the motion's timing unchanged.
+        iterations: VBD iterations per substep (the solver's accuracy).
+        settle_time: Simulated time run once at construction to let the bar settle [s]; resets restore that state.
         contact_tolerance: Gap below which a finger-bar contact counts for the contact label [mm].
         max_distance: A world whose bodies leave |x| <= max_distance [mm] is flagged as diverged.
         max_speed: A world whose bodies move faster than this [mm/s] is flagged as diverged.
@@ -168,10 +169,10 @@ class RodManipulatorParams:
     contact_damping: float = 0.0
     contact_gap: float = 5.0
     finger1_floor_contact: bool = True
-    dt: float = 0.01
+    action_time: float = 0.1
     substeps: int = 10
     iterations: int = 5
-    settle_substeps: int = 30
+    settle_time: float = 0.3
     contact_tolerance: float = 0.5
     max_distance: float = 1000.0
     max_speed: float = 20000.0
@@ -198,6 +199,16 @@ class RodManipulatorParams:
             raise ValueError(f"RodManipulatorParams.bar_size must be three positive lengths, got {self.bar_size!r}")
         if not 0.0 <= self.poissons_ratio < 0.5:
             raise ValueError(f"RodManipulatorParams.poissons_ratio must lie in [0, 0.5), got {self.poissons_ratio}")
+
+    @property
+    def dt(self) -> float:
+        """The substep [s]: ``action_time / substeps``."""
+        return self.action_time / self.substeps
+
+    @property
+    def settle_substeps(self) -> int:
+        """Substeps of the settling run: ``settle_time / dt``, rounded (at least one)."""
+        return max(1, round(self.settle_time / self.dt))
 
     @property
     def shear_modulus(self) -> float:
@@ -728,6 +739,42 @@ class RodManipulatorSim:
         poses = self.state.body_q.numpy().reshape(self.num_envs, self.layout.bodies_per_world, 7).copy()
         poses[..., :3] /= MM
         return poses
+
+    def contact_penetration(self) -> dict[str, np.ndarray]:
+        """Each world's deepest penetration past the contact distance [mm] (>= 0) among the contacts of the last
+        substep, by pair kind ("finger-bar", "finger-finger", "bar-floor", "finger-floor"): float [N] each, 0 where
+        there is none. A host copy of the contact buffer (diagnostics and tests)."""
+        c = self.contacts
+        depth = {kind: np.zeros(self.num_envs) for kind in ("finger-bar", "finger-finger", "bar-floor", "finger-floor")}
+        n = int(c.rigid_contact_count.numpy()[0])
+        if n == 0:
+            return depth
+        shape0, shape1 = c.rigid_contact_shape0.numpy()[:n], c.rigid_contact_shape1.numpy()[:n]
+        shape_body, role = self.model.shape_body.numpy(), self._shape_role.numpy()
+        poses = self.state.body_q.numpy()
+
+        def world_points(shapes: np.ndarray, points: np.ndarray) -> np.ndarray:
+            bodies = shape_body[shapes]
+            pose = poses[np.maximum(bodies, 0)]
+            q, t = pose[:, 3:6], pose[:, 6:7]  # quaternion (x, y, z), w
+            cross = np.cross(q, points)
+            moved = points + 2.0 * t * cross + 2.0 * np.cross(q, cross) + pose[:, :3]
+            return np.where((bodies >= 0)[:, None], moved, points)
+
+        p0 = world_points(shape0, c.rigid_contact_point0.numpy()[:n])
+        p1 = world_points(shape1, c.rigid_contact_point1.numpy()[:n])
+        gap = (np.einsum("ij,ij->i", p1 - p0, c.rigid_contact_normal.numpy()[:n]) - c.rigid_contact_margin0.numpy()[:n]
+               - c.rigid_contact_margin1.numpy()[:n]) / MM
+        kind_class = np.array([0, 1, 1, 2])[role + 1]  # floor 0, finger 1, bar 2 (roles -1, 0 and 1, 2)
+        pair = np.sort(np.stack([kind_class[shape0], kind_class[shape1]]), axis=0)
+        low, high = pair
+        codes = {"finger-bar": (1, 2), "finger-finger": (1, 1), "bar-floor": (0, 2), "finger-floor": (0, 1)}
+        worlds = self.model.shape_world.numpy()
+        world = np.where(worlds[shape0] >= 0, worlds[shape0], worlds[shape1])
+        for kind, deepest in depth.items():
+            selected = (low == codes[kind][0]) & (high == codes[kind][1]) & (gap < 0.0)
+            np.maximum.at(deepest, world[selected], -gap[selected])
+        return depth
 
     def scene_geometry(self):
         """The finger capsules (body frames), the bar's size and the floor height [mm], for the renderer."""

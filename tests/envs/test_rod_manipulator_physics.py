@@ -183,3 +183,35 @@ def test_same_seed_same_actions_same_run_on_the_cpu():
         env.reset_tensors()
         runs.append(torch.stack([env.step_tensors(action)["observation"] for action in actions]))
     assert torch.equal(runs[0], runs[1])
+
+
+def test_substeps_refine_the_time_step_and_keep_the_motion_timing():
+    """``substeps`` alone refines the solve: the step is action_time / substeps, and the settling run lasts
+    settle_time whatever the step."""
+    fine = RodManipulatorParams(substeps=40)
+    assert fine.dt == pytest.approx(RodManipulatorParams().dt / 4)
+    assert fine.dt * fine.substeps == pytest.approx(RodManipulatorParams().action_time)
+    assert fine.settle_substeps * fine.dt == pytest.approx(fine.settle_time)
+    with pytest.raises(ValueError, match="action_time"):
+        RodManipulatorParams(action_time=0.0)
+
+
+def test_contact_penetration_matches_the_bar_height():
+    """The bar pressed into the floor by a load of 20 times its weight sinks below its contact distance; the measured
+    bar-floor penetration equals that sinking (from the bar centre's height, the bar flat) within 0.02 mm, in the
+    loaded world only, and no finger touches anything."""
+    sim = RodManipulatorSim(2)
+    p = sim.params
+    force = np.zeros((2, 3), dtype=np.float32)
+    force[1, 2] = -20.0 * p.bar_mass * p.gravity
+    sim.bar_force.assign(force)
+    sim.step(wp.zeros((2, 9), dtype=float))  # every frame straight, both bases up
+    depth = sim.contact_penetration()
+    touching = p.floor_z + 0.5 * p.bar_size[2] + p.contact_distance
+    sinking = touching - sim.bar_markers.numpy()[:, 1, 2]
+    assert sinking[1] > 0.1  # the load is felt: 20 times the rest penetration at least
+    assert depth["bar-floor"][1] == pytest.approx(sinking[1], abs=0.02)
+    assert depth["bar-floor"][0] == pytest.approx(max(sinking[0], 0.0), abs=0.02)
+    assert depth["bar-floor"][0] < 0.05
+    for kind in ("finger-bar", "finger-finger", "finger-floor"):
+        assert depth[kind].max() == 0.0
