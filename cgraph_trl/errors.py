@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "ConfigError", "TrainingStopped"]
+__all__ = ["CheckpointError", "ConfigError", "MissingExtraError", "TrainingStopped"]
 
 
 class ConfigError(ValueError):
@@ -12,6 +12,11 @@ class ConfigError(ValueError):
 
 class CheckpointError(ValueError):
     """A file that should be a checkpoint cannot be read as one; the message names the file and why."""
+
+
+class MissingExtraError(ImportError):
+    """A recipe or backend needs an optional dependency that is not installed; the message names the extra that
+    installs it (``pip install -e ".[ray]"``)."""
 
 
 class TrainingStopped(KeyboardInterrupt):

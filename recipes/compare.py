@@ -35,7 +35,7 @@ Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixe
 Every run is one recipe process with its own folder ``<root>/<method>/seed_<k>/`` (``stack_<k>x<G>/`` for G stacked
 seeds: SAC, and the graph methods with SAC external agents and no Evaluator rule), where the recipe writes
 ``<recipe>/<timestamp>/`` (TensorBoard events, checkpoint.pt, summary.json): ``tensorboard --logdir <root>`` shows
-every run. The runner (``cgraph_trl/runner.py``) launches the recipe as a
+every run. The runner (``cgraph_trl/experiments/runner.py``) launches the recipe as a
 subprocess of a Ray task (``--backend ray``, default: a local Ray instance of ``--jobs`` x ``--cpus-per-run``
 CPUs, or the cluster at ``--address``) or of a local thread pool (``--backend local``). A run whose worker dies is
 retried (``--max-retries``) and resumes from its last checkpoint; ``attempts.json`` in its folder records it and
@@ -68,10 +68,11 @@ import warnings
 from pathlib import Path
 from typing import Literal
 
+import cgraph_envs
 import numpy as np
 
-from cgraph_trl.config import run_subcommand_cli
 from cgraph_trl.errors import ConfigError
+from cgraph_trl.experiments.config import run_subcommand_cli
 from cgraph_trl.experiments.methods import (
     METHODS,
     THRESHOLD,
@@ -83,8 +84,9 @@ from cgraph_trl.experiments.methods import (
     method_args,
     steps_to_reach,
 )
+from cgraph_trl.experiments.runner import RunSpec, latest_run, read_evaluations, resume_marks, run_all
+from cgraph_trl.experiments.training import load_task
 from cgraph_trl.logging import rolling_mean
-from cgraph_trl.runner import RunSpec, latest_run, read_evaluations, resume_marks, run_all
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -104,12 +106,6 @@ def markers(task: str) -> tuple[str, str]:
 def title(task: str) -> str:
     """``cart_stem_contact`` -> ``CartStemContact``."""
     return "".join(word[:1].upper() + word[1:] for word in task.split("_"))
-
-
-def load_task(name: str):
-    from cgraph_trl.experiment import load_task as load
-
-    return load(name)
 
 
 def parse_frames(items: list[str], caps: dict[str, int]) -> dict[str, int]:
@@ -209,7 +205,7 @@ def default_root(task: str) -> Path:
 
 def make_specs(config: Run) -> list[RunSpec]:
     """The runs of ``config``, seed-major (every method's seed 0 first)."""
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     methods = list(config.methods) if config.methods is not None else default_methods(task)
     check_methods(task, methods)
     if config.stack < 1:
@@ -419,7 +415,7 @@ def write_report(config: Report) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     name = f"{task.name}_{config.label}" if config.label else task.name
     heading = f"{title(task.name)} ({config.label})" if config.label else title(task.name)
     root = Path(config.runs) if config.runs else default_root(task.name)

@@ -27,11 +27,11 @@ import time
 from pathlib import Path
 from typing import Literal
 
+import cgraph_envs
 import numpy as np
 
-from cgraph_trl.config import run_subcommand_cli
 from cgraph_trl.errors import ConfigError
-from cgraph_trl.experiment import load_task
+from cgraph_trl.experiments.config import run_subcommand_cli
 from cgraph_trl.experiments.methods import (
     METHODS,
     THRESHOLD,
@@ -42,7 +42,8 @@ from cgraph_trl.experiments.methods import (
     method_args,
     steps_to_reach,
 )
-from cgraph_trl.runner import RunSpec, StopRule, latest_run, read_attempts, read_evaluations, run_all
+from cgraph_trl.experiments.runner import RunSpec, StopRule, latest_run, read_attempts, read_evaluations, run_all
+from cgraph_trl.experiments.training import load_task
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -119,7 +120,7 @@ def trial_name(updates_per_frame: float, num_cells: int) -> str:
 
 def make_specs(config: Run) -> tuple[Path, list[RunSpec], int]:
     """The trial specs, the sweep root and the cap."""
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     check_methods(task, [config.method])
     if config.method == "sb3":
         raise ConfigError("sb3 (Stable-Baselines3) has no --optim.updates-per-frame: sweep a kit method")

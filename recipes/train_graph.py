@@ -26,11 +26,15 @@ import json
 from pathlib import Path
 from typing import Literal
 
+import cgraph_envs
 import torch
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from cgraph_trl.agents import make_sac_agent_kind
-from cgraph_trl.config import (
+from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
+from cgraph_trl.evaluation import evaluate_controller
+from cgraph_trl.experiments.config import (
     BufferConfig,
     CollectorConfig,
     ConfigError,
@@ -44,20 +48,23 @@ from cgraph_trl.config import (
     run_cli,
     sac_settings,
 )
-from cgraph_trl.data.router import TransitionRouter
-from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
-from cgraph_trl.evaluation import evaluate_controller
-from cgraph_trl.experiment import (
+from cgraph_trl.experiments.run_folder import (
+    config_markdown,
+    open_run,
+    repository_runs,
+    write_run_outputs,
+    write_summary,
+)
+from cgraph_trl.experiments.training import (
     check_choices,
     load_task,
     make_env,
     make_warmup,
     record_episode,
-    repository_runs,
     train_with_progress,
 )
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs, write_summary
+from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.selector import AttentionSelector, BlockSelector
 from cgraph_trl.objectives.selector import train_selector
@@ -218,10 +225,10 @@ def main(config: Config) -> dict:
     transfer_only = config.transfer_only  # a resumed run's config.json replaces the flags
     if transfer_only and config.resume is None:
         raise ConfigError("--transfer-only evaluates a saved run: pass --resume <run folder>")
-    config = resolve(config, load_task(config.task))
+    config = resolve(config, load_task(config.task, cgraph_envs.make_task))
     run_dir, config, state = open_run(RECIPE, config, root=repository_runs(__file__, config.logger.root),
                                       resume=config.resume, extend_to=config.extend_to)
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     seed_everything(config.seed)
     device = config.env.device
 

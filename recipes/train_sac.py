@@ -31,10 +31,12 @@ import json
 from pathlib import Path
 from typing import Literal
 
+import cgraph_envs
 import torch
 
 from cgraph_trl.agents import make_sac_agent_kind
-from cgraph_trl.config import (
+from cgraph_trl.data.router import TransitionRouter
+from cgraph_trl.experiments.config import (
     BufferConfig,
     CollectorConfig,
     EnvConfig,
@@ -46,10 +48,16 @@ from cgraph_trl.config import (
     run_cli,
     sac_settings,
 )
-from cgraph_trl.data.router import TransitionRouter
-from cgraph_trl.experiment import load_task, make_env, make_warmup, repository_runs, train_with_progress
+from cgraph_trl.experiments.run_folder import (
+    config_markdown,
+    open_run,
+    repository_runs,
+    write_run_outputs,
+    write_summary,
+)
+from cgraph_trl.experiments.training import load_task, make_env, make_warmup, train_with_progress
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs, write_summary
+from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.selector import BlockSelector, RuleSelector
 from cgraph_trl.task import env_sizes
@@ -100,7 +108,7 @@ class Config:
 def resolve(config: Config) -> Config:
     """Fills the preset's values and the task's run length into the fields left at None (the resolved config is
     what config.json records)."""
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     config = fill_defaults(config, PRESETS[config.preset])
     return dataclasses.replace(config, collector=dataclasses.replace(
         config.collector, total_frames=config.collector.total_frames or task.default("sac_total_frames", 250_000)))
@@ -115,7 +123,7 @@ def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding
     run_dir, config, state = open_run(RECIPE, resolve(config), root=repository_runs(__file__, config.logger.root),
                                       resume=config.resume, extend_to=config.extend_to)
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     seed_everything(config.seed)
     device = config.env.device
 

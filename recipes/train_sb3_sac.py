@@ -60,29 +60,32 @@ from typing import Annotated, Any
 import cgraph_envs
 import gymnasium as gym
 import numpy as np
-import stable_baselines3
 import torch
 import tqdm
 import tyro
-from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import KVWriter, Logger
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 
 from cgraph_trl.checkpoint import host_copy, restore_like, save_checkpoint
-from cgraph_trl.config import run_cli
 from cgraph_trl.errors import CheckpointError, ConfigError
 from cgraph_trl.evaluation import EvaluationRecord, evaluate_controller
+from cgraph_trl.experiments.config import run_cli
+from cgraph_trl.experiments.extras import require_extra
+from cgraph_trl.experiments.run_folder import config_markdown, open_run, write_run_outputs
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, open_run, write_run_outputs
+from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.selector import RuleSelector
 from cgraph_trl.task import env_sizes
 from cgraph_trl.trainer import TrainerConfig
+
+stable_baselines3 = require_extra("sb3", needed_by="recipes/train_sb3_sac.py")
+from stable_baselines3 import SAC  # noqa: E402  (after the extra is checked)
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.logger import KVWriter, Logger  # noqa: E402
+from stable_baselines3.common.monitor import Monitor  # noqa: E402
+from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 
 RECIPE = Path(__file__).stem
 KIT = TrainerConfig()

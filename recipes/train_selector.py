@@ -32,13 +32,15 @@ import time
 from pathlib import Path
 from typing import Literal
 
+import cgraph_envs
 import torch
 
-from cgraph_trl.config import ConfigError, EnvConfig, run_cli
 from cgraph_trl.data.selector_data import collect_labelled_states, save_selector
-from cgraph_trl.experiment import load_task, make_env, repository_runs
+from cgraph_trl.experiments.config import ConfigError, EnvConfig, run_cli
+from cgraph_trl.experiments.run_folder import config_markdown, new_run_dir, repository_runs, save_config, write_summary
+from cgraph_trl.experiments.training import load_task, make_env
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger, config_markdown, new_run_dir, save_config, write_summary
+from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.selector import AttentionSelector
 from cgraph_trl.objectives.selector import train_selector
 from cgraph_trl.task import UniformExploration, env_sizes
@@ -142,7 +144,7 @@ def main(config: Config) -> dict:
         raise ConfigError(f"test_size and val_size must be positive, got {config.test_size} and {config.val_size}")
     if config.torch_threads < 0:
         raise ConfigError(f"torch_threads must be >= 0 (0: torch's default), got {config.torch_threads}")
-    task = load_task(config.task)
+    task = load_task(config.task, cgraph_envs.make_task)
     label_keys = list(dict.fromkeys(task.label_keys.values()))
     label_key = config.label or task.selector_label_key
     if label_key not in label_keys:

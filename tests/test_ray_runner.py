@@ -1,4 +1,5 @@
-"""The Ray runner (cgraph_trl/runner.py) on a local Ray instance of 2 CPUs that this module starts and stops.
+"""The Ray runner (cgraph_trl/experiments/runner.py) on a local Ray instance of 2 CPUs that this module starts and
+stops.
 
 The fault test kills, after its first checkpoint, (a) the Ray worker of one run and (b) the recipe process of another:
 both are retried, resume from their checkpoint and end with the evaluation curve of the same run uninterrupted, to the
@@ -21,7 +22,7 @@ import pytest
 import ray  # a hard import: a broken Ray install (the README's brings Ray) fails here, it is not skipped
 from recipe_loader import load_recipe
 
-from cgraph_trl import runner
+from cgraph_trl.experiments import runner
 
 pytestmark = pytest.mark.slow  # a Ray instance and recipe processes: minutes
 

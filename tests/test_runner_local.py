@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from cgraph_trl import runner
+from cgraph_trl.experiments import runner
 
 RECIPE = '''
 import os, signal, sys, time
@@ -83,7 +83,7 @@ def test_the_time_limit_stops_a_run_and_a_later_call_resumes_it(tmp_path):
 
 DRIVER = """
 import sys
-from cgraph_trl import runner
+from cgraph_trl.experiments import runner
 from cgraph_trl.errors import TrainingStopped
 spec = runner.RunSpec(name="fake/stubborn", folder=sys.argv[1], script=sys.argv[2], args=("stubborn",))
 try:

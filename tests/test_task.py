@@ -11,9 +11,9 @@ import torch
 from cgraph_envs import TASKS, make_task
 from tensordict import TensorDict
 
-from cgraph_trl.config import EnvConfig
 from cgraph_trl.errors import ConfigError
-from cgraph_trl.experiment import make_env, make_warmup
+from cgraph_trl.experiments.config import EnvConfig
+from cgraph_trl.experiments.training import make_env, make_warmup
 from cgraph_trl.task import (
     AgentOffer,
     GraphTask,

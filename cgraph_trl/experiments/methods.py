@@ -17,7 +17,8 @@ import numpy as np
 
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.evaluation import steps_to_solve
-from cgraph_trl.runner import kit_checkout
+from cgraph_trl.experiments.extras import is_installed
+from cgraph_trl.experiments.runner import kit_checkout
 
 __all__ = ["METHODS", "THRESHOLD", "WINDOW", "Method", "MethodName", "available_methods", "check_methods",
            "default_frames", "default_methods", "method_args", "steps_to_reach"]
@@ -169,6 +170,8 @@ def available_methods(task) -> dict[str, str | None]:
         elif name == "sb3":
             if not (kit_checkout() / method.script).is_file():
                 reason = f"{method.script} is not in this checkout"
+            elif not is_installed("sb3"):
+                reason = 'Stable-Baselines3 is not installed: pip install -e ".[sb3]"'
             elif task.gym_id is None:
                 reason = f"task {task.name!r} has no Gymnasium face (GraphTask.gym_id)"
         if reason is None and method.demonstrator and getattr(task, "demonstrator", None) is None:

@@ -4,8 +4,8 @@ Two measurements, both backends alternating, ``--repeats`` times:
 - ``sweep``: ``recipes/compare.py run`` of 4 tiny SAC runs (1,200 env steps each, 1x16 networks, 10 evaluation
   episodes), 2 at a time (``--jobs 2``: a local Ray instance of 2 CPUs, or 2 threads), wall-clock of the command;
   plus each run's launch-to-exit time from its attempts.json.
-- ``noop``: the runner alone (``cgraph_trl.runner.run_all``) on 4 runs of a script that does nothing: the fixed
-  cost of each backend; for Ray also split into ``ray.init``, the 4 runs, and ``ray.shutdown``.
+- ``noop``: the runner alone (``cgraph_trl.experiments.runner.run_all``) on 4 runs of a script that does nothing: the
+  fixed cost of each backend; for Ray also split into ``ray.init``, the 4 runs, and ``ray.shutdown``.
 
 Run:
     python recipes/bench/bench_runner.py --output docs/bench/runner_overhead.json
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import tyro
 
-from cgraph_trl.runner import RunSpec, read_attempts, run_all
+from cgraph_trl.experiments.runner import RunSpec, read_attempts, run_all
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -23,12 +23,13 @@ import json
 from pathlib import Path
 from typing import Literal
 
+import cgraph_envs
 import torch
 import tyro
 
 from cgraph_trl.agents import make_sac_agent_kind
 from cgraph_trl.checkpoint import load_checkpoint
-from cgraph_trl.config import (
+from cgraph_trl.experiments.config import (
     BufferConfig,
     ConfigError,
     NetworkConfig,
@@ -37,9 +38,9 @@ from cgraph_trl.config import (
     run_cli,
     sac_settings,
 )
-from cgraph_trl.experiment import load_task
+from cgraph_trl.experiments.run_folder import load_config
+from cgraph_trl.experiments.training import load_task
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import load_config
 
 
 @dataclasses.dataclass
@@ -103,7 +104,7 @@ def main(config: Config) -> dict:
     if config.last < 1:
         raise ConfigError(f"--last must be a positive number of transitions, got {config.last}")
     run = load_config(SavedRun, config.run / "config.json")
-    task = load_task(run.task)
+    task = load_task(run.task, cgraph_envs.make_task)
     state = load_checkpoint(config.run / "checkpoint.pt", required=("frames", "agents"))
     saved = state["agents"]["evaluator"]
     nodes = saved["buffers"]["nodes"]

@@ -27,14 +27,15 @@ import warp as wp
 
 wp.config.quiet = True
 
+import cgraph_envs  # noqa: E402
 from cgraph_envs import CartStemContactEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.cart_stem_contact.task import config_rule  # noqa: E402
 from torchrl.envs import Compose, InitTracker, TransformedEnv  # noqa: E402
 
 from cgraph_trl.agents import make_sac_agent_kind  # noqa: E402
-from cgraph_trl.config import BufferConfig, EnvConfig, NetworkConfig, OptimConfig, sac_settings  # noqa: E402
 from cgraph_trl.evaluation import rollout  # noqa: E402
-from cgraph_trl.experiment import load_task, make_env  # noqa: E402
+from cgraph_trl.experiments.config import BufferConfig, EnvConfig, NetworkConfig, OptimConfig, sac_settings  # noqa: E402
+from cgraph_trl.experiments.training import load_task, make_env  # noqa: E402
 from cgraph_trl.graph import ConfigurationGraph  # noqa: E402
 from cgraph_trl.modules.controller import one_node_controller  # noqa: E402
 from cgraph_trl.task import env_sizes  # noqa: E402
@@ -56,7 +57,7 @@ def sides(run: Path) -> dict:
         raise ValueError(f"{run}: needs a one-stack CartStemContact train_sac.py run, got task {config.get('task')!r} "
                          f"with stack {config.get('stack')}")
     state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
-    task = load_task(config["task"])
+    task = load_task(config["task"], cgraph_envs.make_task)
     base = make_env(task, EnvConfig(), 100, seed=0)
     sizes = env_sizes(base)
     settings = sac_settings(NetworkConfig(**config["network"]), OptimConfig(**config["optim"]),

@@ -66,6 +66,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 wp.config.quiet = True
 
+import cgraph_envs  # noqa: E402
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
     CENTRED_PITCH,
@@ -85,9 +86,9 @@ from cgraph_envs.rod_manipulator.scripted import (  # noqa: E402
 from cgraph_envs.rod_manipulator.sim import MM  # noqa: E402
 from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
-from cgraph_trl.config import EnvConfig  # noqa: E402
 from cgraph_trl.evaluation import rollout  # noqa: E402
-from cgraph_trl.experiment import load_task, make_env  # noqa: E402
+from cgraph_trl.experiments.config import EnvConfig  # noqa: E402
+from cgraph_trl.experiments.training import make_env  # noqa: E402
 from cgraph_trl.graph import ConfigurationGraph  # noqa: E402
 from cgraph_trl.modules.controller import HierarchicalController, one_node_controller  # noqa: E402
 from cgraph_trl.trainer import TrainerConfig  # noqa: E402
@@ -332,7 +333,7 @@ def measure_demonstrator(config: Config) -> dict:
     """The task's demonstrator as the one internal agent of a one-node graph, on the trainer's fixed evaluation
     episodes: success rate, per goal class and the task's episode metrics."""
     started = time.perf_counter()
-    task = load_task("rod_manipulator")
+    task = cgraph_envs.make_task("rod_manipulator")
     base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
     controller = one_node_controller(task.demonstrator.make(base), action_spec=base.action_spec)
     scores = _evaluate(controller, base, task)
@@ -344,7 +345,7 @@ def measure_turn_rule(config: Config) -> dict:
     approach from node 0, one reconfiguration from a turned grasp past each ``--turn-rule-releases`` angle), on the
     trainer's fixed evaluation episodes: what a learned Evaluator can reach with these agents."""
     started = time.perf_counter()
-    task = load_task("rod_manipulator")
+    task = cgraph_envs.make_task("rod_manipulator")
     rows = []
     for release in config.turn_rule_releases:
         base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)

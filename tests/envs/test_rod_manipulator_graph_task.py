@@ -56,7 +56,7 @@ def test_the_networks_see_the_angles_scaled_unless_asked_for_raw_inputs():
     """The rod task scales tot_ang and the goal (degrees) by 1/180 at the networks' input, nothing else; the recipes'
     settings carry it to every learned network, and --network.no-scale-observation gives the reference's raw inputs."""
     from cgraph_trl.agents import make_sac_agent_kind
-    from cgraph_trl.config import BufferConfig, NetworkConfig, OptimConfig, sac_settings
+    from cgraph_trl.experiments.config import BufferConfig, NetworkConfig, OptimConfig, sac_settings
     from cgraph_trl.graph import ConfigurationGraph
 
     task = make_task()

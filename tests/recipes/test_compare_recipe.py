@@ -13,12 +13,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import cgraph_envs
 import pytest
 from recipe_loader import load_recipe
 
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.experiments import methods
-from cgraph_trl.runner import read_attempts
+from cgraph_trl.experiments.runner import read_attempts
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "recipes" / "compare.py"
@@ -251,7 +252,7 @@ def test_the_transfer_table_is_labelled_from_the_task(tmp_path):
                 "qp_all_nodes": {"return_change_percent": -6.31}}
     (run / "summary.json").write_text(json.dumps({"seed": 0, "frames": 100_080, "final_success_rate": 0.41,
                                                   "transfer": transfer}))
-    lines = compare.transfer_lines(tmp_path, compare.load_task("cart_stem_contact"))
+    lines = compare.transfer_lines(tmp_path, cgraph_envs.make_task("cart_stem_contact"))
     assert "| qp in node 1 (free) | +0.11 % | +0.11 % | 0.11 % |" in lines
     assert "| qp in nodes 0 (left), 2 (right) | +6.20 % | +6.20 % | 6.20 % |" in lines
     assert "| qp in every node | -6.31 % | -6.31 % | 6.31 % |" in lines

@@ -123,7 +123,7 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
 def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monkeypatch, args, message):
     """An unknown task, agent or env option, a resume folder without a checkpoint and a corrupt checkpoint each
     print one 'error: ...' line naming the problem and exit with status 2 (run_cli, as the command line does)."""
-    from cgraph_trl.config import run_cli
+    from cgraph_trl.experiments.config import run_cli
 
     corrupt = tmp_path / "corrupt"
     corrupt.mkdir()

@@ -11,7 +11,7 @@ from pathlib import Path
 from recipe_loader import load_recipe
 from torch.utils.tensorboard import SummaryWriter
 
-from cgraph_trl import runner
+from cgraph_trl.experiments import runner
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "recipes" / "sweep.py"

@@ -50,6 +50,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from cgraph_trl.experiments.extras import require_extra
 from cgraph_trl.stopping import on_stop_signals
 
 __all__ = [
@@ -523,8 +524,12 @@ def _run_local(todo: Sequence[RunSpec], *, jobs: int, invocation: str, deadline:
 def _run_ray(todo: Sequence[RunSpec], *, jobs: int, address: str | None, invocation: str, deadline: float | None,
              max_retries: int, finished: Callable[[RunResult], None], report: Callable[[str], None]) -> None:
     """:func:`run_all`'s Ray backend: one task per run (each reads the runner's stop requests from its run folder
-    like a local thread)."""
-    import ray
+    like a local thread).
+
+    Raises:
+        MissingExtraError: Ray is not installed (the extra ``[ray]``; the local backend needs none).
+    """
+    ray = require_extra("ray", needed_by="the runner's Ray backend (--backend ray; --backend local needs no Ray)")
 
     started_here = not ray.is_initialized()
     if started_here:

@@ -16,7 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal, TypeVar
 
 from cgraph_trl.agents import EvaluatorSettings, SACSettings
-from cgraph_trl.errors import CheckpointError, ConfigError, TrainingStopped
+from cgraph_trl.errors import CheckpointError, ConfigError, MissingExtraError, TrainingStopped
 from cgraph_trl.trainer import TrainerConfig
 
 __all__ = [
@@ -235,12 +235,12 @@ def run_subcommand_cli(commands: Mapping[str, tuple[type, Callable[[Any], int | 
 
 
 def _run_reporting_errors(main: Callable[[Any], Any], config: Any) -> Any:
-    """``main(config)``; a configuration or checkpoint error becomes one ``error: ...`` line and exit status 2; a
-    training stopped by a signal (its checkpoint written) one ``stopped: ...`` line, then the process dies by that
-    signal (its default action: no interpreter teardown, which can hang on a GPU)."""
+    """``main(config)``; a configuration or checkpoint error, or a missing optional extra, becomes one ``error: ...``
+    line and exit status 2; a training stopped by a signal (its checkpoint written) one ``stopped: ...`` line, then
+    the process dies by that signal (its default action: no interpreter teardown, which can hang on a GPU)."""
     try:
         return main(config)
-    except (ConfigError, CheckpointError) as error:
+    except (ConfigError, CheckpointError, MissingExtraError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     except TrainingStopped as stop:

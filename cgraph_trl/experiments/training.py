@@ -1,36 +1,38 @@
-"""What every training recipe does the same way: load a task, make its environments, train with a progress bar,
-and record an episode. Recipes stay one readable file each; the steps they share live here once.
+"""What every training recipe does the same way: resolve its task, make the task's environments, train with a
+progress bar, and record an episode. Recipes stay one readable file each; the steps they share live here once.
+
+The recipe names the environments: it passes the registry's ``make_task`` (``cgraph_envs.make_task``, or a package's
+own) to :func:`load_task`, so the kit imports no environment package.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import tqdm
 from torchrl.envs import EnvBase
 
-from cgraph_trl.config import EnvConfig
 from cgraph_trl.errors import ConfigError
+from cgraph_trl.experiments.config import EnvConfig
 from cgraph_trl.task import GraphTask, check_agent_choice, check_selector_choice, parse_env_options
 from cgraph_trl.trainer import GraphTrainer
 from cgraph_trl.views import episode_nodes_figure, write_episode
 
-__all__ = ["check_choices", "load_task", "make_env", "make_warmup", "record_episode", "repository_runs",
-           "train_with_progress"]
+__all__ = ["check_choices", "load_task", "make_env", "make_warmup", "record_episode", "train_with_progress"]
 
 
-def load_task(name: str) -> GraphTask:
-    """The registered task ``name`` (``cgraph_envs.TASKS``) or ``"package.module:make_task"``.
+def load_task(name: str, make_task: Callable[[str], GraphTask]) -> GraphTask:
+    """``make_task(name)``, the task a recipe's ``--task`` names, e.g. ``load_task(config.task,
+    cgraph_envs.make_task)`` (a registered environment, or ``"package.module:make_task"``).
 
     Raises:
-        ConfigError: An unknown task (the message lists the registered ones).
+        ConfigError: ``make_task`` rejects the name (ValueError: its message, e.g. the registered names).
     """
-    import cgraph_envs
-
     try:
-        return cgraph_envs.make_task(name)
+        return make_task(name)
     except ValueError as error:
         raise ConfigError(str(error)) from None
 
@@ -91,11 +93,6 @@ def make_warmup(task: GraphTask, warmup: str, env: EnvBase, *, rule_share: float
     if warmup == "rule":
         keywords.update(warmup_evaluator=task.evaluator_rule.make(env), warmup_evaluator_share=rule_share)
     return keywords
-
-
-def repository_runs(recipe_file: str, root: str | None) -> Path:
-    """The folder of the run folders: ``root``, else the repository's ``runs/`` (beside ``recipes/``)."""
-    return Path(root) if root else Path(recipe_file).resolve().parents[1] / "runs"
 
 
 def train_with_progress(trainer: GraphTrainer, *, desc: str, progress: bool) -> tuple[dict[str, Any], float]:
