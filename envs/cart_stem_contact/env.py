@@ -16,17 +16,14 @@ Example:
 
 from __future__ import annotations
 
-import secrets
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
 
-from cgraph_trl.checkpoint import restore_generator
-
+from ..torchrl_base import BatchedWarpEnv
 from ..warp_torch import WarpTorchBridge, import_warp
 from .render import render_frame
 from .task import (
@@ -50,7 +47,7 @@ NONFINITE_POLICIES: tuple[str, ...] = ("raise", "reset")
 """What a step does when the simulation of some environments turns non-finite."""
 
 
-class CartStemContactEnv(EnvBase):
+class CartStemContactEnv(BatchedWarpEnv):
     """Batched CartStemContact as a TorchRL environment (docs/envs/cart_stem_contact.md).
 
     One action per environment is a cart target divided by the episode's ``max_move`` M; it drives the simulator
@@ -91,7 +88,7 @@ class CartStemContactEnv(EnvBase):
     blocking copy (its cost is not measured).
     """
 
-    batch_locked = True
+    EPISODE_KEYS = ("x_goal", "max_move", "steps", "lagged_goal_x")
 
     def __init__(
         self,
@@ -106,36 +103,23 @@ class CartStemContactEnv(EnvBase):
         on_nonfinite: Literal["raise", "reset"] = "raise",
         blocks: int = 1,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
-        if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1 or num_envs % blocks:
-            raise ValueError(f"blocks must be a positive int dividing num_envs={num_envs}, got {blocks!r}")
         if reset_mode not in RESET_MODES:
             raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {reset_mode!r}")
-        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
         if on_nonfinite not in NONFINITE_POLICIES:
             raise ValueError(f"on_nonfinite must be one of {NONFINITE_POLICIES}, got {on_nonfinite!r}")
-        device = torch.device(device)
-        if device.type == "cuda" and device.index is None:
-            device = torch.device("cuda", torch.cuda.current_device())
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.num_envs = num_envs
+        super().__init__(num_envs, device=device, max_episode_steps=max_episode_steps, blocks=blocks)
+        device = self.device
         self.reset_mode = reset_mode
-        self.max_episode_steps = max_episode_steps
         self.linearisation = linearisation
         self.on_nonfinite = on_nonfinite
-        self.blocks = blocks
 
         import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import CartStemContactSim
 
         self.sim = CartStemContactSim(num_envs, device=str(device), params=params)
         self._warp = WarpTorchBridge(self.sim, device)
-        self._generator = torch.Generator()  # on the CPU on every device: one seed, one set of episodes
         self._x_goal = torch.zeros(num_envs, device=device)
         self._max_move = torch.ones(num_envs, device=device)
-        self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
         self._lagged_goal_x = torch.full((num_envs,), FIRST_LAGGED_GOAL_X, device=device)
         self._make_specs()
         self._set_seed(seed)
@@ -157,16 +141,11 @@ class CartStemContactEnv(EnvBase):
         if self.on_nonfinite == "reset":
             observations["nonfinite"] = Categorical(2, (n, 1), dtype=torch.bool, device=device)
         self.observation_spec = Composite(observations, shape=(n,), device=device)
-        self.action_spec = Bounded(-1.0, 1.0, (n, 1), dtype=torch.float32, device=device)
-        self.reward_spec = Unbounded((n, 1), dtype=torch.float32, device=device)
-        flag = Categorical(2, (n, 1), dtype=torch.bool, device=device)
-        self.done_spec = Composite(
-            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=device
-        )
+        self._make_control_specs(1)
 
     def _set_seed(self, seed: int | None) -> None:
         """Reseed the env's generator and restart the goal-lag chain, so a seed fixes the whole episode sequence."""
-        self._generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
+        super()._set_seed(seed)
         self._lagged_goal_x.fill_(FIRST_LAGGED_GOAL_X)
 
     # -------------------------------------------------------------------------------------------- tensor interface
@@ -186,7 +165,7 @@ class CartStemContactEnv(EnvBase):
         Returns:
             The output entries (``observation``, ``contact``, ... and the done flags, all False where reset).
         """
-        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+        mask = self._as_mask(mask)
         if pins:
             pins = {key: torch.as_tensor(value, device=self.device) for key, value in pins.items()}
         self._reset_masked(mask, pins)
@@ -230,21 +209,10 @@ class CartStemContactEnv(EnvBase):
             self._reset_masked(nonfinite, None)
         return self._outputs(nonfinite=nonfinite, after_step=True)
 
-    # ---------------------------------------------------------------------------------------------- TorchRL hooks
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask, pins = None, None
-        if tensordict is not None:
-            mask = tensordict.get("_reset", None)
-            present = [key for key in PIN_KEYS if key in tensordict.keys()]
-            pins = {key: tensordict.get(key) for key in present} or None
-        return TensorDict(self.reset_tensors(mask, pins=pins), batch_size=self.batch_size, device=self.device)
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return TensorDict(self.step_tensors(tensordict.get("action")), batch_size=self.batch_size, device=self.device)
-
     # ------------------------------------------------------------------------------------------------- internals
-    def _full_mask(self) -> torch.Tensor:
-        return torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+    def _reset_keywords(self, tensordict: TensorDictBase) -> dict[str, Any]:
+        """The pinned scene entries of ``PIN_KEYS`` that a reset tensordict carries."""
+        return {"pins": {key: tensordict.get(key) for key in PIN_KEYS if key in tensordict.keys()} or None}
 
     def _reset_masked(self, mask: torch.Tensor, pins: dict[str, torch.Tensor] | None) -> None:
         """Sample a scene for every env, apply it where ``mask`` is True; the other envs keep every bit."""
@@ -301,45 +269,12 @@ class CartStemContactEnv(EnvBase):
         return out
 
     # ------------------------------------------------------------------------------------------ state and render
-    def save_state(self) -> dict[str, Any]:
-        """Snapshot of every environment: the simulator state plus the episode bookkeeping (goal, M, counter).
+    def _save_sim(self) -> Any:
+        return self.sim.save_state()
 
-        Returns:
-            ``{"sim": sim.save_state(), "x_goal", "max_move", "steps", "lagged_goal_x"}`` (tensors are copies).
-        """
-        return {
-            "sim": self.sim.save_state(),
-            "x_goal": self._x_goal.clone(),
-            "max_move": self._max_move.clone(),
-            "steps": self._steps.clone(),
-            "lagged_goal_x": self._lagged_goal_x.clone(),
-        }
-
-    def restore_state(self, state: dict[str, Any], *, mask: torch.Tensor | None = None) -> None:
-        """Bring back a :meth:`save_state` snapshot for the masked environments (all if ``mask`` is None).
-
-        Args:
-            state: A snapshot of this env (same ``num_envs`` and device).
-
-        Keyword Args:
-            mask: Which environments to restore, bool [num_envs]; the others keep every bit.
-        """
-        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+    def _restore_sim(self, state: Any, mask: torch.Tensor | None) -> None:
         with self._warp.stream():
-            self.sim.restore_state(state["sim"], self._warp.mask(mask))
-        self._x_goal = torch.where(mask, state["x_goal"], self._x_goal)
-        self._max_move = torch.where(mask, state["max_move"], self._max_move)
-        self._steps = torch.where(mask, state["steps"], self._steps)
-        self._lagged_goal_x = torch.where(mask, state["lagged_goal_x"], self._lagged_goal_x)
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything a checkpoint needs to continue bit for bit: :meth:`save_state` plus the reset generator."""
-        return {"episodes": self.save_state(), "generator": self._generator.get_state()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Bring back a :meth:`state_dict` (the episodes in progress and the reset generator)."""
-        self.restore_state(state["episodes"])
-        restore_generator(self._generator, state["generator"])  # a CUDA run's state resumed on the CPU: reseeded
+            self.sim.restore_state(state, self._warp.mask(self._as_mask(mask)))
 
     def beam_nodes(self) -> torch.Tensor:
         """Beam centreline of every environment, (x, z) in cm from the base (row 0) to the tip: a copy, [N, K, 2]."""

@@ -16,17 +16,14 @@ Example:
 
 from __future__ import annotations
 
-import secrets
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
 
-from cgraph_trl.checkpoint import restore_generator
-
+from ..torchrl_base import BatchedWarpEnv
 from ..warp_torch import WarpTorchBridge, import_warp, warp_stream
 from .task import (
     ACTION_DIM,
@@ -51,7 +48,7 @@ START_STATES: tuple[str, ...] = ("rest", "grasped")
 """Where an episode starts: the settled rest state (the paper's task), or the fingers already holding the bar."""
 
 
-class RodManipulatorEnv(EnvBase):
+class RodManipulatorEnv(BatchedWarpEnv):
     """Batched RodManipulator (the authors' BarManipulator) as a TorchRL environment.
 
     Two soft fingers above a 80 x 20 x 20 mm bar on the floor; the goal is a cumulative bar rotation about z. One action
@@ -100,7 +97,7 @@ class RodManipulatorEnv(EnvBase):
     device, a blocking copy (its cost is not measured).
     """
 
-    batch_locked = True
+    EPISODE_KEYS = ("goal", "steps")
 
     def __init__(
         self,
@@ -117,26 +114,15 @@ class RodManipulatorEnv(EnvBase):
         start: Literal["rest", "grasped"] = "rest",
         blocks: int = 1,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
-        if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1 or num_envs % blocks:
-            raise ValueError(f"blocks must be a positive int dividing num_envs={num_envs}, got {blocks!r}")
-        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
         if on_diverged not in DIVERGED_POLICIES:
             raise ValueError(f"on_diverged must be one of {DIVERGED_POLICIES}, got {on_diverged!r}")
         if start not in START_STATES:
             raise ValueError(f"start must be one of {START_STATES}, got {start!r}")
-        device = torch.device(device)
-        if device.type == "cuda" and device.index is None:
-            device = torch.device("cuda", torch.cuda.current_device())
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.num_envs = num_envs
-        self.max_episode_steps = max_episode_steps
+        super().__init__(num_envs, device=device, max_episode_steps=max_episode_steps, blocks=blocks)
+        device = self.device
         self.on_diverged = on_diverged
         self.distance_term = bool(distance_term)
         self.clip_angle_reward = bool(clip_angle_reward)
-        self.blocks = blocks
 
         import_warp()  # here, before the simulator module initialises Warp, so that `import cgraph_envs` stays cheap
         from .sim import RodManipulatorSim
@@ -144,9 +130,7 @@ class RodManipulatorEnv(EnvBase):
         with warp_stream(device):
             self.sim = RodManipulatorSim(num_envs, device=str(device), params=params, capture=capture)
         self._warp = WarpTorchBridge(self.sim, device)
-        self._generator = torch.Generator()  # on the CPU on every device: one seed, one set of goals
         self._goal = torch.ones(num_envs, device=device)
-        self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
         self._make_specs()
         self._set_seed(seed)
         self._start_state = self._grasped_state() if start == "grasped" else None
@@ -165,14 +149,7 @@ class RodManipulatorEnv(EnvBase):
             diverged=flag.clone(),
             shape=(n,), device=device,
         )
-        self.action_spec = Bounded(-1.0, 1.0, (n, ACTION_DIM), dtype=torch.float32, device=device)
-        self.reward_spec = Unbounded((n, 1), dtype=torch.float32, device=device)
-        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,),
-                                   device=device)
-
-    def _set_seed(self, seed: int | None) -> None:
-        """Reseed the env's generator, so a seed fixes the whole sequence of goals."""
-        self._generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
+        self._make_control_specs(ACTION_DIM)
 
     # -------------------------------------------------------------------------------------------- tensor interface
     def reset_tensors(self, mask: torch.Tensor | None = None, *,
@@ -193,7 +170,7 @@ class RodManipulatorEnv(EnvBase):
         Raises:
             ValueError: A goal of the wrong size, infinite, or 0 (reward_ang divides by the goal).
         """
-        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+        mask = self._as_mask(mask)
         if goal is not None:
             goal = self._check_goal(goal)
         self._reset_masked(mask, goal)
@@ -231,20 +208,10 @@ class RodManipulatorEnv(EnvBase):
             self._reset_masked(diverged, None)
         return self._outputs(diverged=diverged, after_step=True)
 
-    # ---------------------------------------------------------------------------------------------- TorchRL hooks
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask, goal = None, None
-        if tensordict is not None:
-            mask = tensordict.get("_reset", None)
-            goal = tensordict.get(PIN_GOAL_KEY, None)
-        return TensorDict(self.reset_tensors(mask, goal=goal), batch_size=self.batch_size, device=self.device)
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return TensorDict(self.step_tensors(tensordict.get("action")), batch_size=self.batch_size, device=self.device)
-
     # ------------------------------------------------------------------------------------------------- internals
-    def _full_mask(self) -> torch.Tensor:
-        return torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+    def _reset_keywords(self, tensordict: TensorDictBase) -> dict[str, Any]:
+        """The pinned goal (``PIN_GOAL_KEY``) that a reset tensordict may carry."""
+        return {"goal": tensordict.get(PIN_GOAL_KEY, None)}
 
     def _check_goal(self, goal: torch.Tensor) -> torch.Tensor:
         goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(-1)
@@ -319,44 +286,15 @@ class RodManipulatorEnv(EnvBase):
         return out
 
     # ------------------------------------------------------------------------------------------ state and render
-    def save_state(self) -> dict[str, Any]:
-        """Snapshot of every environment: the simulator state plus the episode bookkeeping (goal, counter).
-
-        Returns:
-            ``{"sim": sim.save_state(), "goal", "steps"}`` (tensors are copies).
-        """
+    def _save_sim(self) -> Any:
         with self._warp.stream():
-            sim_state = self.sim.save_state()
-        return {"sim": sim_state, "goal": self._goal.clone(), "steps": self._steps.clone()}
+            return self.sim.save_state()
 
-    def restore_state(self, state: dict[str, Any], *, mask: torch.Tensor | None = None) -> None:
-        """Bring back a :meth:`save_state` snapshot for the masked environments (all if ``mask`` is None).
-
-        Args:
-            state: A snapshot of this env (same ``num_envs`` and device).
-
-        Keyword Args:
-            mask: Which environments to restore, bool [num_envs]; the others keep every bit. Without a mask the
-                restore is exact (the continuation matches the saved run bit for bit); with one the restored
-                environments' contacts start cold (Newton's contact buffer is shared by all worlds).
-        """
+    def _restore_sim(self, state: Any, mask: torch.Tensor | None) -> None:
+        """Without a mask the restore is exact (the continuation matches the saved run bit for bit); with one the
+        restored environments' contacts start cold (Newton's contact buffer is shared by all worlds)."""
         with self._warp.stream():
-            # no mask: every world and the shared contact state, an exact resume; a mask: those worlds only, their
-            # contacts starting cold
-            self.sim.restore_state(state["sim"], None if mask is None else self._warp.mask(
-                mask.reshape(self.num_envs).to(self.device, torch.bool)))
-        mask = self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
-        self._goal = torch.where(mask, state["goal"].to(self.device), self._goal)
-        self._steps = torch.where(mask, state["steps"].to(self.device), self._steps)
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything a checkpoint needs to continue bit for bit: :meth:`save_state` plus the goal generator."""
-        return {"episodes": self.save_state(), "generator": self._generator.get_state()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Bring back a :meth:`state_dict` (the episodes in progress and the goal generator)."""
-        self.restore_state(state["episodes"])
-        restore_generator(self._generator, state["generator"])  # a checkpoint from a CUDA generator: reseeded
+            self.sim.restore_state(state, None if mask is None else self._warp.mask(self._as_mask(mask)))
 
     def render(self, env_index: int = 0, *, width: int = 480, height: int = 360) -> np.ndarray:
         """RGB picture of one environment (see :func:`~cgraph_envs.rod_manipulator.render.render_frame`).
