@@ -144,6 +144,14 @@ def main(config: Config) -> dict:
         raise ConfigError(f"test_size and val_size must be positive, got {config.test_size} and {config.val_size}")
     if config.torch_threads < 0:
         raise ConfigError(f"torch_threads must be >= 0 (0: torch's default), got {config.torch_threads}")
+    for name in ("num_states", "num_envs", "batch_size", "epochs", "num_cells", "depth", "identifier_dim"):
+        if getattr(config, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
+    if not config.lr > 0:
+        raise ConfigError(f"--lr must be > 0, got {config.lr}")
+    if config.test_size + config.val_size >= config.num_states:
+        raise ConfigError(f"--num-states {config.num_states} cannot hold test {config.test_size} + validation "
+                          f"{config.val_size} + some training states")
     task = load_task(config.task, cgraph_envs.make_task)
     label_keys = list(dict.fromkeys(task.label_keys.values()))
     label_key = config.label or task.selector_label_key
@@ -179,7 +187,7 @@ def main(config: Config) -> dict:
     # ---------------------------------------------------------------- balanced, disjoint splits; training
     rows = balanced_rows(data["label"], num_nodes, torch.Generator().manual_seed(config.seed))
     if config.test_size + config.val_size >= len(rows):
-        raise ValueError(f"{len(rows)} balanced states cannot hold test {config.test_size} + validation "
+        raise ConfigError(f"{len(rows)} balanced states cannot hold test {config.test_size} + validation "
                          f"{config.val_size} + some training states; collect more (--num-states).")
     graph = ConfigurationGraph(task.neighbours, identifier_dim=config.identifier_dim, names=task.node_names)
     selector = AttentionSelector(graph, env_sizes(env).obs_dim, num_cells=config.num_cells,

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from recipe_loader import load_recipe
 
@@ -20,6 +21,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           check=False)
 
 
+@pytest.mark.slow
 def test_help_documents_the_kebab_case_flags():
     """--help works and lists the documented flags."""
     result = _run("--help")
@@ -29,6 +31,7 @@ def test_help_documents_the_kebab_case_flags():
         assert flag in result.stdout, flag
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_config_events_checkpoint_and_summary(tmp_path):
     """2,000 states and 2 epochs: config.json, events, selector.pt and summary.json with disjoint balanced splits."""
     result = _run("--num-states", "2000", "--num-envs", "64", "--epochs", "2", "--test-size", "150", "--val-size",
@@ -69,3 +72,52 @@ def test_first_occurrences_and_balanced_rows():
     rows = recipe.balanced_rows(labels, 3, torch.Generator().manual_seed(0))
     assert len(set(rows.tolist())) == 15 and torch.bincount(labels[rows]).tolist() == [5, 5, 5]
     assert not torch.equal(labels[rows], labels[rows].sort().values)  # classes mixed, not grouped
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("--task", "nope"), "unknown task 'nope'"),
+    (("--label", "colour"), "task 'cart_stem_contact' has no label entry 'colour'; choose from"),
+    (("--test-size", "0"), "test_size and val_size must be positive, got 0 and 50000"),
+    (("--val-size", "-5"), "test_size and val_size must be positive, got 50000 and -5"),
+    (("--torch-threads", "-1"), "torch_threads must be >= 0 (0: torch's default), got -1"),
+    (("--num-states", "0"), "--num-states must be >= 1, got 0"),
+    (("--num-envs", "0"), "--num-envs must be >= 1, got 0"),
+    (("--batch-size", "0"), "--batch-size must be >= 1, got 0"),
+    (("--epochs", "0"), "--epochs must be >= 1, got 0"),
+    (("--num-cells", "0"), "--num-cells must be >= 1, got 0"),
+    (("--depth", "0"), "--depth must be >= 1, got 0"),
+    (("--identifier-dim", "0"), "--identifier-dim must be >= 1, got 0"),
+    (("--lr", "0"), "--lr must be > 0, got 0.0"),
+    (("--lr", "-1e-3"), "--lr must be > 0, got -0.001"),
+    (("--num-states", "1000", "--test-size", "600", "--val-size", "400"),
+     "--num-states 1000 cannot hold test 600 + validation 400 + some training states"),
+])
+def test_bad_configuration_is_one_line_and_writes_no_run(tmp_path, capsys, monkeypatch, args, message):
+    """Each bad value or choice stops the recipe before it collects a state: one 'error: ...' line naming the
+    flag and the value, exit status 2 (run_cli, as the command line does), no run folder."""
+    from cgraph_trl.experiments.config import run_cli
+
+    recipe = load_recipe("train_selector.py")  # in this process: no interpreter start per case
+    monkeypatch.setattr(sys, "argv", ["train_selector.py", *args, "--root", str(tmp_path)])
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(recipe.main, recipe.Config)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "train_selector").exists()
+
+
+def test_too_few_balanced_states_for_the_splits_is_one_line(tmp_path, capsys, monkeypatch):
+    """400 states hold fewer balanced distinct states than test 150 + validation 150 + training need: after the
+    collection, one 'error: ...' line that says to collect more, exit status 2."""
+    from cgraph_trl.experiments.config import run_cli
+
+    recipe = load_recipe("train_selector.py")
+    monkeypatch.setattr(sys, "argv", ["train_selector.py", "--num-states", "400", "--num-envs", "16", "--test-size",
+                                      "150", "--val-size", "150", "--no-progress", "--root", str(tmp_path)])
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(recipe.main, recipe.Config)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "balanced states cannot hold test 150 + validation 150" in err, err
+    assert "collect more (--num-states)" in err and err.count("\n") == 1, err
