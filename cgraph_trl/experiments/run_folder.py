@@ -243,5 +243,10 @@ def write_run_outputs(run_dir: str | Path, summary: Mapping[str, Any], *, window
 
 
 def repository_runs(recipe_file: str, root: str | None) -> Path:
-    """The folder of the run folders: ``root``, else the repository's ``runs/`` (beside ``recipes/``)."""
-    return Path(root) if root else Path(recipe_file).resolve().parents[1] / "runs"
+    """The folder of the run folders: ``root``, else the repository's ``runs/`` (beside the ``recipes/`` folder that
+    holds ``recipe_file``, also from ``recipes/studies/`` or ``recipes/bench/``)."""
+    if root:
+        return Path(root)
+    path = Path(recipe_file).resolve()
+    recipes = next((parent for parent in path.parents if parent.name == "recipes"), path.parent)
+    return recipes.parent / "runs"
