@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from cgraph_trl.experiments import runner
 
 RECIPE = '''
@@ -49,6 +51,7 @@ def _spec(tmp_path: Path, mode: str) -> runner.RunSpec:
                           args=(mode,))
 
 
+@pytest.mark.slow
 def test_killed_recipe_resumes_error_is_not_retried_finished_is_skipped(tmp_path):
     specs = [_spec(tmp_path, mode) for mode in ("die", "error", "ok")]
     lines = []
@@ -67,6 +70,7 @@ def test_killed_recipe_resumes_error_is_not_retried_finished_is_skipped(tmp_path
     assert again[0].status == "skipped" and len(runner.read_attempts(ok.folder)["attempts"]) == 1
 
 
+@pytest.mark.slow
 def test_the_time_limit_stops_a_run_and_a_later_call_resumes_it(tmp_path):
     spec = _spec(tmp_path, "sleep")
     started = time.monotonic()
@@ -93,6 +97,7 @@ except TrainingStopped as stop:
 """
 
 
+@pytest.mark.slow
 def test_a_second_signal_to_the_runner_kills_a_recipe_that_does_not_stop(tmp_path):
     """A recipe that ignores SIGINT: the runner's first SIGINT asks it to stop (the grace would be 60 s), the second
     kills it at once; the run is reported stopped (exit -9) and run_all raises TrainingStopped naming the signal."""

@@ -20,6 +20,7 @@ def env():
     env.close()
 
 
+@pytest.mark.slow
 def test_the_id_is_registered_on_import():
     """Importing cgraph_envs registers cgraph/RodManipulator-v0; without the import the module-prefixed id works."""
     assert "cgraph/RodManipulator-v0" in gym.registry

@@ -31,6 +31,7 @@ def _run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
                           check=False, env=env)
 
 
+@pytest.mark.slow
 def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
     """Two methods for one seed each, 720 env steps, local backend, then the report: both rows, the plot, the page
     kept around the section, another task's section untouched, a second report replaces its own section, and a
@@ -64,6 +65,7 @@ def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
     assert (page.parent / "figures" / "cart_stem_contact_gpu_learning_curves.png").is_file()
 
 
+@pytest.mark.slow
 def test_stacked_sac_seeds_on_a_ray_instance_of_its_own(tmp_path):
     """Two SAC seeds stacked in one process (--stack 2) on the default backend: the runner starts a local Ray
     instance, stops it, and leaves no process; the report counts the stack as seeds '0.0' and '0.1'."""
@@ -90,6 +92,7 @@ def test_stacked_sac_seeds_on_a_ray_instance_of_its_own(tmp_path):
     assert curves["sac"][0]["steps"] == [720] and curves["sac"][0]["device"] == "cpu"
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_runs_with_their_checkpoints_and_the_same_command_resumes_them(tmp_path):
     """SIGINT to the runner's process group (a terminal's Ctrl-C) once the first run has checkpointed: the recipe
     gets one SIGINT (its own session: the runner passes the signal on), writes its checkpoint and dies by it; the
@@ -137,6 +140,7 @@ def _commands_with(text: str) -> list[str]:
     return found
 
 
+@pytest.mark.slow
 def test_methods_the_task_does_not_offer_are_refused_in_one_line(tmp_path):
     """graph-expert on CartStemContact (no expert agent): exit 2 and one line naming the reason and the choices;
     a bad --frames item too; --dry-run prints each run's command (the SB3 recipe gets its own network flag)."""

@@ -9,6 +9,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "gpu_comparison.sh"
 
 
@@ -17,6 +19,7 @@ def _phase(root: Path, *args: str, out: Path) -> subprocess.CompletedProcess:
                           env={**os.environ, "OUT": str(out)}, check=True)
 
 
+@pytest.mark.slow
 def test_pack_splits_checkpoints_into_parts_that_unpack_rebuilds(tmp_path):
     root = tmp_path / "repo"
     (root / "recipes").mkdir(parents=True)

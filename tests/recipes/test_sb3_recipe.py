@@ -54,6 +54,7 @@ def runs(tmp_path_factory):
                            halfway=halfway)
 
 
+@pytest.mark.slow
 def test_run_writes_the_kit_outputs_and_tags(runs):
     """summary.json has the kit's keys, the events file the kit's eval/ tags next to SB3's own, one events folder."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -78,6 +79,7 @@ def test_run_writes_the_kit_outputs_and_tags(runs):
     assert runs.full_stdout.strip().splitlines()[-1].startswith("not solved (rolling success >= 0.9 over 8 ")
 
 
+@pytest.mark.slow
 def test_last_evaluation_equals_evaluate_controller_on_the_saved_model(runs):
     """The kit's evaluate_controller, run here on the saved model through SB3's public predict(), gives the last
     logged evaluation exactly."""
@@ -114,6 +116,7 @@ def test_last_evaluation_equals_evaluate_controller_on_the_saved_model(runs):
     assert scores["mean_length"] == history["eval/mean_length"][-1][1]
 
 
+@pytest.mark.slow
 def test_time_outs_reach_the_buffer_as_non_terminal(runs):
     """The env truncates at 30 actions; SB3's buffer marks those dones as time-outs (bootstrapped), successes not."""
     import pickle
@@ -128,6 +131,7 @@ def test_time_outs_reach_the_buffer_as_non_terminal(runs):
     assert np.all(lengths[timeouts[ends] > 0] == 30) and np.all(lengths[timeouts[ends] == 0] <= 30)
 
 
+@pytest.mark.slow
 def test_resume_continues_the_run_bit_for_bit(runs):
     """600 steps, then --resume --extend-to 1200: the evaluation history continues and ends with the same
     evaluations and the same network parameters as the run of 1,200 steps at once."""
@@ -179,6 +183,7 @@ def test_stop_after_solved_ends_between_steps(tmp_path):
     (["--task", "no_such_task"], "unknown task 'no_such_task'"),
     (["--total-frames", "-5"], "--collector.total-frames must be an integer >= 1, got -5"),
 ])
+@pytest.mark.slow
 def test_bad_input_is_one_line_and_a_non_zero_exit(tmp_path, args, message):
     result = _run(*args, "--logger.root", str(tmp_path))
     assert result.returncode != 0

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from recipe_loader import load_recipe
 from torch.utils.tensorboard import SummaryWriter
 
@@ -22,6 +23,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           check=False)
 
 
+@pytest.mark.slow
 def test_the_grid_is_update_ratio_by_width_by_seed(tmp_path):
     """2 update ratios x 2 widths x 2 seeds: 8 trials, one folder each, the flags and the stop rule at half the cap;
     sb3 is refused (no update ratio flag)."""
@@ -50,6 +52,7 @@ def test_the_stop_rule_reads_the_mean_success_at_its_step(tmp_path):
     assert not stop  # (0.0 + 0.1 + 0.5) / 3 = 0.2: every evaluation so far when fewer than the window
 
 
+@pytest.mark.slow
 def test_a_hopeless_trial_is_stopped_and_reported(tmp_path):
     """One tiny trial with a bar it cannot pass: stopped at its first evaluation past half its cap, marked in
     attempts.json and in the report's table, which is written into the page between its markers."""
