@@ -1,15 +1,20 @@
-"""The benchmark recipes' synthetic inputs and timing: random stacked transitions, and the mean seconds of a call
-with the device synchronised around the timed loop."""
+"""The benchmark recipes' synthetic inputs, timing and machine record: random stacked transitions, the mean seconds
+of a call with the device synchronised around the timed loop, and where the figures come from."""
 
 from __future__ import annotations
 
+import datetime
+import importlib.metadata
+import os
+import platform
+import subprocess
 import time
 from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
 
-__all__ = ["random_batch", "random_next_node", "seconds_per_call"]
+__all__ = ["machine_info", "random_batch", "random_next_node", "seconds_per_call", "synchronize"]
 
 
 def random_next_node(num_stacks: int, batch: int, boundary_fraction: float) -> torch.Tensor:
@@ -48,3 +53,45 @@ def seconds_per_call(fn: Callable[[], None], iterations: int, warmup: int, devic
         fn()
     synchronize()
     return (time.perf_counter() - start) / iterations
+
+
+def synchronize(device: str | torch.device) -> None:
+    """Wait for the queued GPU work of torch and Warp on ``device`` (nothing to do on the CPU)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        import warp as wp
+
+        torch.cuda.synchronize(device)
+        wp.synchronize_device(str(device))
+
+
+def machine_info() -> dict[str, str | int]:
+    """Where the figures come from: platform, CPU model and count, threads, load, the versions of torch, Warp and
+    Newton, the date, and the GPU if there is one."""
+    info: dict[str, str | int] = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count() or 0,
+        "torch_threads": torch.get_num_threads(),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""),
+        "torch": torch.__version__,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+    }
+    for key, distribution in (("warp", "warp-lang"), ("newton", "newton")):
+        try:
+            info[key] = importlib.metadata.version(distribution)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        info["cpu_model"] = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines()
+                                 if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        pass
+    try:
+        info["load_average"] = " ".join(f"{load:.2f}" for load in os.getloadavg())
+    except OSError:
+        pass
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    return info

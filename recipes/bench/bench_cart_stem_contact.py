@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
-import platform
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,6 +31,8 @@ wp.config.quiet = True
 
 from cgraph_envs import CartStemContactEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.cart_stem_contact.gym import CartStemContactGymEnv  # noqa: E402
+
+from cgraph_trl.experiments.bench import machine_info, synchronize  # noqa: E402
 
 
 @dataclass
@@ -57,13 +57,6 @@ class BenchConfig:
     """Seed of the envs and of the random actions."""
     output: Path | None = None
     """JSON file to write; default runs/bench_cart_stem_contact/<timestamp>/bench.json."""
-
-
-def synchronize(device: str) -> None:
-    """Wait for queued GPU work of torch and Warp (nothing to do on the CPU)."""
-    if device.startswith("cuda"):
-        torch.cuda.synchronize(device)
-        wp.synchronize_device(device)
 
 
 def timed(device: str, warmup: int, steps: int, run_one) -> float:
@@ -121,22 +114,6 @@ def bench_gym(config: BenchConfig) -> float:
     return 1.0 / timed("cpu", config.warmup, config.gym_steps, gym_step)
 
 
-def machine() -> dict[str, str | int]:
-    """Where the figures come from."""
-    info: dict[str, str | int] = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count() or 0,
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "warp": wp.config.version,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-    }
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name()
-    return info
-
-
 def main(config: BenchConfig) -> dict:
     if config.min_envs < 1 or config.max_envs < config.min_envs or config.factor < 2:
         raise ValueError("need 1 <= min_envs <= max_envs and factor >= 2")
@@ -151,7 +128,8 @@ def main(config: BenchConfig) -> dict:
     single_command = wp.zeros(1, dtype=float, device="cpu")
     sim_single_rate = 1.0 / timed("cpu", config.warmup, config.gym_steps, lambda i: sim_single.sim.step(single_command))
 
-    print(f"\nCartStemContact env-steps/s on {config.device} ({machine().get('gpu', machine()['processor'])})\n")
+    info = machine_info()
+    print(f"\nCartStemContact env-steps/s on {config.device} ({info.get('gpu', info['processor'])})\n")
     print("| num_envs | simulator | TorchRL env | TorchRL / simulator |")
     print("|---:|---:|---:|---:|")
     for row in rows:
@@ -163,7 +141,7 @@ def main(config: BenchConfig) -> dict:
 
     result = {
         "config": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(config).items()},
-        "machine": machine(),
+        "machine": info,
         "results": rows,
         "gym": {"env_steps_per_s": gym_rate, "cpu_sim_single_env_steps_per_s": sim_single_rate},
     }

@@ -22,9 +22,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
-import platform
-import subprocess
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +33,9 @@ import warp as wp
 wp.config.quiet = True
 
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
+from cgraph_envs.rod_manipulator.sim import RodManipulatorParams  # noqa: E402
+
+from cgraph_trl.experiments.bench import machine_info, synchronize  # noqa: E402
 
 
 @dataclass
@@ -54,17 +54,14 @@ class BenchConfig:
     """Actions of the synchronised profile pass per size (0: no profile)."""
     capture: bool = True
     """Replay each action as a CUDA graph on a GPU (ignored on the CPU)."""
+    substeps: int = 10
+    """Solver substeps per action (``RodManipulatorParams.substeps``: the time step is 0.1 s / substeps)."""
+    iterations: int = 5
+    """VBD iterations per substep (``RodManipulatorParams.iterations``)."""
     seed: int = 0
     """Seed of the envs and of the random actions."""
     output: Path | None = None
     """JSON file to write; default runs/bench_rod_manipulator/<timestamp>/bench.json."""
-
-
-def synchronize(device: torch.device) -> None:
-    """Wait for queued GPU work of torch and Warp (nothing to do on the CPU)."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-        wp.synchronize_device(str(device))
 
 
 def timed(device: torch.device, warmup: int, steps: int, run_one) -> tuple[float, float]:
@@ -81,7 +78,8 @@ def timed(device: torch.device, warmup: int, steps: int, run_one) -> tuple[float
 
 def bench_size(config: BenchConfig, num_worlds: int) -> dict[str, float]:
     """Env-steps/s of the simulator and of the TorchRL env at ``num_worlds`` worlds, and the profile split."""
-    env = RodManipulatorEnv(num_worlds, device=config.device, seed=config.seed, capture=config.capture)
+    params = RodManipulatorParams(substeps=config.substeps, iterations=config.iterations)
+    env = RodManipulatorEnv(num_worlds, device=config.device, seed=config.seed, capture=config.capture, params=params)
     device = env.device
     generator = torch.Generator(device=device).manual_seed(config.seed)
     total = config.warmup + config.steps
@@ -128,39 +126,6 @@ def profile_split(env: RodManipulatorEnv, actions: torch.Tensor, steps: int) -> 
     return {name: seconds / total for name, seconds in split.items()}
 
 
-def machine() -> dict[str, str | int]:
-    """Where the figures come from."""
-    info: dict[str, str | int] = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count() or 0,
-        "torch_threads": torch.get_num_threads(),
-        "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""),
-        "torch": torch.__version__,
-        "warp": wp.config.version,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-    }
-    try:
-        import newton
-
-        info["newton"] = newton.__version__
-    except ImportError:  # pragma: no cover - newton is a dependency
-        pass
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        info["cpu_model"] = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines()
-                                 if line.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
-        pass
-    try:
-        info["load_average"] = " ".join(f"{load:.2f}" for load in os.getloadavg())
-    except OSError:
-        pass
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name()
-    return info
-
-
 def main(config: BenchConfig) -> dict:
     if not config.worlds or min(config.worlds) < 1 or config.steps < 1 or config.warmup < 0:
         raise ValueError("need --worlds of at least 1, --steps >= 1 and --warmup >= 0")
@@ -169,7 +134,7 @@ def main(config: BenchConfig) -> dict:
         rows.append(bench_size(config, size))
         print(f"{size} worlds: simulator {rows[-1]['sim_env_steps_per_s']:,.0f}, TorchRL env "
               f"{rows[-1]['torchrl_env_steps_per_s']:,.0f} env-steps/s", flush=True)
-    info = machine()
+    info = machine_info()
     on_cpu = torch.device(config.device).type == "cpu"
     print(f"\nRodManipulator env-steps/s on {config.device} ({info.get('gpu', info.get('cpu_model', ''))})\n")
     columns = ["worlds", "simulator", "TorchRL env"] + (["simulator / CPU s", "TorchRL / CPU s"] if on_cpu else [])
