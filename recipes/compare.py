@@ -1,7 +1,8 @@
 """Compare the methods on a task over seeds: run them (on Ray, or a local process pool), then write the comparison
 section of docs/results.md.
 
-Methods (each a recipe of this folder: same simulator, same evaluation, 100 fixed episodes every 600 env steps):
+Methods (``cgraph_trl.experiments.methods``; each a recipe of this folder: same simulator, same evaluation, 100 fixed
+episodes every 600 env steps):
 
 | method | command | needs |
 |---|---|---|
