@@ -24,12 +24,25 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess:
                           timeout=300, check=False)
 
 
+def _cli_in_process(monkeypatch, script: str, *args: str) -> None:
+    """``recipes/<script> <args>`` through the recipe's own command line (run_cli), in this process: the same parse
+    and the same one-line errors (SystemExit 2) as a new interpreter, without its start."""
+    from cgraph_trl.experiments.config import run_cli
+
+    recipe = load_recipe(script)
+    monkeypatch.setattr(sys, "argv", [script, *args])
+    run_cli(recipe.main, recipe.Config)
+
+
 def _only_run_dir(root: Path, recipe: str) -> Path:
     runs = list((root / recipe).iterdir())
     assert len(runs) == 1, runs
     return runs[0]
 
 
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["train_graph.py", "train_sac.py"])
 def test_help_lists_the_config_groups(script):
     """--help works and documents the nested, kebab-case groups."""
@@ -40,9 +53,13 @@ def test_help_lists_the_config_groups(script):
         assert flag in result.stdout, flag
 
 
-def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
+@pytest.mark.slow
+def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monkeypatch, capsys):
     """A 100-step QP graph run (categorical Evaluators, semi-MDP option discount) writes config, events, checkpoint,
-    curve and summary; resuming it reproduces them; inspect_critics.py reads its checkpoint."""
+    curve and summary; resuming it at its cap trains nothing and rewrites the same summary; --extend-to 160 adds the
+    evaluation at 160 to the same curve; a lower cap is refused; inspect_critics.py reads its checkpoint. (A run
+    resumed mid-run against the uninterrupted one: tests/recipes/test_train_graph_resume.py and the SIGINT test
+    below.)"""
     result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator", "categorical", "--option-discount",
                   "smdp", "--buffer.batch-size", "8", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
@@ -58,17 +75,19 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
     assert '"steps_to_solve"' in result.stdout  # the summary is printed
 
-    resumed = _run("train_graph.py", "--resume", str(run_dir))
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir))
     assert json.loads((run_dir / "summary.json").read_text()) == summary
 
-    extended = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "140")
-    assert extended.returncode == 0, extended.stderr[-3000:]
+    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), "--extend-to", "160")
     longer = json.loads((run_dir / "summary.json").read_text())
-    assert longer["frames"] == 140 and longer["eval_steps"][:2] == [60, 100]
-    assert json.loads((run_dir / "config.json").read_text())["collector"]["total_frames"] == 140
-    lowered = _run("train_graph.py", "--resume", str(run_dir), "--extend-to", "100")
-    assert lowered.returncode != 0 and "would lower the run's cap of 140" in lowered.stderr
+    assert longer["frames"] == 160 and longer["eval_steps"] == [60, 100, 160]
+    assert longer["eval_success_rate"][:2] == summary["eval_success_rate"]  # the same curve, continued
+    assert longer["eval_mean_return"][:2] == summary["eval_mean_return"]
+    assert json.loads((run_dir / "config.json").read_text())["collector"]["total_frames"] == 160
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as lowered:
+        _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), "--extend-to", "100")
+    assert lowered.value.code == 2 and "would lower the run's cap of 160" in capsys.readouterr().err
 
     inspected = _run("studies/inspect_critics.py", str(run_dir), "--last", "30", "--output",
                      str(tmp_path / "critics.json"))
@@ -77,7 +96,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     buffers = torch.load(run_dir / "checkpoint.pt", weights_only=False)["agents"]["evaluator"]["buffers"]["nodes"]
     stored = {name: node["data"] for name, node in zip(("left", "free", "right"), buffers, strict=True)
               if node["data"] is not None}
-    assert report["frames"] == 140 and set(report["nodes"]) == set(stored)
+    assert report["frames"] == 160 and set(report["nodes"]) == set(stored)
     assert max(float(node["discount_exponent"].max()) for node in stored.values()) > 1  # gamma^T: the flag arrived
     for name, figures in report["nodes"].items():
         recent = stored[name][-30:]
@@ -90,17 +109,28 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path):
     assert missing.returncode == 2 and "is not a train_graph.py run folder" in missing.stderr
 
 
+@pytest.mark.slow
 def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
-    """A 100-step SAC run with the sb3 preset records batch 200 and 5 updates per step in its resolved config."""
-    result = _run("train_sac.py", *TINY, "--preset", "sb3", "--logger.root", str(tmp_path))
+    """A 600-step SAC run with the sb3 preset records batch 200, 5 updates per step and learning_starts 500 in its
+    resolved config, and takes its gradient steps: none before 500 env steps, then 5 per env step of every batch
+    from the one that reaches 500 (batches of 20: 500, 520, ..., 600), 600 update rounds in all."""
+    frames = TINY.index("--collector.total-frames") + 1
+    args = [*TINY[:frames], "600", *TINY[frames + 1:]]
+    result = _run("train_sac.py", *args, "--preset", "sb3", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_sac")
     config = json.loads((run_dir / "config.json").read_text())
     assert config["buffer"]["batch_size"] == 200 and config["optim"]["updates_per_frame"] == 5.0
     assert config["optim"]["learning_starts"] == 500
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["frames"] == 100 and summary["preset"] == "sb3"
+    assert summary["frames"] == 600 and summary["preset"] == "sb3"
     assert list(run_dir.glob("events.out.tfevents.*")) and (run_dir / "learning_curve.png").is_file()
+    events = _events(run_dir)
+    rounds = {event.step: event.value for event in events.Scalars("train/update_rounds")}
+    assert all(value == 0 for step, value in rounds.items() if step < 500), rounds
+    assert sum(rounds.values()) == 5 * (600 - 500 + 20), rounds
+    losses = [tag for tag in events.Tags()["scalars"] if tag.startswith("loss/internal/")]
+    assert losses and min(event.step for event in events.Scalars(losses[0])) >= 500, losses
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -139,6 +169,7 @@ def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monk
     assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
 
 
+@pytest.mark.slow
 def test_the_command_line_prints_the_error_without_a_traceback(tmp_path):
     """The same through a real interpreter: one line on stderr, exit status 2, no traceback."""
     result = _run("train_sac.py", "--task", "nope", "--logger.root", str(tmp_path))
@@ -148,6 +179,7 @@ def test_the_command_line_prints_the_error_without_a_traceback(tmp_path):
         + " or give 'package.module:make_task'"]
 
 
+@pytest.mark.slow
 def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
     """With SAC internal agents (warm-up with the task's Evaluator rule in half the environments) the run logs the
     task's evaluation quantities and ends with the swap evaluation: the QP in three node sets and the Evaluator rule
@@ -164,14 +196,16 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
     transfer = json.loads((run_dir / "summary.json").read_text())["transfer"]
     assert set(transfer) == {"learned", "qp_node_1", "qp_nodes_0_2", "qp_all_nodes", "evaluator_rule"}
     assert transfer["learned"]["return_change_percent"] == 0.0
-    for entry in transfer.values():
-        assert -30.0 <= entry["mean_return"] <= 0.0 and 0.0 <= entry["success_rate"] <= 1.0
+    for entry in transfer.values():  # reward max(-M, -|x_tip - x_goal|) / M in [-1, 0): -length <= return < 0
+        assert -entry["mean_length"] - 1e-4 <= entry["mean_return"] < 0.0 and 0.0 <= entry["success_rate"] <= 1.0
+        assert entry["mean_length"] <= 30.0 and (entry["success_rate"] == 0.0 or entry["mean_length"] < 30.0)
         assert set(entry["success_by_goal"]) == set(entry["return_by_goal"]) == {"behind_left", "behind_right", "free"}
         returns = [value for value in entry["return_by_goal"].values() if value is not None]  # None: no such goal
         assert returns and all(-30.0 <= value <= 0.0 for value in returns)
         assert min(returns) <= entry["mean_return"] + 1e-3 and entry["mean_return"] <= max(returns) + 1e-3
 
 
+@pytest.mark.slow
 def test_graph_recipe_stacks_seeds_in_one_process(tmp_path):
     """--stack 2 (graph + QP): one process, two runs on the graph's disjoint union, each with its own learning
     curve, summary, nodes, transitions and task quantities per group; agents that read one run's node numbers are
@@ -215,6 +249,7 @@ def _scalar_tags(run_dir: Path) -> set[str]:
     return set(_events(run_dir).Tags()["scalars"])
 
 
+@pytest.mark.slow
 def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_path):
     """The RodManipulator graph agent (collision Selector, SAC internal agents, expert options) through the generic
     recipe: the run outputs, the expert options' counters per start node, the task's episode metrics and the
@@ -241,6 +276,7 @@ def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_pa
     assert all("abs_error" in entry["metrics"] for entry in summary["transfer"].values())
 
 
+@pytest.mark.slow
 def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demonstrations(tmp_path):
     """The one-node SAC baseline on RodManipulator with the reward's distance term switched off by an env option and
     the task's demonstrator playing the warm-up (one 30-action episode per env): its grasp and turn are in the
@@ -271,6 +307,7 @@ def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demons
     assert first.step == last.step == 60 and last.value < 0.5 * first.value, (first, last)
 
 
+@pytest.mark.slow
 def test_a_demonstrator_warmup_needs_a_task_that_offers_one():
     """CartStemContact offers no demonstrator: the recipe stops with one line that says so."""
     result = _run("train_sac.py", *TINY, "--collector.warmup", "demonstrator")
@@ -296,19 +333,21 @@ def test_graph_recipe_trains_and_evaluates_on_cuda(tmp_path, internal):
     assert json.loads((run_dir / "summary.json").read_text())["frames"] == 140
 
 
-def test_a_graph_run_stopped_by_sigint_leaves_its_checkpoint_and_dies_by_the_signal(tmp_path):
+@pytest.mark.slow
+def test_a_graph_run_stopped_by_sigint_leaves_its_checkpoint_dies_by_the_signal_and_resumes(tmp_path, monkeypatch):
     """SIGINT once training runs (its first interval checkpoint written): the recipe stops at a batch boundary,
     writes the checkpoint there, prints one `stopped:` line naming the step and dies by SIGINT, as a runner's time
-    limit expects."""
+    limit expects; `--resume` then goes on from that step, mid-run, to the cap and ends with the summary of the
+    same command run without a stop (same process, same machine: exactly)."""
     import signal
     import time
 
-    process = subprocess.Popen([sys.executable, str(RECIPES / "train_graph.py"), *TINY, "--internal", "qp",
-                                "--collector.total-frames", "100000", "--logger.checkpoint-interval", "20",
-                                "--logger.root", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True)
+    args = [*TINY, "--internal", "qp", "--collector.total-frames", "600", "--logger.checkpoint-interval", "20"]
+    process = subprocess.Popen([sys.executable, str(RECIPES / "train_graph.py"), *args,
+                                "--logger.root", str(tmp_path / "stopped")], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
-    while not list(tmp_path.glob("train_graph/*/checkpoint.pt")) and time.monotonic() < deadline:
+    while not list(tmp_path.glob("stopped/train_graph/*/checkpoint.pt")) and time.monotonic() < deadline:
         assert process.poll() is None, process.communicate()[1][-3000:]
         time.sleep(0.2)
     process.send_signal(signal.SIGINT)
@@ -316,6 +355,14 @@ def test_a_graph_run_stopped_by_sigint_leaves_its_checkpoint_and_dies_by_the_sig
     assert process.returncode == -signal.SIGINT, stderr[-3000:]
     (line,) = [line for line in stderr.splitlines() if line.startswith("stopped: ")]
     frames = int(line.split(" at ")[1].split(" env steps")[0])
-    checkpoint = torch.load(_only_run_dir(tmp_path, "train_graph") / "checkpoint.pt", weights_only=False)
-    assert checkpoint["frames"] == frames and frames >= 20 and frames % 10 == 0  # batches of 10 env steps
-    assert "Traceback" not in stderr
+    run_dir = _only_run_dir(tmp_path / "stopped", "train_graph")
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert checkpoint["frames"] == frames and 20 <= frames < 600 and frames % 20 == 0  # batches of 20 env steps
+    assert "Traceback" not in stderr and not (run_dir / "summary.json").exists()
+
+    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir))
+    _cli_in_process(monkeypatch, "train_graph.py", *args, "--logger.root", str(tmp_path / "straight"))
+    resumed, straight = (json.loads((_only_run_dir(tmp_path / name, "train_graph") / "summary.json").read_text())
+                         for name in ("stopped", "straight"))
+    assert resumed.pop("run_dir") != straight.pop("run_dir")
+    assert resumed["frames"] == 600 and resumed == straight
