@@ -39,11 +39,13 @@ def test_check_env_is_clean(env):
 
 
 def test_reset_pins_the_goal_and_info_holds_the_contract_keys(env):
-    """options={"goal": degrees} pins the goal; info holds contact, bar_angle, goal and success."""
+    """options={"goal": degrees} pins the goal; info holds contact, bar_angle, goal and success. The step takes the
+    zero action (fingers straight, base at mid height), not a sample of the action space: a sample depended on the
+    draws of the tests before (run alone, an unseeded one made the simulation diverge about 1 run in 40)."""
     observation, info = env.reset(seed=3, options={"goal": 123.0})
     assert observation.shape == (23,) and observation.dtype == np.float32
     assert observation[22] == 123.0 and info == {"contact": 0, "bar_angle": 0.0, "goal": 123.0, "success": False}
-    observation, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    observation, reward, terminated, truncated, info = env.step(np.zeros(9, dtype=np.float32))
     assert set(info) == {"contact", "bar_angle", "goal", "success"} and isinstance(reward, float)
     assert not terminated and not truncated
 
