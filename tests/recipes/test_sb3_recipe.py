@@ -183,10 +183,16 @@ def test_stop_after_solved_ends_between_steps(tmp_path):
     (["--task", "no_such_task"], "unknown task 'no_such_task'"),
     (["--total-frames", "-5"], "--collector.total-frames must be an integer >= 1, got -5"),
 ])
-@pytest.mark.slow
-def test_bad_input_is_one_line_and_a_non_zero_exit(tmp_path, args, message):
-    result = _run(*args, "--logger.root", str(tmp_path))
-    assert result.returncode != 0
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], result.stderr[-2000:]
+def test_bad_input_is_one_line_and_a_non_zero_exit(tmp_path, capsys, monkeypatch, args, message):
+    """Through the recipe's own command line (run_cli), in this process: one 'error: ...' line, exit status 2, no
+    run folder (a real interpreter prints the same: tests/recipes/test_recipes_smoke.py)."""
+    from cgraph_trl.experiments.config import run_cli
+
+    recipe = load_recipe("train_sb3_sac.py")
+    monkeypatch.setattr(sys, "argv", ["train_sb3_sac.py", *args, "--logger.root", str(tmp_path)])
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(recipe.main, recipe.Config, prog=recipe.RECIPE)
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert not list(tmp_path.iterdir())  # no run folder
