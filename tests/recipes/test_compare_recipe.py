@@ -140,22 +140,31 @@ def _commands_with(text: str) -> list[str]:
     return found
 
 
-@pytest.mark.slow
-def test_methods_the_task_does_not_offer_are_refused_in_one_line(tmp_path):
+def test_methods_the_task_does_not_offer_are_refused_in_one_line(tmp_path, capsys, monkeypatch):
     """graph-expert on CartStemContact (no expert agent): exit 2 and one line naming the reason and the choices;
-    a bad --frames item too; --dry-run prints each run's command (the SB3 recipe gets its own network flag)."""
-    refused = _run("run", "--methods", "graph-expert", "--root", str(tmp_path))
-    assert refused.returncode == 2 and "Traceback" not in refused.stderr
-    assert "offers no external agent 'expert'" in refused.stderr and "Available: ['sac'" in refused.stderr
-    frames = _run("run", "--frames", "graph=ten", "--root", str(tmp_path))
-    assert frames.returncode == 2 and "--frames takes method=N" in frames.stderr
-    dry = _run("run", "--dry-run", "--methods", "sac-sb3-terminal", "sb3", "--seeds", "3", "--root", str(tmp_path),
-               "--num-cells", "64", "--depth", "3")
-    assert dry.returncode == 0, dry.stderr
-    assert "train_sac.py --preset sb3 --timeouts-terminal --task cart_stem_contact --seed 3" in dry.stdout
-    assert "--collector.total-frames 250000" in dry.stdout  # the task's sac_total_frames
-    assert "train_sb3_sac.py --task cart_stem_contact --seed 3" in dry.stdout
-    assert "--sac.net-arch 64 64 64" in dry.stdout
+    a bad --frames item too; --dry-run prints each run's command (the SB3 recipe gets its own network flag). Through
+    compare.py's own command line (run_subcommand_cli), in this process."""
+    compare = load_recipe("compare.py", "compare_recipe")
+
+    def cli(*args: str) -> tuple[int, str, str]:
+        monkeypatch.setattr(sys, "argv", ["compare.py", *args])
+        with pytest.raises(SystemExit) as exit_info:
+            compare.main()
+        out, err = capsys.readouterr()
+        return exit_info.value.code, out, err
+
+    code, _, err = cli("run", "--methods", "graph-expert", "--root", str(tmp_path))
+    assert code == 2 and "Traceback" not in err and err.count("\n") == 1, err
+    assert "offers no external agent 'expert'" in err and "Available: ['sac'" in err
+    code, _, err = cli("run", "--frames", "graph=ten", "--root", str(tmp_path))
+    assert code == 2 and "--frames takes method=N" in err
+    code, out, err = cli("run", "--dry-run", "--methods", "sac-sb3-terminal", "sb3", "--seeds", "3", "--root",
+                         str(tmp_path), "--num-cells", "64", "--depth", "3")
+    assert code == 0, err
+    assert "train_sac.py --preset sb3 --timeouts-terminal --task cart_stem_contact --seed 3" in out
+    assert "--collector.total-frames 250000" in out  # the task's sac_total_frames
+    assert "train_sb3_sac.py --task cart_stem_contact --seed 3" in out
+    assert "--sac.net-arch 64 64 64" in out
     assert not any(tmp_path.iterdir())
 
 
