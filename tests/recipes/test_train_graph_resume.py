@@ -105,14 +105,29 @@ def recipe():
     return load_recipe("train_graph.py", "train_graph_resume_test")
 
 
+@pytest.fixture(scope="module")
+def straight(recipe, tmp_path_factory):
+    """The uninterrupted 160-step run of each Evaluator kind, made once for the module's tests (a function:
+    evaluator -> its run folder)."""
+    runs: dict[str, Path] = {}
+
+    def run(evaluator: str) -> Path:
+        if evaluator not in runs:
+            root = tmp_path_factory.mktemp(f"straight_{evaluator}")
+            summary = recipe.main(_config(recipe, root, evaluator=evaluator))
+            assert summary["frames"] == FRAMES and summary["eval_steps"] == [40, 80, 120, 160]
+            runs[evaluator] = _only_run_dir(root)
+        return runs[evaluator]
+
+    return run
+
+
 @pytest.mark.parametrize("evaluator", ["reference", "categorical"])
-def test_a_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, tmp_path, monkeypatch, evaluator):
+def test_a_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, straight, tmp_path, monkeypatch,
+                                                                       evaluator):
     """SIGINT at 60 of 160 env steps: the run stops at that batch boundary with its checkpoint, and --resume goes
     on to 160 with the uninterrupted run's evaluations, summary and final checkpoint (networks, optimisers, buffers,
     RNG streams, counters), bit for bit."""
-    straight = recipe.main(_config(recipe, tmp_path / "straight", evaluator=evaluator))
-    assert straight["frames"] == FRAMES and straight["eval_steps"] == [40, 80, 120, 160]
-
     original = recipe.train_with_progress
 
     def stopped_at(trainer, *, desc, progress):
@@ -128,20 +143,19 @@ def test_a_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, 
     resumed = recipe.main(recipe.Config(resume=str(run_dir)))
     assert resumed["frames"] == FRAMES
     assert json.loads((run_dir / "config.json").read_text())["evaluator"] == evaluator
-    assert _summary(run_dir) == _summary(_only_run_dir(tmp_path / "straight"))
-    _assert_same(_checkpoint(run_dir), _checkpoint(_only_run_dir(tmp_path / "straight")))
+    assert _summary(run_dir) == _summary(straight(evaluator))
+    _assert_same(_checkpoint(run_dir), _checkpoint(straight(evaluator)))
 
 
-def test_extend_to_continues_a_capped_run_on_the_uninterrupted_curve(recipe, tmp_path):
+def test_extend_to_continues_a_capped_run_on_the_uninterrupted_curve(recipe, straight, tmp_path):
     """A categorical-Evaluator run capped at 80 env steps, then --resume --extend-to 160, ends with the summary and
     checkpoint of the run capped at 160 from the start; --extend-to below the cap is refused by name."""
-    recipe.main(_config(recipe, tmp_path / "straight", evaluator="categorical"))
     recipe.main(_config(recipe, tmp_path / "extended", evaluator="categorical", frames=FRAMES // 2))
     run_dir = _only_run_dir(tmp_path / "extended")
     assert _checkpoint(run_dir)["frames"] == FRAMES // 2
     recipe.main(recipe.Config(resume=str(run_dir), extend_to=FRAMES))
     assert json.loads((run_dir / "config.json").read_text())["collector"]["total_frames"] == FRAMES
-    assert _summary(run_dir) == _summary(_only_run_dir(tmp_path / "straight"))
-    _assert_same(_checkpoint(run_dir), _checkpoint(_only_run_dir(tmp_path / "straight")))
+    assert _summary(run_dir) == _summary(straight("categorical"))
+    _assert_same(_checkpoint(run_dir), _checkpoint(straight("categorical")))
     with pytest.raises(recipe.ConfigError, match=f"would lower the run's cap of {FRAMES}"):
         recipe.main(recipe.Config(resume=str(run_dir), extend_to=FRAMES // 2))
