@@ -316,9 +316,15 @@ def parse_env_options(task: GraphTask, options: Sequence[str] | Mapping[str, Any
 
 
 def _parse_value(task: str, name: str, value: Any, hint: Any) -> Any:
-    """One option value from its string form, by the field's type (Literal, bool, int, float, str)."""
+    """One option value from its string form, by the field's type (Literal, bool, int, float, str, or one of them
+    or None: "none" gives None)."""
     if not isinstance(value, str):
         return value
+    arguments = typing.get_args(hint)
+    if type(None) in arguments and len(arguments) == 2:
+        if value.lower() == "none":
+            return None
+        hint = next(argument for argument in arguments if argument is not type(None))
     if typing.get_origin(hint) is typing.Literal:
         choices = typing.get_args(hint)
         if value not in choices:

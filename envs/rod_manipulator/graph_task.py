@@ -58,21 +58,27 @@ class RodManipulatorOptions:
     start: Literal["rest", "grasped"] = "rest"
     """where episodes start: "rest" (the paper's task) or "grasped", the fingers already holding the bar after the
     checks' squeeze grasp, tot_ang counted from there (a curriculum and a diagnosis, not the paper's task)"""
+    substeps: int | None = None
+    """solver substeps per action, the time step being 0.1 s / substeps (None: ``RodManipulatorParams``' default;
+    docs/envs/rod_manipulator.md#convergence gives the settings that converge and their cost)"""
+    iterations: int | None = None
+    """VBD iterations per substep (None: ``RodManipulatorParams``' default)"""
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
              features: frozenset[str] = frozenset(), blocks: int = 1, reference_floor_grouping: bool = False,
              distance_term: bool = True, clip_angle_reward: bool = False,
-             start: Literal["rest", "grasped"] = "rest"):
+             start: Literal["rest", "grasped"] = "rest", substeps: int | None = None, iterations: int | None = None):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
-    a diverged world inside the step."""
+    a diverged world inside the step. ``substeps`` / ``iterations``: the solver's, None keeping the default."""
     from .env import RodManipulatorEnv
     from .sim import RodManipulatorParams
 
     unknown = set(features) - {"reset_nonfinite"}
     if unknown:
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
-    params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping)
+    solver = {name: value for name, value in (("substeps", substeps), ("iterations", iterations)) if value is not None}
+    params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping, **solver)
     return RodManipulatorEnv(num_envs, device=device, seed=seed, blocks=blocks, params=params, on_diverged="reset",
                              distance_term=distance_term, clip_angle_reward=clip_angle_reward, start=start)
 

@@ -17,7 +17,8 @@ def test_task_describes_the_reference_graph():
     assert set(task.selectors) == {"contact"} and task.selector_label_key == "contact"
     assert set(task.external_agents) == {"expert"} and task.gym_id == "cgraph/RodManipulator-v0"
     assert parse_env_options(task, {"reference_floor_grouping": "true", "distance_term": "false"}) == {
-        "reference_floor_grouping": True, "distance_term": False, "clip_angle_reward": False, "start": "rest"}
+        "reference_floor_grouping": True, "distance_term": False, "clip_angle_reward": False, "start": "rest",
+        "substeps": None, "iterations": None}
     assert parse_env_options(task, ["start=grasped"])["start"] == "grasped"
     with pytest.raises(ValueError, match="'start' must be one of"):
         parse_env_options(task, ["start=held"])
@@ -72,3 +73,15 @@ def test_the_networks_see_the_angles_scaled_unless_asked_for_raw_inputs():
     raw = sac_settings(NetworkConfig(num_cells=8, depth=1, scale_observation=False), *groups,
                        observation_scale=task.observation_scale)
     assert raw.observation_scale is None
+
+
+def test_the_solver_settings_are_env_options():
+    """``--env.options substeps=20 iterations=none`` refines the time step and keeps the default iterations."""
+    task = make_task()
+    options = parse_env_options(task, ["substeps=20", "iterations=none"])
+    assert options["substeps"] == 20 and options["iterations"] is None
+    env = task.make_env(1, seed=0, **options)
+    params = env.sim.params
+    assert (params.substeps, params.iterations, params.dt) == (20, 5, pytest.approx(0.005))
+    with pytest.raises(ValueError, match="'substeps' must be a int"):
+        parse_env_options(task, ["substeps=fine"])
