@@ -83,7 +83,7 @@ from cgraph_envs.rod_manipulator.scripted import (  # noqa: E402
     fit_tip_map,
     turn_action,
 )
-from cgraph_envs.rod_manipulator.sim import MM  # noqa: E402
+from cgraph_envs.rod_manipulator.sim import MM, RodManipulatorParams  # noqa: E402
 from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
 from cgraph_trl.evaluation import rollout  # noqa: E402
@@ -144,6 +144,23 @@ class Config:
     on the trainer's fixed evaluation episodes, one row per --turn-rule-releases angle"""
     turn_rule_releases: tuple[float, ...] = (130.0, 150.0, 170.0)
     """with --turn-rule: the rule's release angles [deg]"""
+    substeps: int | None = None
+    """the solver's substeps per action (None: the simulator's default; docs/envs/rod_manipulator.md#convergence)"""
+    iterations: int | None = None
+    """the solver's iterations per substep (None: the simulator's default)"""
+
+    def solver(self) -> dict[str, int]:
+        """The solver settings given, as ``RodManipulatorParams`` keywords (and the task's env options)."""
+        return {name: value for name, value in (("substeps", self.substeps), ("iterations", self.iterations))
+                if value is not None}
+
+    def env(self, num_envs: int, **kwargs) -> RodManipulatorEnv:
+        """A ``RodManipulatorEnv`` of ``num_envs`` worlds with these solver settings (seed 0)."""
+        return RodManipulatorEnv(num_envs, seed=0, params=RodManipulatorParams(**self.solver()), **kwargs)
+
+    def env_config(self) -> EnvConfig:
+        """The recipes' env config with these solver settings as task options."""
+        return EnvConfig(options=tuple(f"{name}={value}" for name, value in self.solver().items()))
 
 
 def measure(config: Config) -> dict:
@@ -154,7 +171,7 @@ def measure(config: Config) -> dict:
     n = len(grid)
     lead = torch.tensor([g[0] for g in grid], dtype=torch.float64)
     radius = torch.tensor([g[1] for g in grid], dtype=torch.float64)
-    env = RodManipulatorEnv(n, seed=0, max_episode_steps=10_000)
+    env = config.env(n, max_episode_steps=10_000)
     env.reset_tensors(goal=torch.full((n,), 359.0))
     nodes, angles = [], []
     for action in SQUEEZE_GRASP:
@@ -262,7 +279,7 @@ def measure_regrasp(config: Config) -> dict:
     grid = [(lead, radius, release) for lead in config.regrasp_leads for radius in config.regrasp_radii
             for release in config.release_angles]
     lead, radius, release = (torch.tensor(column, dtype=torch.float64) for column in zip(*grid, strict=True))
-    env = RodManipulatorEnv(len(grid), seed=0)
+    env = config.env(len(grid))
     trace = play_regrasp(env, config.regrasp_goal, lead, radius, release, tip_map, config.regrasp_by)
     turned = torch.diff(trace["angle"], dim=1, prepend=torch.zeros(len(grid), 1, dtype=torch.float64)).abs()
     before_divergence = torch.arange(turned.shape[1])[None] < torch.where(
@@ -293,7 +310,7 @@ def measure_regrasp(config: Config) -> dict:
         from cgraph_envs.rod_manipulator.render import write_episode
 
         shown = worlds[config.gif_world]
-        replay = RodManipulatorEnv(1, seed=0)
+        replay = config.env(1)
         frames = [replay.render(0)]
         settings = [torch.tensor([shown[key]], dtype=torch.float64) for key in ("lead_deg", "radius_mm", "release_deg")]
         replayed = play_regrasp(replay, config.regrasp_goal, *settings, tip_map, config.regrasp_by, frames=frames)
@@ -302,7 +319,7 @@ def measure_regrasp(config: Config) -> dict:
     return {
         "date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
         "command": f"OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py --regrasp --regrasp-by "
-                   f"{config.regrasp_by}", "config": {
+                   f"{config.regrasp_by}" + "".join(f" --{k} {v}" for k, v in config.solver().items()), "config": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
         "tip_map": tip_map, "goal_deg": config.regrasp_goal, "solved_worlds": len(solved), "worlds_run": len(worlds),
         "seconds": round(time.perf_counter() - started, 1), "worlds": worlds,
@@ -313,6 +330,7 @@ def _evaluation_header(config: Config, flag: str, started: float) -> dict:
     """What every fixed-episode measurement records about itself (``flag``: its command-line switch)."""
     episodes = "" if config.demonstrator_episodes == Config.demonstrator_episodes else \
         f" --demonstrator-episodes {config.demonstrator_episodes}"
+    episodes += "".join(f" --{name} {value}" for name, value in config.solver().items())
     return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
             "command": f"OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py {flag}{episodes}",
             "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
@@ -334,7 +352,7 @@ def measure_demonstrator(config: Config) -> dict:
     episodes: success rate, per goal class and the task's episode metrics."""
     started = time.perf_counter()
     task = cgraph_envs.make_task("rod_manipulator")
-    base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
+    base = make_env(task, config.env_config(), config.demonstrator_episodes, seed=0)
     controller = one_node_controller(task.demonstrator.make(base), action_spec=base.action_spec)
     scores = _evaluate(controller, base, task)
     return {**_evaluation_header(config, "--demonstrator", started), **scores}
@@ -348,7 +366,7 @@ def measure_turn_rule(config: Config) -> dict:
     task = cgraph_envs.make_task("rod_manipulator")
     rows = []
     for release in config.turn_rule_releases:
-        base = make_env(task, EnvConfig(), config.demonstrator_episodes, seed=0)
+        base = make_env(task, config.env_config(), config.demonstrator_episodes, seed=0)
         graph = ConfigurationGraph(task.neighbours, identifier_dim=1, names=task.node_names)
         rule = make_evaluator_rule(base, release=release)  # the task's rule (its warm-up offer) at this release
         controller = HierarchicalController(graph, task.selectors["contact"](base), rule,
@@ -380,7 +398,7 @@ def measure_release(config: Config) -> dict:
     names = list(RELEASES)
     rows = []
     for turns in (0, config.release_turns):
-        env = RodManipulatorEnv(len(names), seed=0, max_episode_steps=10_000)
+        env = config.env(len(names), max_episode_steps=10_000)
         env.reset_tensors(goal=torch.full((len(names),), 359.0))
         bars = np.arange(len(names)) * env.sim.layout.bodies_per_world + env.sim.layout.bar_body
         for action in SQUEEZE_GRASP:
