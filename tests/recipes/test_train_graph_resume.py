@@ -139,21 +139,37 @@ def test_a_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, 
     run_dir = _only_run_dir(tmp_path / "resumed")
     assert _checkpoint(run_dir)["frames"] == STOP_AT and not (run_dir / "summary.json").exists()
 
-    monkeypatch.setattr(recipe, "train_with_progress", original)
+    starts: list[int] = []
+
+    def recorded(trainer, **kwargs):
+        starts.append(trainer.frames)
+        return original(trainer, **kwargs)
+
+    monkeypatch.setattr(recipe, "train_with_progress", recorded)
     resumed = recipe.main(recipe.Config(resume=str(run_dir)))
+    assert starts == [STOP_AT]  # it went on from the checkpoint (a fresh start of the same seed would end the same)
     assert resumed["frames"] == FRAMES
     assert json.loads((run_dir / "config.json").read_text())["evaluator"] == evaluator
     assert _summary(run_dir) == _summary(straight(evaluator))
     _assert_same(_checkpoint(run_dir), _checkpoint(straight(evaluator)))
 
 
-def test_extend_to_continues_a_capped_run_on_the_uninterrupted_curve(recipe, straight, tmp_path):
+def test_extend_to_continues_a_capped_run_on_the_uninterrupted_curve(recipe, straight, tmp_path, monkeypatch):
     """A categorical-Evaluator run capped at 80 env steps, then --resume --extend-to 160, ends with the summary and
     checkpoint of the run capped at 160 from the start; --extend-to below the cap is refused by name."""
     recipe.main(_config(recipe, tmp_path / "extended", evaluator="categorical", frames=FRAMES // 2))
     run_dir = _only_run_dir(tmp_path / "extended")
     assert _checkpoint(run_dir)["frames"] == FRAMES // 2
+    starts: list[int] = []
+    original = recipe.train_with_progress
+
+    def recorded(trainer, **kwargs):
+        starts.append(trainer.frames)
+        return original(trainer, **kwargs)
+
+    monkeypatch.setattr(recipe, "train_with_progress", recorded)
     recipe.main(recipe.Config(resume=str(run_dir), extend_to=FRAMES))
+    assert starts == [FRAMES // 2]  # it went on from the checkpoint
     assert json.loads((run_dir / "config.json").read_text())["collector"]["total_frames"] == FRAMES
     assert _summary(run_dir) == _summary(straight("categorical"))
     _assert_same(_checkpoint(run_dir), _checkpoint(straight("categorical")))
