@@ -1,0 +1,47 @@
+"""recipes/studies/rod_convergence.py: its settings, its batched action sequences and one cheap real setting."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from recipe_loader import load_recipe
+
+study = load_recipe("studies/rod_convergence.py", "rod_convergence")
+
+
+def test_settings_parse_and_bad_ones_are_named():
+    assert study.parse_setting("20x40") == (20, 40)
+    for bad in ("20", "0x5", "fine", "10x-1"):
+        with pytest.raises(ValueError, match="SUBSTEPSxITERATIONS|positive"):
+            study.parse_setting(bad)
+
+
+def test_every_world_plays_its_sequence_with_bounded_jitter():
+    """World 0 of each block plays its sequence exactly, the others within the jitter on the frame angles only, and
+    every sequence is padded (and held) with its last action."""
+    names, worlds, jitter, hold = ["grasp_turn", "expert_after_approach"], 3, 1e-6, 2
+    actions = study.batched_actions(names, hold, worlds, jitter)
+    steps = max(len(study.SEQUENCES[name]) for name in names) + hold
+    assert actions.shape == (steps, len(names) * worlds, 9)
+    for k, name in enumerate(names):
+        sequence = torch.tensor(study.SEQUENCES[name])
+        block = actions[:, k * worlds:(k + 1) * worlds]
+        assert torch.equal(block[:len(sequence), 0], sequence)
+        assert torch.equal(block[len(sequence):, 0], sequence[-1].expand(steps - len(sequence), 9))
+        shift = block - block[:, :1]
+        assert shift[..., :8].abs().max() <= jitter and shift[..., :8].abs().max() > 0
+        assert torch.equal(shift[..., 8], torch.zeros_like(shift[..., 8]))
+
+
+@pytest.mark.slow
+def test_the_grasp_turns_the_bar_each_way_at_the_defaults():
+    """The squeeze grasp and turn ends clockwise-negative and the turn back positive, by more than 10 degrees, at
+    every setting of the study (docs/envs/rod_manipulator.md#convergence); here at the defaults, with no world
+    diverged and the fingers pressing the bar."""
+    config = study.Config(sequences=["grasp_turn", "grasp_turn_back"], jitter_worlds=2, hold=0)
+    result = study.run_setting("10x5", config)
+    turn, back = result["grasp_turn"], result["grasp_turn_back"]
+    assert turn["final_angle"] < -10.0 and back["final_angle"] > 10.0
+    assert turn["diverged"] == back["diverged"] == 0
+    assert turn["penetration"]["finger-bar"] > 0.0
+    assert len(turn["angles"]) == len(study.SEQUENCES["grasp_turn"])
