@@ -17,12 +17,17 @@ sequence: world 0's final bar angle [deg] and centre [mm], the spread of the fin
 diverged worlds and the deepest finger-bar, finger-finger and bar-floor penetrations over the run; then each
 setting's largest difference to the reference setting (``--reference``) over the sequences.
 
+``--presses`` plays instead a gentle press (every sign combination of small mid-frame rolls and pitches, the bases
+lowered onto the bar) per setting and counts the diverged worlds.
+
 Run:
     OMP_NUM_THREADS=1 python recipes/studies/rod_convergence.py --settings 10x5 20x20 40x80 --output study.json
+    OMP_NUM_THREADS=1 python recipes/studies/rod_convergence.py --presses --settings 10x5 100x40
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from dataclasses import dataclass, field
@@ -81,6 +86,9 @@ class Config:
     """actions that repeat each sequence's last action at its end"""
     sequences: list[str] = field(default_factory=lambda: list(SEQUENCES))
     """which sequences to play"""
+    presses: bool = False
+    """instead, per setting: the gentle presses (``gentle_presses``), their diverged worlds and deepest finger-bar
+    penetration"""
     device: str = "cpu"
     """device of the simulator"""
     output: Path | None = None
@@ -161,9 +169,36 @@ def run_setting(setting: str, config: Config) -> dict[str, object]:
     return result
 
 
+def gentle_presses(setting: str, config: Config) -> dict[str, object]:
+    """Five actions of a gentle press from a reset, in 16 worlds: both mid frames rolled by +-0.2 and pitched by
+    +-0.1 (every sign combination, tips following), the bases lowered to -30 mm onto the bar. Diverged worlds and
+    the deepest finger-bar penetration [mm] over the five actions."""
+    substeps, iterations = parse_setting(setting)
+    signs = torch.tensor(list(itertools.product((1.0, -1.0), repeat=4)))
+    actions = torch.zeros(len(signs), 9)
+    actions[:, [2, 6]], actions[:, [3, 7]], actions[:, 8] = 0.2 * signs[:, :2], 0.1 * signs[:, 2:], 0.5
+    env = RodManipulatorEnv(len(signs), device=config.device, seed=0,
+                            params=RodManipulatorParams(substeps=substeps, iterations=iterations))
+    diverged = torch.zeros(len(signs), dtype=torch.bool)
+    deepest = np.zeros(len(signs))
+    for _ in range(5):
+        diverged |= env.step_tensors(actions.to(env.device))["diverged"].reshape(-1).cpu()
+        deepest = np.maximum(deepest, env.sim.contact_penetration()["finger-bar"])
+    return {"worlds": len(signs), "diverged": int(diverged.sum()), "finger_bar_penetration": float(deepest.max())}
+
+
 def main(config: Config) -> dict[str, object]:
     for setting in config.settings:
         parse_setting(setting)
+    if config.presses:
+        presses = {setting: gentle_presses(setting, config) for setting in config.settings}
+        for setting, row in presses.items():
+            print(f"{setting:>7s}: {row['diverged']} of {row['worlds']} presses diverged, deepest finger-bar "
+                  f"penetration {row['finger_bar_penetration']:.2f} mm")
+        if config.output is not None:
+            config.output.parent.mkdir(parents=True, exist_ok=True)
+            config.output.write_text(json.dumps({"presses": presses}, indent=1))
+        return presses
     unknown = sorted(set(config.sequences) - set(SEQUENCES))
     if unknown:
         raise ValueError(f"unknown sequences {unknown}; known: {list(SEQUENCES)}")
