@@ -36,6 +36,7 @@ __all__ = [
     "RodManipulatorSim",
     "SENSOR_RADIUS",
     "SENSOR_Z",
+    "SegmentBody",
     "SimState",
     "TIP_FRAME_Z",
     "TIP_ZONE",
@@ -227,6 +228,28 @@ class RodManipulatorParams:
         edges = [BASE_ZONE[0], *upper, *lower, TIP_ZONE[1]]
         return [(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
+    def segment_bodies(self) -> list[SegmentBody]:
+        """Every body of one finger (:meth:`segments`, base to tip) with its mass, inertia and collision capsules:
+        the finger's mass spread over the revolved profile's volume, each body a solid cylinder of its segment's
+        length and volume, its capsules the parts of :data:`CAPSULES` inside the segment."""
+        segments = self.segments()
+        volumes = np.array([_integral(lambda z: math.pi * finger_radius(z) ** 2, top, bottom)
+                            for top, bottom in segments])
+        masses = self.finger_mass * volumes / volumes.sum()
+        bodies = []
+        for (top, bottom), volume, mass in zip(segments, volumes, masses, strict=True):
+            centre, length = 0.5 * (top + bottom), (top - bottom) * MM
+            radius = math.sqrt(volume / (math.pi * (top - bottom))) * MM
+            axial = float(mass) * (3.0 * radius**2 + length**2) / 12.0
+            capsules = []
+            for axis_top, axis_bottom, capsule_radius in CAPSULES:
+                high, low = min(top, axis_top), max(bottom, axis_bottom)
+                if high - low > 1e-9:  # body frame: origin at the segment centre, local z = -(world z - centre)
+                    capsules.append(((centre - 0.5 * (high + low)) * MM, capsule_radius * MM, 0.5 * (high - low) * MM))
+            bodies.append(SegmentBody(centre=centre, mass=float(mass),
+                                      inertia=(axial, axial, 0.5 * float(mass) * radius**2), capsules=tuple(capsules)))
+        return bodies
+
     @property
     def mid_segment(self) -> int:
         """Index of the mid-zone body in :meth:`segments`."""
@@ -273,6 +296,23 @@ class RodManipulatorParams:
                 "shear": 1.0 / compliance(lambda r: self.shear_scale * self.shear_coefficient * g * math.pi * r**2),
             })
         return joints
+
+
+@dataclass(frozen=True)
+class SegmentBody:
+    """One rigid body of a finger chain, as :meth:`RodManipulatorParams.segment_bodies` gives it.
+
+    Attributes:
+        centre: Height of its centre on the straight finger [mm].
+        mass: Mass [kg].
+        inertia: Principal moments about its centre [kg m^2], body axes (the third along the finger).
+        capsules: Its collision capsules as (offset along the body's z [m], radius [m], half height [m]).
+    """
+
+    centre: float
+    mass: float
+    inertia: tuple[float, float, float]
+    capsules: tuple[tuple[float, float, float], ...]
 
 
 @dataclass(frozen=True)
@@ -377,33 +417,20 @@ class RodManipulatorSim:
         rest = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)  # body +z along the finger, downward
         self._rest_rotation = rest
         segments = p.segments()
-        volumes = np.array([_integral(lambda z: math.pi * finger_radius(z) ** 2, top, bottom)
-                            for top, bottom in segments])
-        masses = p.finger_mass * volumes / volumes.sum()
         stiffness = p.joint_stiffness()
         finger_bodies, finger_shapes, base, mid_drv, tip_drv, anchors = [], [], [], [], [], []
         for finger, x_mm in enumerate(FINGER_X):
             group = -(finger + 1)  # negative: no contact inside a finger, contact with everything else
             bodies, shapes = [], []
-            for k, (top, bottom) in enumerate(segments):
-                centre = 0.5 * (top + bottom)
-                length = (top - bottom) * MM
-                radius = math.sqrt(volumes[k] / (math.pi * (top - bottom))) * MM
-                mass = float(masses[k])
-                axial = mass * (3.0 * radius**2 + length**2) / 12.0
+            for k, segment in enumerate(p.segment_bodies()):
                 body = world.add_link(
-                    xform=wp.transform(wp.vec3(x_mm * MM, 0.0, centre * MM), rest), mass=mass,
-                    inertia=wp.mat33(axial, 0.0, 0.0, 0.0, axial, 0.0, 0.0, 0.0, 0.5 * mass * radius**2),
-                    lock_inertia=True, is_kinematic=k == 0, label=f"finger{finger}_segment{k}")
-                for axis_top, axis_bottom, capsule_radius in CAPSULES:
-                    high, low = min(top, axis_top), max(bottom, axis_bottom)
-                    if high - low > 1e-9:
-                        # body frame: origin at the segment centre, local z = -(world z - centre)
-                        world.add_shape_capsule(
-                            body, xform=wp.transform(wp.vec3(0.0, 0.0, (centre - 0.5 * (high + low)) * MM),
-                                                     wp.quat_identity()),
-                            radius=capsule_radius * MM, half_height=0.5 * (high - low) * MM, cfg=shape_config(group))
-                        shapes.append(world.shape_count - 1)
+                    xform=wp.transform(wp.vec3(x_mm * MM, 0.0, segment.centre * MM), rest), mass=segment.mass,
+                    inertia=wp.mat33(*np.diag(segment.inertia).flatten()), lock_inertia=True, is_kinematic=k == 0,
+                    label=f"finger{finger}_segment{k}")
+                for offset, capsule_radius, half_height in segment.capsules:
+                    world.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0, 0.0, offset), wp.quat_identity()),
+                                            radius=capsule_radius, half_height=half_height, cfg=shape_config(group))
+                    shapes.append(world.shape_count - 1)
                 bodies.append(body)
             for j, joint in enumerate(stiffness):
                 upper, lower = segments[j], segments[j + 1]

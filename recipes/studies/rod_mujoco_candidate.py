@@ -3,8 +3,7 @@
 RodManipulator's scene rebuilt for Newton's ``SolverMuJoCo`` (MuJoCo's C engine or MuJoCo Warp), played with the
 checks' squeeze grasp and turn, to see whether its contact-rich motion converges in the time step and the solver
 tolerance. Nothing of the environment changes: this is a study of a candidate engine, built with Newton's
-``ModelBuilder`` from the same parameters (``RodManipulatorParams.segments()``, ``joint_stiffness()``, ``CAPSULES``,
-``finger_radius``):
+``ModelBuilder`` from the same parameters (``RodManipulatorParams.segment_bodies()``, ``joint_stiffness()``):
 
 - each finger a chain of capsule bodies, joint j between bodies j and j + 1 a D6 joint with three angular axes (bend
   about the body x and y axes, twist about the finger axis) at the segments' boundary, with MuJoCo passive joint
@@ -42,15 +41,15 @@ action per world (measurements excluded). ``--worlds N --jitter s`` adds fixed u
 entries of worlds 1..N-1; ``--vbd 10x5 20x40`` plays the same sequence on the project's ``RodManipulatorSim`` (VBD,
 S substeps x I iterations) for comparison.
 
-Run (MuJoCo lives outside the project venv):
-    pip install --no-deps --target /tmp/mjsite mujoco==3.17.0 mujoco-warp==3.17.0
-    PYTHONPATH=/tmp/mjsite OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
+Run (MuJoCo is the project's optional extra ``[mujoco]``):
+    pip install -e ".[mujoco]"
+    OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
         --engine c --dt 0.002 0.001 0.0005 --tolerance 1e-6 1e-8 1e-10
-    PYTHONPATH=/tmp/mjsite OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
+    OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
         --engine c --dt 0.002 0.0005 --tolerance 1e-10 --iterations 1 2 4 8
-    PYTHONPATH=/tmp/mjsite OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
+    OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
         --engine c --worlds 5 --jitter 1e-3 --dt 0.002 0.0005 --vbd 10x5 20x40 40x80
-    PYTHONPATH=/tmp/mjsite OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
+    OMP_NUM_THREADS=1 python recipes/studies/rod_mujoco_candidate.py \
         --engine warp --worlds 16 --jitter 1e-6 --dt 0.002 --tolerance 1e-8
 """
 
@@ -70,12 +69,10 @@ wp.config.quiet = True
 
 from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, SQUEEZE_TURN  # noqa: E402
 from cgraph_envs.rod_manipulator.sim import (  # noqa: E402
-    CAPSULES,
     FINGER_X,
     MID_FRAME_Z,
     TIP_FRAME_Z,
     RodManipulatorParams,
-    finger_radius,
 )
 
 MM = 1.0e-3
@@ -202,33 +199,20 @@ def build(newton, params: RodManipulatorParams, cfg: Config, worlds: int):
 
     rest = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)  # body +z along the finger, downward
     segments = p.segments()
-    volumes = np.array([np.trapezoid(math.pi * finger_radius(z) ** 2, z)
-                        for z in (np.linspace(b, t, 2001) for t, b in segments)])
-    masses = p.finger_mass * volumes / volumes.sum()
     stiffness = p.joint_stiffness()
     gravcomp = {"mujoco:gravcomp": 0.0 if p.finger_weight else 1.0}
     for finger, x_mm in enumerate(FINGER_X):
         group = -(finger + 1)
         bodies = []
-        for k, (top, bottom) in enumerate(segments):
-            centre = 0.5 * (top + bottom)
-            length = (top - bottom) * MM
-            radius = math.sqrt(volumes[k] / (math.pi * (top - bottom))) * MM
-            mass = float(masses[k])
-            axial = mass * (3.0 * radius**2 + length**2) / 12.0
+        for k, segment in enumerate(p.segment_bodies()):
             body = world.add_link(
-                xform=wp.transform(wp.vec3(x_mm * MM, 0.0, centre * MM), rest), mass=mass,
-                inertia=wp.mat33(axial, 0.0, 0.0, 0.0, axial, 0.0, 0.0, 0.0, 0.5 * mass * radius**2),
-                lock_inertia=True, is_kinematic=k == 0, label=f"finger{finger}_segment{k}",
-                custom_attributes=None if k == 0 else gravcomp)
-            for axis_top, axis_bottom, capsule_radius in CAPSULES:
-                high, low = min(top, axis_top), max(bottom, axis_bottom)
-                if high - low > 1e-9:
-                    world.add_shape_capsule(
-                        body, xform=wp.transform(wp.vec3(0.0, 0.0, (centre - 0.5 * (high + low)) * MM),
-                                                 wp.quat_identity()),
-                        radius=capsule_radius * MM + inflate, half_height=0.5 * (high - low) * MM, cfg=shape_cfg(group))
-                    layout.shape_role[world.shape_count - 1] = finger
+                xform=wp.transform(wp.vec3(x_mm * MM, 0.0, segment.centre * MM), rest), mass=segment.mass,
+                inertia=wp.mat33(*np.diag(segment.inertia).flatten()), lock_inertia=True, is_kinematic=k == 0,
+                label=f"finger{finger}_segment{k}", custom_attributes=None if k == 0 else gravcomp)
+            for offset, capsule_radius, half_height in segment.capsules:
+                world.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0, 0.0, offset), wp.quat_identity()),
+                                        radius=capsule_radius + inflate, half_height=half_height, cfg=shape_cfg(group))
+                layout.shape_role[world.shape_count - 1] = finger
             bodies.append(body)
         joints = [world.add_joint_prismatic(
             -1, bodies[0], parent_xform=wp.transform(wp.vec3(x_mm * MM, 0.0, 0.5 * sum(segments[0]) * MM),
