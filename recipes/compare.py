@@ -67,13 +67,12 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Literal
 
 import cgraph_envs
 import numpy as np
 
 from cgraph_trl.errors import ConfigError
-from cgraph_trl.experiments.config import run_subcommand_cli
+from cgraph_trl.experiments.config import RunnerConfig, run_subcommand_cli
 from cgraph_trl.experiments.methods import (
     METHODS,
     THRESHOLD,
@@ -127,7 +126,7 @@ def run_folder(root: Path, method: str, seeds: list[int]) -> Path:
 
 
 @dataclasses.dataclass
-class Run:
+class Run(RunnerConfig):
     """Launch the runs."""
 
     task: str = "cart_stem_contact"
@@ -159,27 +158,10 @@ class Run:
     no Evaluator rule); the others run one seed per process"""
     device: str = "cpu"
     """device of every run's simulators and networks (e.g. cuda:0: the card Ray gave the run)"""
-    backend: Literal["ray", "local"] = "ray"
-    """ray: one Ray task per run; local: a pool of --jobs threads on this machine, no Ray"""
-    address: str | None = None
-    """Ray cluster to join ('auto', '<head>:6379', 'ray://<head>:10001'); None: start a local Ray instance of
-    --jobs x --cpus-per-run CPUs and stop it at the end"""
-    jobs: int = 2
-    """runs at once on this machine (local backend, local Ray instance)"""
-    cpus_per_run: float = 1.0
-    """CPUs each run holds (Ray num_cpus; the recipe's OMP_NUM_THREADS)"""
-    gpus_per_run: float = 0.0
-    """GPUs each run holds (Ray num_gpus; 0.5: two stacked-seed processes per card)"""
-    max_retries: int = 3
-    """attempts after the first of a run whose worker or recipe process died (each resumes from the checkpoint)"""
     time_limit: float | None = None
     """seconds after which unfinished runs are stopped (events and checkpoints kept: run again to resume them)"""
-    nice: int = 0
-    """niceness added to every recipe process (a shared machine)"""
     rerun_finished: bool = False
     """resume runs whose folder already holds a finished run (default: skip them)"""
-    dry_run: bool = False
-    """print the runs' command lines and folders, run nothing"""
 
 
 @dataclasses.dataclass

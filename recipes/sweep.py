@@ -25,13 +25,12 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Literal
 
 import cgraph_envs
 import numpy as np
 
 from cgraph_trl.errors import ConfigError
-from cgraph_trl.experiments.config import run_subcommand_cli
+from cgraph_trl.experiments.config import RunnerConfig, run_subcommand_cli
 from cgraph_trl.experiments.methods import (
     METHODS,
     THRESHOLD,
@@ -51,8 +50,8 @@ SWEEP_FILE = "sweep.json"
 
 
 @dataclasses.dataclass
-class Run:
-    """Launch the trials."""
+class Run(RunnerConfig):
+    """Launch the trials (the launch options: RunnerConfig's, a run being a trial)."""
 
     task: str = "cart_stem_contact"
     """the task (cgraph_envs.TASKS or 'package.module:make_task')"""
@@ -82,22 +81,6 @@ class Run:
     """folder of the trials (None: runs/sweep_<task>_<method>)"""
     device: str = "cpu"
     """device of every trial"""
-    backend: Literal["ray", "local"] = "ray"
-    """ray: one Ray task per trial; local: a pool of --jobs threads, no Ray"""
-    address: str | None = None
-    """Ray cluster to join (None: a local Ray instance of --jobs x --cpus-per-run CPUs, stopped at the end)"""
-    jobs: int = 2
-    """trials at once on this machine"""
-    cpus_per_run: float = 1.0
-    """CPUs each trial holds"""
-    gpus_per_run: float = 0.0
-    """GPUs each trial holds (fractional: several trials per card)"""
-    max_retries: int = 3
-    """attempts after the first of a trial whose worker died (each resumes from its checkpoint)"""
-    nice: int = 0
-    """niceness added to every trial process"""
-    dry_run: bool = False
-    """print the trials' command lines, run nothing"""
 
 
 @dataclasses.dataclass

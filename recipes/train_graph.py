@@ -48,28 +48,23 @@ from cgraph_trl.experiments.config import (
     run_cli,
     sac_settings,
 )
-from cgraph_trl.experiments.run_folder import (
-    config_markdown,
-    open_run,
-    repository_runs,
-    write_run_outputs,
-    write_summary,
-)
+from cgraph_trl.experiments.run_folder import open_run, repository_runs
 from cgraph_trl.experiments.training import (
     check_choices,
     load_task,
     make_env,
+    make_trainer,
     make_warmup,
     record_episode,
     train_with_progress,
+    write_outputs,
 )
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.selector import AttentionSelector, BlockSelector
 from cgraph_trl.objectives.selector import train_selector
 from cgraph_trl.task import GraphTask, env_sizes
-from cgraph_trl.trainer import GraphTrainer, seed_everything
+from cgraph_trl.trainer import seed_everything
 
 RECIPE = Path(__file__).stem
 TRANSFER_SEED = 2_000_003  # fixed episodes of the transfer experiment, apart from the training and evaluation ones
@@ -272,20 +267,11 @@ def main(config: Config) -> dict:
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
     schedule = make_schedule(config.collector, config.logger, config.optim)
-    logger = None if transfer_only else TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
-    if state is None:
-        logger.text("config", config_markdown(dataclasses.asdict(config)))
-        logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
-                      metrics=task.metric_names)
-        if "selector_test_accuracy" in report:
-            logger.scalar("selector/test_accuracy", report["selector_test_accuracy"], 0)
-    trainer = GraphTrainer(env, eval_env, controller, router, list(kinds.values()), config=schedule, logger=logger,
-                           checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
-                           positions_label=task.positions_label, label_keys=task.label_keys,
-                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics,
-                           trace_keys=task.trace_keys, groups=runs)
-    if state is not None:
-        trainer.load_state_dict(state)
+    trainer, logger = make_trainer(
+        task, env, eval_env, controller, router, kinds.values(), schedule=schedule, run_dir=run_dir, config=config,
+        state=state, groups=runs, label_keys=task.label_keys, log=not transfer_only,
+        scalars={"selector/test_accuracy": report["selector_test_accuracy"]} if "selector_test_accuracy" in report
+        else None)
     if transfer_only:
         if runs > 1:
             raise ConfigError(f"--transfer-only evaluates one run; {run_dir} stacks {runs}")
@@ -300,14 +286,11 @@ def main(config: Config) -> dict:
     summary = {"recipe": RECIPE, "task": task.name, "run_dir": str(run_dir), "seed": config.seed,
                "selector": config.selector, "internal": config.internal, "external": config.external, "stack": runs,
                **report, **summary}
-    curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
     if runs > 1:  # one learning curve and summary per run, in run_<g>/
         blocks = trainer.group_episodes(trainer.last_eval)
-        for group, (run_summary, episodes) in enumerate(zip(summary["groups"], blocks, strict=True)):
+        for run_summary, episodes in zip(summary["groups"], blocks, strict=True):
             run_summary["final_eval_success_by_goal"] = task.success_by_class(episodes)
-            write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
-        write_summary(run_dir / "summary.json", summary)
-        print(json.dumps(summary, indent=2))
+        write_outputs(run_dir, summary, schedule, group_summaries=summary["groups"])
         solved = [run_summary["steps_to_solve"] for run_summary in summary["groups"]]
         print(f"{sum(step is not None for step in solved)} of {runs} runs solved (steps to solve {solved}); trained "
               f"{summary['frames']:,} env steps per run in {wall_clock / 60:.1f} min (this process)")
@@ -317,8 +300,7 @@ def main(config: Config) -> dict:
     if config.internal == "sac" and (task.internal_agents or task.evaluator_rule) and config.transfer_episodes > 0:
         summary["transfer"] = transfer_experiment(config, task, graph, selector, policies["evaluator"], internal,
                                                   external)
-    write_run_outputs(run_dir, summary, **curve)
-    print(json.dumps(summary, indent=2))
+    write_outputs(run_dir, summary, schedule)
     solved = summary["steps_to_solve"]
     print(f"{'solved' if solved else 'not solved'} (rolling success >= {schedule.solve_threshold} over "
           f"{schedule.solve_window} evaluations){f' at {solved:,} env steps' if solved else ''}; trained "

@@ -27,7 +27,6 @@ run_<g>/ and the evaluation scalars under eval/group_<g>/.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -48,20 +47,20 @@ from cgraph_trl.experiments.config import (
     run_cli,
     sac_settings,
 )
-from cgraph_trl.experiments.run_folder import (
-    config_markdown,
-    open_run,
-    repository_runs,
-    write_run_outputs,
-    write_summary,
+from cgraph_trl.experiments.run_folder import open_run, repository_runs
+from cgraph_trl.experiments.training import (
+    load_task,
+    make_env,
+    make_trainer,
+    make_warmup,
+    train_with_progress,
+    write_outputs,
 )
-from cgraph_trl.experiments.training import load_task, make_env, make_warmup, train_with_progress
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.selector import BlockSelector, RuleSelector
 from cgraph_trl.task import env_sizes
-from cgraph_trl.trainer import GraphTrainer, seed_everything
+from cgraph_trl.trainer import seed_everything
 
 RECIPE = Path(__file__).stem
 PRESETS = {
@@ -151,31 +150,15 @@ def main(config: Config) -> dict:
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
     schedule = make_schedule(config.collector, config.logger, config.optim)
-    logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None)
-    if state is None:
-        logger.text("config", config_markdown(dataclasses.asdict(config)))
-        logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
-                      metrics=task.metric_names)
-    trainer = GraphTrainer(env, eval_env, controller, router, [kind], config=schedule, logger=logger,
-                           checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
-                           positions_label=task.positions_label, goal_classes=task.goal_classes,
-                           episode_metrics=task.episode_metrics, trace_keys=task.trace_keys, groups=runs)
-    if state is not None:
-        trainer.load_state_dict(state)
+    trainer, logger = make_trainer(task, env, eval_env, controller, router, [kind], schedule=schedule, run_dir=run_dir,
+                                   config=config, state=state, groups=runs)
 
     # ---------------------------------------------------------------- training loop
     summary, _ = train_with_progress(trainer, desc=f"{RECIPE} {task.name}", progress=config.logger.progress)
     logger.close()
     summary = {"recipe": RECIPE, "task": task.name, "run_dir": str(run_dir), "seed": config.seed,
                "preset": config.preset, "stack": runs, **summary}
-    curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
-    if runs == 1:
-        write_run_outputs(run_dir, summary, **curve)
-    else:
-        for group, run_summary in enumerate(summary["groups"]):
-            write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
-        write_summary(run_dir / "summary.json", summary)
-    print(json.dumps(summary, indent=2))
+    write_outputs(run_dir, summary, schedule, group_summaries=summary["groups"] if runs > 1 else ())
     return summary
 
 

@@ -28,6 +28,7 @@ __all__ = [
     "NetworkConfig",
     "OptimConfig",
     "RECIPE_DEFAULTS",
+    "RunnerConfig",
     "evaluator_settings",
     "fill_defaults",
     "make_schedule",
@@ -150,6 +151,30 @@ class NetworkConfig:
     critic_layer_norm: bool = False
     """layer normalisation in every SAC and Evaluator critic's hidden layers (not the reference's), which bounds the
     values a critic can reach (docs/method.md#decision-14-critic-layer-normalisation)"""
+
+
+@dataclasses.dataclass
+class RunnerConfig:
+    """Where and how many runs at once: the launch options of ``recipes/compare.py`` and ``recipes/sweep.py``
+    (their ``run`` subcommands subclass it, so the flags stay top-level: ``--jobs``, ``--backend``...)."""
+
+    backend: Literal["ray", "local"] = "ray"
+    """ray: one Ray task per run; local: a pool of --jobs threads on this machine, no Ray"""
+    address: str | None = None
+    """Ray cluster to join ('auto', '<head>:6379', 'ray://<head>:10001'); None: start a local Ray instance of
+    --jobs x --cpus-per-run CPUs and stop it at the end"""
+    jobs: int = 2
+    """runs at once on this machine (local backend, local Ray instance)"""
+    cpus_per_run: float = 1.0
+    """CPUs each run holds (Ray num_cpus; the recipe's OMP_NUM_THREADS)"""
+    gpus_per_run: float = 0.0
+    """GPUs each run holds (Ray num_gpus; fractional: several runs per card)"""
+    max_retries: int = 3
+    """attempts after the first of a run whose worker or recipe process died (each resumes from its checkpoint)"""
+    nice: int = 0
+    """niceness added to every recipe process (a shared machine)"""
+    dry_run: bool = False
+    """print the runs' command lines and folders, run nothing"""
 
 
 RECIPE_DEFAULTS = {"network": {"num_cells": 128, "depth": 2}, "optim": {"lr": 1e-4, "updates_per_frame": 1.0 / 6.0,

@@ -7,8 +7,10 @@ own) to :func:`load_task`, so the kit imports no environment package.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +19,14 @@ from torchrl.envs import EnvBase
 
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.experiments.config import EnvConfig
+from cgraph_trl.experiments.run_folder import config_markdown, write_run_outputs, write_summary
+from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.task import GraphTask, check_agent_choice, check_selector_choice, parse_env_options
-from cgraph_trl.trainer import GraphTrainer
+from cgraph_trl.trainer import GraphTrainer, TrainerConfig
 from cgraph_trl.views import episode_nodes_figure, write_episode
 
-__all__ = ["check_choices", "load_task", "make_env", "make_warmup", "record_episode", "train_with_progress"]
+__all__ = ["check_choices", "load_task", "make_env", "make_trainer", "make_warmup", "record_episode",
+           "train_with_progress", "write_outputs"]
 
 
 def load_task(name: str, make_task: Callable[[str], GraphTask]) -> GraphTask:
@@ -93,6 +98,49 @@ def make_warmup(task: GraphTask, warmup: str, env: EnvBase, *, rule_share: float
     if warmup == "rule":
         keywords.update(warmup_evaluator=task.evaluator_rule.make(env), warmup_evaluator_share=rule_share)
     return keywords
+
+
+def make_trainer(task: GraphTask, env: EnvBase, eval_env: EnvBase, controller, router, kinds: Sequence, *,
+                 schedule: TrainerConfig, run_dir: Path, config: Any, state: Mapping[str, Any] | None, groups: int,
+                 label_keys: Mapping[str, str] | None = None, log: bool = True,
+                 scalars: Mapping[str, float] | None = None) -> tuple[GraphTrainer, TrainingLogger | None]:
+    """The recipe's trainer and its TensorBoard logger on ``run_dir``, with the task's evaluation readouts.
+
+    A new run's events get ``config`` (a dataclass) as text, the task's custom-scalar layout and ``scalars`` at
+    step 0; a resumed run (``state``: its checkpoint) purges the events written after the checkpoint and loads the
+    checkpoint's state into the trainer. ``log=False`` makes no logger (an evaluation that must not touch the run's
+    events); ``label_keys`` are the env entries logged as node labels (the task's ``label_keys``).
+    """
+    logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None) if log else None
+    if state is None and logger is not None:
+        logger.text("config", config_markdown(dataclasses.asdict(config)))
+        logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
+                      metrics=task.metric_names)
+        for tag, value in (scalars or {}).items():
+            logger.scalar(tag, value, 0)
+    trainer = GraphTrainer(env, eval_env, controller, router, list(kinds), config=schedule, logger=logger,
+                           checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
+                           positions_label=task.positions_label, label_keys=label_keys,
+                           goal_classes=task.goal_classes, episode_metrics=task.episode_metrics,
+                           trace_keys=task.trace_keys, groups=groups)
+    if state is not None:
+        trainer.load_state_dict(state)
+    return trainer, logger
+
+
+def write_outputs(run_dir: Path, summary: dict[str, Any], schedule: TrainerConfig, *,
+                  group_summaries: Sequence[dict[str, Any]] = ()) -> None:
+    """Writes the run's learning curves and ``summary.json`` and prints the summary. With stacked runs
+    (``group_summaries``: one summary per run), each run's curves and summary go to ``run_<g>/`` and the
+    stacked ``summary`` to ``summary.json``."""
+    curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
+    if not group_summaries:
+        write_run_outputs(run_dir, summary, **curve)
+    else:
+        for group, run_summary in enumerate(group_summaries):
+            write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
+        write_summary(run_dir / "summary.json", summary)
+    print(json.dumps(summary, indent=2))
 
 
 def train_with_progress(trainer: GraphTrainer, *, desc: str, progress: bool) -> tuple[dict[str, Any], float]:
