@@ -18,11 +18,13 @@ diverged worlds and the deepest finger-bar, finger-finger and bar-floor penetrat
 setting's largest difference to the reference setting (``--reference``) over the sequences.
 
 ``--presses`` plays instead a gentle press (every sign combination of small mid-frame rolls and pitches, the bases
-lowered onto the bar) per setting and counts the diverged worlds.
+lowered onto the bar) per setting and counts the diverged worlds; ``--random-worlds N`` plays uniform random actions
+in N worlds and counts the diverged worlds and the deepest penetrations.
 
 Run:
     OMP_NUM_THREADS=1 python recipes/studies/rod_convergence.py --settings 10x5 20x20 40x80 --output study.json
     OMP_NUM_THREADS=1 python recipes/studies/rod_convergence.py --presses --settings 10x5 100x40
+    python recipes/studies/rod_convergence.py --device cuda:0 --random-worlds 4096 --settings 10x5 100x40
 """
 
 from __future__ import annotations
@@ -89,6 +91,10 @@ class Config:
     presses: bool = False
     """instead, per setting: the gentle presses (``gentle_presses``), their diverged worlds and deepest finger-bar
     penetration"""
+    random_worlds: int = 0
+    """instead (if > 0), per setting: this many worlds of uniform random actions (``random_actions``)"""
+    random_steps: int = 30
+    """actions of the random-action run"""
     device: str = "cpu"
     """device of the simulator"""
     output: Path | None = None
@@ -187,18 +193,43 @@ def gentle_presses(setting: str, config: Config) -> dict[str, object]:
     return {"worlds": len(signs), "diverged": int(diverged.sum()), "finger_bar_penetration": float(deepest.max())}
 
 
+def random_actions(setting: str, config: Config) -> dict[str, object]:
+    """``random_steps`` uniform random actions (seed 0) in ``random_worlds`` worlds from a reset: the worlds that
+    diverged and the deepest penetration [mm] of each pair kind over the run."""
+    substeps, iterations = parse_setting(setting)
+    n = config.random_worlds
+    env = RodManipulatorEnv(n, device=config.device, seed=0,
+                            params=RodManipulatorParams(substeps=substeps, iterations=iterations))
+    generator = torch.Generator().manual_seed(0)
+    diverged = torch.zeros(n, dtype=torch.bool)
+    deepest: dict[str, float] = {}
+    for _ in range(config.random_steps):
+        action = torch.rand(n, 9, generator=generator) * 2.0 - 1.0
+        diverged |= env.step_tensors(action.to(env.device))["diverged"].reshape(-1).cpu()
+        for kind, depth in env.sim.contact_penetration().items():
+            deepest[kind] = max(deepest.get(kind, 0.0), float(depth.max()))
+    return {"worlds": n, "actions": config.random_steps, "diverged": int(diverged.sum()), "penetration": deepest}
+
+
+def run_probe(name: str, probe, config: Config) -> dict[str, object]:
+    """Runs ``probe(setting, config)`` per setting, prints each row and writes them under ``name``."""
+    rows = {}
+    for setting in config.settings:
+        rows[setting] = probe(setting, config)
+        print(f"{setting:>7s}: {json.dumps(rows[setting])}", flush=True)
+    if config.output is not None:
+        config.output.parent.mkdir(parents=True, exist_ok=True)
+        config.output.write_text(json.dumps({name: rows}, indent=1))
+    return rows
+
+
 def main(config: Config) -> dict[str, object]:
     for setting in config.settings:
         parse_setting(setting)
     if config.presses:
-        presses = {setting: gentle_presses(setting, config) for setting in config.settings}
-        for setting, row in presses.items():
-            print(f"{setting:>7s}: {row['diverged']} of {row['worlds']} presses diverged, deepest finger-bar "
-                  f"penetration {row['finger_bar_penetration']:.2f} mm")
-        if config.output is not None:
-            config.output.parent.mkdir(parents=True, exist_ok=True)
-            config.output.write_text(json.dumps({"presses": presses}, indent=1))
-        return presses
+        return run_probe("presses", gentle_presses, config)
+    if config.random_worlds > 0:
+        return run_probe("random_actions", random_actions, config)
     unknown = sorted(set(config.sequences) - set(SEQUENCES))
     if unknown:
         raise ValueError(f"unknown sequences {unknown}; known: {list(SEQUENCES)}")
