@@ -24,12 +24,22 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess:
                           timeout=300, check=False)
 
 
-def _cli_in_process(monkeypatch, script: str, *args: str) -> None:
+def _cli_in_process(monkeypatch, script: str, *args: str, starts_at: int | None = None) -> None:
     """``recipes/<script> <args>`` through the recipe's own command line (run_cli), in this process: the same parse
-    and the same one-line errors (SystemExit 2) as a new interpreter, without its start."""
+    and the same one-line errors (SystemExit 2) as a new interpreter, without its start. ``starts_at``: assert that
+    training starts at this many env steps (a resumed run goes on from its checkpoint; a fresh start of the same
+    seed would end the same)."""
     from cgraph_trl.experiments.config import run_cli
 
     recipe = load_recipe(script)
+    if starts_at is not None:
+        original = recipe.train_with_progress
+
+        def checked(trainer, **kwargs):
+            assert trainer.frames == starts_at, (trainer.frames, starts_at)
+            return original(trainer, **kwargs)
+
+        monkeypatch.setattr(recipe, "train_with_progress", checked)
     monkeypatch.setattr(sys, "argv", [script, *args])
     run_cli(recipe.main, recipe.Config)
 
@@ -75,10 +85,10 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monke
     assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
     assert '"steps_to_solve"' in result.stdout  # the summary is printed
 
-    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir))
+    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), starts_at=100)
     assert json.loads((run_dir / "summary.json").read_text()) == summary
 
-    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), "--extend-to", "160")
+    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), "--extend-to", "160", starts_at=100)
     longer = json.loads((run_dir / "summary.json").read_text())
     assert longer["frames"] == 160 and longer["eval_steps"] == [60, 100, 160]
     assert longer["eval_success_rate"][:2] == summary["eval_success_rate"]  # the same curve, continued
@@ -360,7 +370,7 @@ def test_a_graph_run_stopped_by_sigint_leaves_its_checkpoint_dies_by_the_signal_
     assert checkpoint["frames"] == frames and 20 <= frames < 600 and frames % 20 == 0  # batches of 20 env steps
     assert "Traceback" not in stderr and not (run_dir / "summary.json").exists()
 
-    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir))
+    _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), starts_at=frames)
     _cli_in_process(monkeypatch, "train_graph.py", *args, "--logger.root", str(tmp_path / "straight"))
     resumed, straight = (json.loads((_only_run_dir(tmp_path / name, "train_graph") / "summary.json").read_text())
                          for name in ("stopped", "straight"))
