@@ -1,37 +1,12 @@
 """Compare the methods on a task over seeds: run them (on Ray, or a local process pool), then write the comparison
 section of docs/results.md.
 
-Methods (``cgraph_trl.experiments.methods``; each a recipe of this folder: same simulator, same evaluation, 100 fixed
-episodes every 600 env steps):
-
-| method | command | needs |
-|---|---|---|
-| ``sac`` | ``train_sac.py --preset same-settings`` (the internal agents' settings) | |
-| ``sac-sb3`` | ``train_sac.py --preset sb3`` (the reference's SB3 run: batch 200, 5 updates per env step) | |
-| ``sac-sb3-terminal`` | ``train_sac.py --preset sb3 --timeouts-terminal`` | |
-| ``sac-sb3-defaults`` | ``train_sac.py --preset sb3-defaults`` (SB3's own defaults, in the kit) | |
-| ``sac-no-distance`` | ``sac`` with ``--env.options distance_term=false`` (no distance term in the reward) | |
-| ``sb3`` | ``train_sb3_sac.py`` (Stable-Baselines3's SAC itself on the Gymnasium face) | the task's ``gym_id`` |
-| ``graph`` | ``train_graph.py --internal sac --external sac`` (every agent learned) | |
-| ``graph-upf1`` | ``graph`` at 1 gradient step per env step per agent (SB3's ratio; the paper's is 1/6) | |
-| ``graph-upf1-lr3e-4`` | ``graph-upf1`` with every agent's learning rate at 3e-4 (SB3's; the paper's is 1e-4) | |
-| ``graph-upf1-lr3e-4-ln`` | ``graph-upf1-lr3e-4``, ``--network.critic-layer-norm`` (layer norm in the critics) | |
-| ``graph-upf1-rule-warmup`` | ``graph-upf1``, ``--collector.warmup rule`` (the rule in half the warm-up) | a rule |
-| ``graph-qp`` | ``train_graph.py --internal qp`` | the task offers internal ``qp`` |
-| ``graph-qp-upf1`` | ``graph-qp`` at 1 gradient step per env step per learned agent (Evaluators, external) | ``qp`` |
-| ``graph-expert`` | ``train_graph.py --external expert`` | the task offers external ``expert`` |
-| ``graph-turn`` | ``--internal turn``, 1 update per env step, random-Evaluator warm-up (``TURN_FLAGS``) | ``turn`` |
-| ``graph-turn-categorical`` | ``graph-turn`` with ``--evaluator categorical`` (discrete SAC Evaluators) | ``turn`` |
-| ``graph-turn-categorical-clipped`` | categorical, ``--env.options clip_angle_reward=true`` | that env option |
-| ``graph-turn-categorical-smdp`` | categorical, ``--option-discount smdp`` | ``turn`` |
-| ``graph-turn-categorical-twin-mean`` | categorical, ``--optim.evaluator-target-twins mean`` | ``turn`` |
-| ``graph-turn-categorical-huber`` | categorical, ``--optim.evaluator-critic-loss huber`` | ``turn`` |
-| ``graph-turn-categorical-rule-warmup`` | categorical, ``--collector.warmup rule`` (rule in half the envs) | a rule |
-| ``graph-turn-categorical-rule-warmup-huber`` | that, ``--optim.evaluator-critic-loss huber`` | a rule |
-| ``graph-turn-categorical-rule-warmup-slow-critic`` | that, ``--optim.evaluator-critic-lr 3e-5`` | a rule |
-| ``graph-expert-categorical-rule-warmup-huber`` | SAC internal agents, the same Evaluators and warm-up | a rule |
-| ``sac-sb3-defaults-demo`` | ``sac-sb3-defaults``, warm-up by the demonstrator (``DEMO_FLAGS``) | a demonstrator |
-| ``graph-expert-demo`` | ``graph-expert``, the same demonstration warm-up | a demonstrator, ``expert`` |
+Methods: the rows of ``cgraph_trl.experiments.methods.METHOD_TABLE`` (``run --help`` lists their names), each a
+recipe of this folder and its flags (same simulator, same evaluation, 100 fixed episodes every 600 env steps). The
+paper's rows come first: ``sac`` (``train_sac.py --preset same-settings``, the internal agents' settings), ``graph``
+(``train_graph.py --internal sac --external sac``, every agent learned), ``graph-qp`` (``--internal qp``) and
+``graph-expert`` (``--external expert``) where the task offers those agents; ``run`` without ``--methods`` runs
+them. Every other row belongs to a study and names its page of docs/studies/.
 
 Every run is one recipe process with its own folder ``<root>/<method>/seed_<k>/`` (``stack_<k>x<G>/`` for G stacked
 seeds: SAC, and the graph methods with SAC external agents and no Evaluator rule), where the recipe writes
@@ -94,9 +69,6 @@ REPO = Path(__file__).resolve().parents[1]
 LOWER_BAR = 0.5
 """A second, lower success bar: where a method never solves within its cap, the steps to reach this one still give a
 measured ratio (not the paper's criterion, reported as such)."""
-LEGACY_MARKERS = ("<!-- comparison:start -->", "<!-- comparison:end -->")
-"""The markers of the one-task runner (recipes/compare_cart_stem_contact.py): its section is taken over by the task
-whose title it holds."""
 
 
 def markers(task: str) -> tuple[str, str]:
@@ -506,9 +478,7 @@ def write_report(config: Report) -> None:
               end]
     section = "\n".join(lines)
     page = output.read_text() if output.exists() else ""
-    legacy = LEGACY_MARKERS[0] in page and LEGACY_MARKERS[1] in page and \
-        f"## {heading}: method comparison" in page.split(LEGACY_MARKERS[0], 1)[1].split(LEGACY_MARKERS[1], 1)[0]
-    opening, closing = markers(name) if not legacy or markers(name)[0] in page else LEGACY_MARKERS
+    opening, closing = markers(name)
     if opening in page and closing in page:
         head, rest = page.split(opening, 1)
         page = head + section + rest.split(closing, 1)[1]

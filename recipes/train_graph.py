@@ -12,7 +12,7 @@ Run:
     python recipes/train_graph.py --internal sac                   # SAC internal agents
     python recipes/train_graph.py --selector learned               # learned Selector (data collection first)
     python recipes/train_graph.py --task rod_manipulator           # collision Selector, SAC internal, expert options
-    python recipes/train_graph.py --evaluator categorical          # Evaluators choose slots by discrete SAC
+    python recipes/train_graph.py --evaluator.policy categorical   # Evaluators choose slots by discrete SAC
     python recipes/train_graph.py --resume runs/train_graph/<timestamp>
 Outputs in runs/train_graph/<timestamp>/: config.json, TensorBoard events, checkpoint.pt, learning_curve.png,
 summary.json (also printed), episode.gif and episode_nodes.png (a solved evaluation episode of a hard goal class).
@@ -39,9 +39,10 @@ from cgraph_trl.experiments.config import (
     CollectorConfig,
     ConfigError,
     EnvConfig,
+    EvaluatorConfig,
+    GraphNetworkConfig,
+    GraphOptimConfig,
     LoggerConfig,
-    NetworkConfig,
-    OptimConfig,
     evaluator_settings,
     fill_defaults,
     make_schedule,
@@ -90,9 +91,6 @@ class Config:
     external: str | None = None
     """external agents: 'sac' (goal-conditioned, HER) or one the task offers (rod_manipulator: expert)
     (None: the task's default)"""
-    evaluator: Literal["reference", "categorical"] = "reference"
-    """Evaluators: 'reference' (p = softmax(tanh z), SAC, as the paper) or 'categorical' (the slot sampled from the
-    softmax of the attention logits, discrete SAC; docs/method.md#decision-10-categorical-evaluator)"""
     transfer_episodes: int = 1000
     """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents,
     with each agent the task offers swapped into some nodes (the paper's transfer experiment) and with the task's
@@ -119,8 +117,9 @@ class Config:
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
-    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
-    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    optim: GraphOptimConfig = dataclasses.field(default_factory=GraphOptimConfig)
+    network: GraphNetworkConfig = dataclasses.field(default_factory=GraphNetworkConfig)
+    evaluator: EvaluatorConfig = dataclasses.field(default_factory=EvaluatorConfig)
     logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
 
 
@@ -137,24 +136,12 @@ def resolve(config: Config, task: GraphTask) -> Config:
     )
     config = fill_defaults(config)
     check_choices(task, selector=config.selector, internal=config.internal, external=config.external)
-    if config.optim.evaluator_target_twins != "min" and config.evaluator != "categorical":
-        raise ConfigError(f"--optim.evaluator-target-twins {config.optim.evaluator_target_twins} needs --evaluator "
-                          "categorical (the reference Evaluator keeps SAC's clipped double Q)")
-    if config.optim.evaluator_critic_loss != "mse" and config.evaluator != "categorical":
-        raise ConfigError(f"--optim.evaluator-critic-loss {config.optim.evaluator_critic_loss} needs --evaluator "
-                          "categorical (the reference Evaluator keeps SAC's squared error)")
-    if not config.optim.evaluator_huber_delta > 0:
-        raise ConfigError(f"--optim.evaluator-huber-delta must be > 0, got {config.optim.evaluator_huber_delta}")
-    if config.optim.evaluator_critic_lr is not None and not config.optim.evaluator_critic_lr > 0:
-        raise ConfigError(f"--optim.evaluator-critic-lr must be > 0, got {config.optim.evaluator_critic_lr}")
+    evaluator_settings(config.evaluator)
     if config.stack < 1:
         raise ConfigError(f"--stack must be >= 1, got {config.stack}")
     if config.stack > 1 and (config.external != "sac" or config.collector.warmup == "rule"):
         raise ConfigError(f"--stack {config.stack} needs --external sac and no --collector.warmup rule (the task's "
                           "expert options and Evaluator rule read one run's node numbers)")
-    if not 0.0 <= config.optim.evaluator_entropy_fraction < 1.0:
-        raise ConfigError(f"optim.evaluator_entropy_fraction must lie in [0, 1) (a fraction of log |N_i|), got "
-                          f"{config.optim.evaluator_entropy_fraction}")
     return config
 
 
@@ -247,17 +234,17 @@ def main(config: Config) -> dict:
     kinds, policies = {}, {}
     for name in learned:  # in this order: the networks' initial draws follow it
         kind_settings = dataclasses.replace(
-            settings, alpha_lr=config.optim.evaluator_alpha_lr,
-            critic_lr=config.optim.evaluator_critic_lr or settings.critic_lr) if name == "evaluator" else settings
+            settings, alpha_lr=config.evaluator.alpha_lr,
+            critic_lr=config.evaluator.critic_lr or settings.critic_lr) if name == "evaluator" else settings
         kinds[name], policies[name] = make_sac_agent_kind(
             name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
-            evaluator=evaluator_settings(config.evaluator, config.optim), device=device)
+            evaluator=evaluator_settings(config.evaluator), device=device)
     internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,
                                         [external] * graph.num_nodes, action_spec=env.action_spec,
                                         **make_warmup(task, config.collector.warmup, env,
-                                                       rule_share=config.collector.warmup_rule_share))
+                                                       rule_share=config.evaluator.warmup_rule_share))
     controller.to(device)
     router = TransitionRouter(graph, env.batch_size[0], obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,

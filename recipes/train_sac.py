@@ -36,6 +36,7 @@ import torch
 from cgraph_trl.agents import make_sac_agent_kind
 from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.experiments.config import (
+    RECIPE_DEFAULTS,
     BufferConfig,
     CollectorConfig,
     EnvConfig,
@@ -64,9 +65,7 @@ from cgraph_trl.trainer import seed_everything
 
 RECIPE = Path(__file__).stem
 PRESETS = {
-    "same-settings": {"network": {"num_cells": 128, "depth": 2},
-                      "optim": {"lr": 1e-4, "updates_per_frame": 1.0 / 6.0, "learning_starts": 0},
-                      "buffer": {"batch_size": 128}},
+    "same-settings": RECIPE_DEFAULTS,
     "sb3": {"network": {"num_cells": 128, "depth": 2},
             "optim": {"lr": 1e-4, "updates_per_frame": 5.0, "learning_starts": 500},
             "buffer": {"batch_size": 200}},

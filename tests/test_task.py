@@ -86,7 +86,7 @@ def test_the_warmup_choices_need_what_the_task_offers():
     assert make_warmup(task, "rule", env=None, rule_share=0.25) == {
         "warmup_policy": None, "warmup_agents": True, "warmup_evaluator": rule, "warmup_evaluator_share": 0.25}
     assert make_warmup(task, "agents", env=None) == {"warmup_policy": None, "warmup_agents": True}
-    with pytest.raises(ConfigError, match=r"--collector.warmup-rule-share must lie in \[0, 1\], got -0.1"):
+    with pytest.raises(ConfigError, match=r"--evaluator.warmup-rule-share must lie in \[0, 1\], got -0.1"):
         make_warmup(task, "rule", env=None, rule_share=-0.1)
 
 

@@ -24,6 +24,9 @@ __all__ = [
     "CollectorConfig",
     "ConfigError",
     "EnvConfig",
+    "EvaluatorConfig",
+    "GraphNetworkConfig",
+    "GraphOptimConfig",
     "LoggerConfig",
     "NetworkConfig",
     "OptimConfig",
@@ -55,19 +58,16 @@ class EnvConfig:
 class CollectorConfig:
     total_frames: int | None = None
     """training env steps of the whole run (cap; None: the task's default for the recipe)"""
-    steps_per_batch: int = 30
+    steps_per_batch: int = TrainerConfig.steps_per_batch
     """collector steps per environment per batch [actions]"""
-    warmup_frames: int = 500
+    warmup_frames: int = TrainerConfig.warmup_frames
     """env steps of uniform actions (and random Evaluator) at the start"""
     warmup: Literal["uniform", "demonstrator", "agents", "rule"] = "uniform"
     """the warm-up's actions: uniform, the task's scripted demonstrator (its transitions fill the buffers), the
     agents' own with only the Evaluator random (its transitions are stored: exploration for non-learned agents), or
     the agents' own with the task's Evaluator rule choosing in a share of the environments (Evaluator
     demonstrations, stored; the others choose at random)"""
-    warmup_rule_share: float = 0.5
-    """with --collector.warmup rule: the share of the training environments whose Evaluator choices the task's rule
-    makes in the warm-up, in [0, 1]"""
-    eval_interval: int = 600
+    eval_interval: int = TrainerConfig.eval_interval
     """env steps between evaluations"""
     stop_after_solved: int | None = 8
     """stop this many evaluations after solving (rolling success >= 0.9); None runs to total_frames"""
@@ -96,40 +96,18 @@ class OptimConfig:
     lr: float | None = None
     """Adam learning rate of actors, critics and temperatures (None: the recipe's default, 1e-4; the SAC recipe's
     preset)"""
-    evaluator_alpha_lr: float = 3e-4
-    """Adam learning rate of the Evaluators' temperatures (reference: 3e-4)"""
-    evaluator_entropy_fraction: float = 0.5
-    """with categorical Evaluators: node i's target entropy as a fraction of log |N_i|, the entropy of a uniform
-    choice"""
-    evaluator_backup_entropy: bool = False
-    """with categorical Evaluators: keep the temperature term in the critics' target (soft values); off, the critics
-    learn the policy's plain values and the entropy regularises only the actors"""
-    evaluator_target_twins: Literal["min", "mean"] = "min"
-    """with categorical Evaluators: the twin target critics' minimum (clipped double Q) or mean in the critics' target
-    (docs/method.md#decision-11-twin-mean-target)"""
-    evaluator_critic_loss: Literal["mse", "huber"] = "mse"
-    """with categorical Evaluators: the critics' squared error or Huber loss
-    (docs/method.md#decision-13-huber-critic-loss)"""
-    evaluator_huber_delta: float = 1.0
-    """with --optim.evaluator-critic-loss huber: the Huber loss's delta"""
-    evaluator_critic_lr: float | None = None
-    """Adam learning rate of the Evaluators' critics (None: --optim.lr)"""
-    gamma: float = 0.99
+    gamma: float = SACSettings.gamma
     """discount"""
-    tau: float = 0.005
+    tau: float = SACSettings.tau
     """Polyak coefficient of the target critics"""
     updates_per_frame: float | None = None
-    """gradient steps per env step per agent (None: the recipe's default, 1/6 = the reference's 5 per 30-step
-    episode; the SAC recipe's preset)"""
+    """gradient steps per env step per agent, the update ratio (None: the recipe's default, 1/6 = the reference's 5
+    per 30-step episode; the SAC recipe's preset)"""
     learning_starts: int | None = None
     """no gradient step before this many env steps (None: the recipe's default, 0; the SAC recipe's preset)"""
     cloning_steps: int = 0
     """behaviour-cloning steps of the internal actors on their buffers when the warm-up ends (with
     --collector.warmup demonstrator: an imitation of the demonstrator before SAC takes over; 0: none)"""
-    selector_lr: float = 1e-4
-    """Adam learning rate of the learned Selector"""
-    selector_epochs: int = 30
-    """epochs of the learned Selector's supervised training (at most)"""
 
 
 @dataclasses.dataclass
@@ -140,10 +118,6 @@ class NetworkConfig:
     depth: int | None = None
     """hidden layers of the SAC actors, critics and Evaluators (None: the recipe's default, 2; the SAC recipe's
     preset; paper: 3)"""
-    identifier_dim: int = 64
-    """dimension of the node identifiers h_i"""
-    selector_num_cells: int = 256
-    """hidden width of the learned Selector's encoder"""
     scale_observation: bool = True
     """multiply the observation by the task's fixed observation_scale at the SAC networks' and Evaluators' input
     (RodManipulator: tot_ang and the goal, in degrees, by 1/180; docs/method.md#decision-7-observation-scale);
@@ -151,6 +125,57 @@ class NetworkConfig:
     critic_layer_norm: bool = False
     """layer normalisation in every SAC and Evaluator critic's hidden layers (not the reference's), which bounds the
     values a critic can reach (docs/method.md#decision-14-critic-layer-normalisation)"""
+
+
+@dataclasses.dataclass
+class GraphNetworkConfig(NetworkConfig):
+    """The network group of the graph recipe: the shared one, the node identifiers and the learned Selector."""
+
+    identifier_dim: int = 64
+    """dimension of the node identifiers h_i"""
+    selector_num_cells: int = 256
+    """hidden width of the learned Selector's encoder"""
+
+
+@dataclasses.dataclass
+class GraphOptimConfig(OptimConfig):
+    """The optimiser group of the graph recipe: the shared one and the learned Selector's supervised training."""
+
+    selector_lr: float = 1e-4
+    """Adam learning rate of the learned Selector"""
+    selector_epochs: int = 30
+    """epochs of the learned Selector's supervised training (at most)"""
+
+
+@dataclasses.dataclass
+class EvaluatorConfig:
+    """The graph recipe's Evaluators: their policy, their losses' options and the Evaluator rule's warm-up share
+    (checked by :func:`evaluator_settings`)."""
+
+    policy: Literal["reference", "categorical"] = EvaluatorSettings.policy
+    """'reference' (p = softmax(tanh z), SAC, as the paper) or 'categorical' (the slot sampled from the softmax of
+    the attention logits, discrete SAC; docs/method.md#decision-10-categorical-evaluator)"""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of the Evaluators' temperatures (reference: 3e-4)"""
+    critic_lr: float | None = None
+    """Adam learning rate of the Evaluators' critics (None: --optim.lr)"""
+    entropy_fraction: float = EvaluatorSettings.entropy_fraction
+    """with categorical Evaluators: node i's target entropy as a fraction of log |N_i|, the entropy of a uniform
+    choice, in [0, 1)"""
+    backup_entropy: bool = EvaluatorSettings.backup_entropy
+    """with categorical Evaluators: keep the temperature term in the critics' target (soft values); off, the critics
+    learn the policy's plain values and the entropy regularises only the actors"""
+    target_twins: Literal["min", "mean"] = EvaluatorSettings.target_twins
+    """with categorical Evaluators: the twin target critics' minimum (clipped double Q) or mean in the critics' target
+    (docs/method.md#decision-11-twin-mean-target)"""
+    critic_loss: Literal["mse", "huber"] = EvaluatorSettings.critic_loss
+    """with categorical Evaluators: the critics' squared error or Huber loss
+    (docs/method.md#decision-13-huber-critic-loss)"""
+    huber_delta: float = EvaluatorSettings.huber_delta
+    """with --evaluator.critic-loss huber: the Huber loss's delta"""
+    warmup_rule_share: float = 0.5
+    """with --collector.warmup rule: the share of the training environments whose Evaluator choices the task's rule
+    makes in the warm-up, in [0, 1]"""
 
 
 @dataclasses.dataclass
@@ -177,10 +202,12 @@ class RunnerConfig:
     """print the runs' command lines and folders, run nothing"""
 
 
-RECIPE_DEFAULTS = {"network": {"num_cells": 128, "depth": 2}, "optim": {"lr": 1e-4, "updates_per_frame": 1.0 / 6.0,
-                                                                     "learning_starts": 0},
-                   "buffer": {"batch_size": 128}}
-"""The values a None field of the shared groups takes in the graph recipe (the SAC recipe's presets override them)."""
+RECIPE_DEFAULTS = {"network": {"num_cells": 128, "depth": 2},
+                   "optim": {"lr": 1e-4, "updates_per_frame": TrainerConfig.updates_per_frame,
+                             "learning_starts": TrainerConfig.learning_starts},
+                   "buffer": {"batch_size": SACSettings.batch_size}}
+"""The values a None field of the shared groups takes in the graph recipe (and the SAC recipe's ``same-settings``
+preset; its other presets override them)."""
 
 
 def fill_defaults(config: Any, defaults: Mapping[str, Mapping[str, Any]] = RECIPE_DEFAULTS) -> Any:
@@ -210,11 +237,29 @@ def sac_settings(network: NetworkConfig, optim: OptimConfig, buffer: BufferConfi
                        and network.scale_observation else None)
 
 
-def evaluator_settings(policy: Literal["reference", "categorical"], optim: OptimConfig) -> EvaluatorSettings:
-    """The Evaluator kind's policy (the graph recipe's ``--evaluator``) and its loss options from the optimiser
-    group."""
-    return EvaluatorSettings(policy, optim.evaluator_entropy_fraction, optim.evaluator_backup_entropy,
-                             optim.evaluator_target_twins, optim.evaluator_critic_loss, optim.evaluator_huber_delta)
+def evaluator_settings(evaluator: EvaluatorConfig) -> EvaluatorSettings:
+    """The Evaluator kind's settings from the graph recipe's ``evaluator`` group, its loss options checked here
+    (the warm-up share is :func:`~cgraph_trl.experiments.training.make_warmup`'s to check).
+
+    Raises:
+        ConfigError: A loss option that needs ``--evaluator.policy categorical`` without it, a non-positive critic
+            learning rate or Huber delta, or a fraction outside its range (the message names the flag).
+    """
+    if evaluator.policy != "categorical" and evaluator.target_twins != EvaluatorSettings.target_twins:
+        raise ConfigError(f"--evaluator.target-twins {evaluator.target_twins} needs --evaluator.policy categorical "
+                          "(the reference Evaluator keeps SAC's clipped double Q)")
+    if evaluator.policy != "categorical" and evaluator.critic_loss != EvaluatorSettings.critic_loss:
+        raise ConfigError(f"--evaluator.critic-loss {evaluator.critic_loss} needs --evaluator.policy categorical "
+                          "(the reference Evaluator keeps SAC's squared error)")
+    if not evaluator.huber_delta > 0:
+        raise ConfigError(f"--evaluator.huber-delta must be > 0, got {evaluator.huber_delta}")
+    if evaluator.critic_lr is not None and not evaluator.critic_lr > 0:
+        raise ConfigError(f"--evaluator.critic-lr must be > 0, got {evaluator.critic_lr}")
+    if not 0.0 <= evaluator.entropy_fraction < 1.0:
+        raise ConfigError(f"--evaluator.entropy-fraction must lie in [0, 1) (a fraction of log |N_i|), got "
+                          f"{evaluator.entropy_fraction}")
+    return EvaluatorSettings(evaluator.policy, evaluator.entropy_fraction, evaluator.backup_entropy,
+                             evaluator.target_twins, evaluator.critic_loss, evaluator.huber_delta)
 
 
 def make_schedule(collector: CollectorConfig, logger: LoggerConfig, optim: OptimConfig) -> TrainerConfig:

@@ -20,14 +20,16 @@ from cgraph_trl.evaluation import steps_to_solve
 from cgraph_trl.experiments.extras import is_installed
 from cgraph_trl.experiments.runner import kit_checkout
 
-__all__ = ["METHODS", "THRESHOLD", "WINDOW", "Method", "MethodName", "available_methods", "check_methods",
-           "default_frames", "default_methods", "method_args", "steps_to_reach"]
+__all__ = ["METHODS", "METHOD_TABLE", "THRESHOLD", "WINDOW", "Method", "MethodName", "available_methods",
+           "check_methods", "default_frames", "default_methods", "method_args", "steps_to_reach"]
 
 
 @dataclasses.dataclass(frozen=True)
 class Method:
-    """A comparison method: a recipe and its flags."""
+    """A comparison method: a row of :data:`METHOD_TABLE`, a recipe and its flags."""
 
+    name: str
+    """the method's name (``compare.py run --methods <name>``)"""
     script: str
     """the recipe, relative to the repository"""
     flags: tuple[str, ...]
@@ -43,6 +45,8 @@ class Method:
     """the warm-up plays the task's demonstrator (the task must offer one)"""
     evaluator_rule: bool = False
     """the warm-up's Evaluator choices are partly the task's Evaluator rule's (the task must offer one)"""
+    study: str | None = None
+    """the page of docs/studies/ whose question the row answers (None: a row of the paper's comparison)"""
 
     @property
     def recipe(self) -> str:
@@ -65,91 +69,88 @@ DEMO_FRAMES = 9_600
 DEMO_FLAGS = ("--collector.warmup", "demonstrator", "--collector.warmup-frames", str(DEMO_FRAMES))
 EXPLORE_FLAGS = ("--collector.warmup", "agents", "--collector.warmup-frames", str(DEMO_FRAMES))
 """The same warm-up length played by the agents with a random Evaluator, whose transitions are stored."""
-TURN_AGENT_FLAGS = ("--internal", "turn", "--external", "expert", "--optim.updates-per-frame", "1")
-"""The learned Evaluators over the task's scripted turn and expert options, one update per env step."""
-TURN_FLAGS = (*TURN_AGENT_FLAGS, *EXPLORE_FLAGS)
-"""Those, after the warm-up played by the agents with a random Evaluator."""
-RULE_WARMUP = ("--evaluator", "categorical", "--collector.warmup", "rule",
-               "--collector.warmup-frames", str(DEMO_FRAMES))
-"""Categorical Evaluators, the task's Evaluator rule choosing in half the warm-up's environments."""
-RULE_WARMUP_FLAGS = (*TURN_AGENT_FLAGS, *RULE_WARMUP)
-"""``graph-turn-categorical`` with that warm-up."""
-UPF1_FLAGS = ("--internal", "sac", "--external", "sac", "--optim.updates-per-frame", "1")
-"""Every agent learned, one gradient step per env step per agent (SB3's ratio; the paper's is 1/6)."""
-METHODS = {
-    "sac": Method("recipes/train_sac.py", ("--preset", "same-settings"), "SAC", "sac"),
-    "sac-sb3": Method("recipes/train_sac.py", ("--preset", "sb3"), "SAC (SB3 settings)", "sac"),
-    "sac-sb3-terminal": Method("recipes/train_sac.py", ("--preset", "sb3", "--timeouts-terminal"),
-                               "SAC (SB3 settings, terminal time-outs)", "sac"),
-    "sac-sb3-defaults": Method("recipes/train_sac.py", ("--preset", "sb3-defaults"), "SAC (SB3 defaults)", "sac"),
-    "sac-no-distance": Method("recipes/train_sac.py", ("--preset", "same-settings", "--env.options",
-                                                       "distance_term=false"),
-                              "SAC (no distance term)", "sac", ("env_option", "distance_term")),
-    "sb3": Method("recipes/train_sb3_sac.py", (), "Stable-Baselines3 SAC", "sac"),
-    "graph": Method("recipes/train_graph.py", ("--internal", "sac", "--external", "sac"), "graph (SAC internal)",
-                    "graph"),
-    "graph-upf1": Method("recipes/train_graph.py", UPF1_FLAGS, "graph (SAC internal, 1 update per env step)", "graph"),
-    "graph-upf1-lr3e-4": Method("recipes/train_graph.py", (*UPF1_FLAGS, "--optim.lr", "3e-4"),
-                                "graph (SAC internal, 1 update per env step, lr 3e-4)", "graph"),
-    "graph-upf1-lr3e-4-ln": Method("recipes/train_graph.py", (*UPF1_FLAGS, "--optim.lr", "3e-4",
-                                                              "--network.critic-layer-norm"),
-                                   "graph (SAC internal, 1 update per env step, lr 3e-4, critic layer norm)", "graph"),
-    "graph-upf1-rule-warmup": Method(
-        "recipes/train_graph.py", (*UPF1_FLAGS, "--collector.warmup", "rule", "--collector.warmup-frames",
-                                   str(DEMO_FRAMES)),
-        "graph (SAC internal, 1 update per env step, rule warm-up)", "graph", evaluator_rule=True),
-    "graph-qp": Method("recipes/train_graph.py", ("--internal", "qp"), "graph + QP", "graph", ("internal", "qp")),
-    "graph-qp-upf1": Method("recipes/train_graph.py", ("--internal", "qp", "--optim.updates-per-frame", "1"),
-                            "graph + QP (1 update per env step)", "graph", ("internal", "qp")),
-    "graph-expert": Method("recipes/train_graph.py", ("--external", "expert"), "graph + expert", "graph",
-                           ("external", "expert")),
-    "graph-turn": Method("recipes/train_graph.py", TURN_FLAGS, "graph + scripted turn", "graph", ("internal", "turn")),
-    "graph-turn-categorical": Method("recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical"),
-                                     "graph + scripted turn (categorical Evaluators)", "graph", ("internal", "turn")),
-    "graph-turn-categorical-clipped": Method(
-        "recipes/train_graph.py",
-        (*TURN_FLAGS, "--evaluator", "categorical", "--env.options", "clip_angle_reward=true"),
-        "graph + scripted turn (categorical Evaluators, clipped reward)", "graph", ("env_option", "clip_angle_reward")),
-    "graph-turn-categorical-smdp": Method(
-        "recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical", "--option-discount", "smdp"),
-        "graph + scripted turn (categorical Evaluators, SMDP discount)", "graph", ("internal", "turn")),
-    "graph-turn-categorical-twin-mean": Method(
-        "recipes/train_graph.py",
-        (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-target-twins", "mean"),
-        "graph + scripted turn (categorical Evaluators, twin-mean target)", "graph", ("internal", "turn")),
-    "graph-turn-categorical-huber": Method(
-        "recipes/train_graph.py", (*TURN_FLAGS, "--evaluator", "categorical", "--optim.evaluator-critic-loss", "huber"),
-        "graph + scripted turn (categorical Evaluators, Huber critics)", "graph", ("internal", "turn")),
-    "graph-turn-categorical-rule-warmup": Method(
-        "recipes/train_graph.py", RULE_WARMUP_FLAGS, "graph + scripted turn (categorical Evaluators, rule warm-up)",
-        "graph", ("internal", "turn"), evaluator_rule=True),
-    "graph-turn-categorical-rule-warmup-huber": Method(
-        "recipes/train_graph.py", (*RULE_WARMUP_FLAGS, "--optim.evaluator-critic-loss", "huber"),
-        "graph + scripted turn (categorical Evaluators, rule warm-up, Huber critics)", "graph", ("internal", "turn"),
-        evaluator_rule=True),
-    "graph-turn-categorical-rule-warmup-slow-critic": Method(
-        "recipes/train_graph.py", (*RULE_WARMUP_FLAGS, "--optim.evaluator-critic-lr", "3e-5"),
-        "graph + scripted turn (categorical Evaluators, rule warm-up, critic lr 3e-5)", "graph", ("internal", "turn"),
-        evaluator_rule=True),
-    "graph-expert-categorical-rule-warmup-huber": Method(
-        "recipes/train_graph.py", ("--external", "expert", "--optim.updates-per-frame", "1", *RULE_WARMUP,
-                                   "--optim.evaluator-critic-loss", "huber"),
-        "graph + expert (SAC internal, categorical Evaluators, rule warm-up, Huber critics)", "graph",
-        ("external", "expert"), evaluator_rule=True),
-    "sac-sb3-defaults-demo": Method("recipes/train_sac.py", ("--preset", "sb3-defaults", *DEMO_FLAGS),
-                                    "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True),
-    "graph-expert-demo": Method("recipes/train_graph.py", ("--external", "expert", *DEMO_FLAGS),
-                                "graph + expert (demonstrations)", "graph", ("external", "expert"),
-                                demonstrator=True),
-}
-MethodName = Literal["sac", "sac-sb3", "sac-sb3-terminal", "sac-sb3-defaults", "sac-no-distance", "sb3", "graph",
-                     "graph-upf1", "graph-upf1-lr3e-4", "graph-upf1-lr3e-4-ln", "graph-upf1-rule-warmup", "graph-qp",
-                     "graph-qp-upf1", "graph-expert", "graph-turn",
-                     "graph-turn-categorical", "graph-turn-categorical-clipped", "graph-turn-categorical-smdp",
-                     "graph-turn-categorical-twin-mean", "graph-turn-categorical-huber",
-                     "graph-turn-categorical-rule-warmup",
-                     "graph-turn-categorical-rule-warmup-huber", "graph-turn-categorical-rule-warmup-slow-critic",
-                     "graph-expert-categorical-rule-warmup-huber", "sac-sb3-defaults-demo", "graph-expert-demo"]
+RULE_FLAGS = ("--collector.warmup", "rule", "--collector.warmup-frames", str(DEMO_FRAMES))
+"""The same warm-up length, the task's Evaluator rule choosing in half its environments."""
+CATEGORICAL = ("--evaluator.policy", "categorical")
+"""Evaluators that sample their choice by discrete SAC."""
+UPF1 = ("--optim.updates-per-frame", "1")
+"""One gradient step per env step per agent (SB3's ratio; the paper's is 1/6)."""
+TURN_FLAGS = ("--internal", "turn", "--external", "expert", *UPF1, *EXPLORE_FLAGS)
+"""The learned Evaluators over the task's scripted turn and expert options, after the random-Evaluator warm-up."""
+TURN_RULE_FLAGS = ("--internal", "turn", "--external", "expert", *UPF1, *CATEGORICAL, *RULE_FLAGS)
+"""Those, categorical, after the rule's warm-up."""
+UPF1_FLAGS = ("--internal", "sac", "--external", "sac", *UPF1)
+"""Every agent learned, one gradient step per env step per agent."""
+GRAPH, SAC = "recipes/train_graph.py", "recipes/train_sac.py"
+UPDATE_RATIO, SB3_STUDY, CRITICS, RULE_HUBER = ("cart_update_ratio_cpu.md", "cart_sb3_sac.md", "rod_critics.md",
+                                                "rod_rule_warmup_huber.md")
+TURN, EXPERT, QP = ("internal", "turn"), ("external", "expert"), ("internal", "qp")
+METHOD_TABLE = (
+    # the paper's comparison: SAC against the graph agent, every agent learned or with the task's offered agents
+    Method("sac", SAC, ("--preset", "same-settings"), "SAC", "sac"),
+    Method("graph", GRAPH, ("--internal", "sac", "--external", "sac"), "graph (SAC internal)", "graph"),
+    Method("graph-qp", GRAPH, ("--internal", "qp"), "graph + QP", "graph", QP),
+    Method("graph-expert", GRAPH, ("--external", "expert"), "graph + expert", "graph", EXPERT),
+    # the SAC baselines' settings and Stable-Baselines3 itself
+    Method("sac-sb3", SAC, ("--preset", "sb3"), "SAC (SB3 settings)", "sac", study=SB3_STUDY),
+    Method("sac-sb3-terminal", SAC, ("--preset", "sb3", "--timeouts-terminal"),
+           "SAC (SB3 settings, terminal time-outs)", "sac", study="cart_paper_width_method_ratio.md"),
+    Method("sac-sb3-defaults", SAC, ("--preset", "sb3-defaults"), "SAC (SB3 defaults)", "sac", study=SB3_STUDY),
+    Method("sb3", "recipes/train_sb3_sac.py", (), "Stable-Baselines3 SAC", "sac", study=SB3_STUDY),
+    Method("sac-no-distance", SAC, ("--preset", "same-settings", "--env.options", "distance_term=false"),
+           "SAC (no distance term)", "sac", ("env_option", "distance_term"), study="rod_sac_baselines.md"),
+    # CartStemContact: the update ratio, the learning rate, critic layer norm, the rule's warm-up
+    Method("graph-upf1", GRAPH, UPF1_FLAGS, "graph (SAC internal, 1 update per env step)", "graph",
+           study=UPDATE_RATIO),
+    Method("graph-upf1-lr3e-4", GRAPH, (*UPF1_FLAGS, "--optim.lr", "3e-4"),
+           "graph (SAC internal, 1 update per env step, lr 3e-4)", "graph", study=UPDATE_RATIO),
+    Method("graph-upf1-lr3e-4-ln", GRAPH, (*UPF1_FLAGS, "--optim.lr", "3e-4", "--network.critic-layer-norm"),
+           "graph (SAC internal, 1 update per env step, lr 3e-4, critic layer norm)", "graph",
+           study="cart_critic_layer_norm.md"),
+    Method("graph-upf1-rule-warmup", GRAPH, (*UPF1_FLAGS, *RULE_FLAGS),
+           "graph (SAC internal, 1 update per env step, rule warm-up)", "graph", evaluator_rule=True,
+           study="cart_free_goals.md"),
+    Method("graph-qp-upf1", GRAPH, ("--internal", "qp", *UPF1), "graph + QP (1 update per env step)", "graph", QP,
+           study=UPDATE_RATIO),
+    # RodManipulator: the Evaluators over the scripted turn, their policy, critics and warm-up
+    Method("graph-turn", GRAPH, TURN_FLAGS, "graph + scripted turn", "graph", TURN,
+           study="rod_evaluators_scripted_turn.md"),
+    Method("graph-turn-categorical", GRAPH, (*TURN_FLAGS, *CATEGORICAL),
+           "graph + scripted turn (categorical Evaluators)", "graph", TURN, study="rod_categorical_evaluators.md"),
+    Method("graph-turn-categorical-clipped", GRAPH,
+           (*TURN_FLAGS, *CATEGORICAL, "--env.options", "clip_angle_reward=true"),
+           "graph + scripted turn (categorical Evaluators, clipped reward)", "graph",
+           ("env_option", "clip_angle_reward"), study=CRITICS),
+    Method("graph-turn-categorical-smdp", GRAPH, (*TURN_FLAGS, *CATEGORICAL, "--option-discount", "smdp"),
+           "graph + scripted turn (categorical Evaluators, SMDP discount)", "graph", TURN, study=CRITICS),
+    Method("graph-turn-categorical-twin-mean", GRAPH, (*TURN_FLAGS, *CATEGORICAL, "--evaluator.target-twins", "mean"),
+           "graph + scripted turn (categorical Evaluators, twin-mean target)", "graph", TURN, study=CRITICS),
+    Method("graph-turn-categorical-huber", GRAPH, (*TURN_FLAGS, *CATEGORICAL, "--evaluator.critic-loss", "huber"),
+           "graph + scripted turn (categorical Evaluators, Huber critics)", "graph", TURN, study=RULE_HUBER),
+    Method("graph-turn-categorical-rule-warmup", GRAPH, TURN_RULE_FLAGS,
+           "graph + scripted turn (categorical Evaluators, rule warm-up)", "graph", TURN, evaluator_rule=True,
+           study=RULE_HUBER),
+    Method("graph-turn-categorical-rule-warmup-huber", GRAPH, (*TURN_RULE_FLAGS, "--evaluator.critic-loss", "huber"),
+           "graph + scripted turn (categorical Evaluators, rule warm-up, Huber critics)", "graph", TURN,
+           evaluator_rule=True, study=RULE_HUBER),
+    Method("graph-turn-categorical-rule-warmup-slow-critic", GRAPH, (*TURN_RULE_FLAGS, "--evaluator.critic-lr", "3e-5"),
+           "graph + scripted turn (categorical Evaluators, rule warm-up, critic lr 3e-5)", "graph", TURN,
+           evaluator_rule=True, study=RULE_HUBER),
+    Method("graph-expert-categorical-rule-warmup-huber", GRAPH,
+           ("--external", "expert", *UPF1, *CATEGORICAL, *RULE_FLAGS, "--evaluator.critic-loss", "huber"),
+           "graph + expert (SAC internal, categorical Evaluators, rule warm-up, Huber critics)", "graph", EXPERT,
+           evaluator_rule=True, study=RULE_HUBER),
+    # RodManipulator: the demonstrator's warm-up
+    Method("sac-sb3-defaults-demo", SAC, ("--preset", "sb3-defaults", *DEMO_FLAGS),
+           "SAC (SB3 defaults, demonstrations)", "sac", demonstrator=True, study="rod_demonstrations.md"),
+    Method("graph-expert-demo", GRAPH, ("--external", "expert", *DEMO_FLAGS), "graph + expert (demonstrations)",
+           "graph", EXPERT, demonstrator=True, study="rod_demonstrations.md"),
+)
+"""Every comparison method, one row each: the paper's rows first, then each study's rows with the page of
+docs/studies/ they belong to."""
+METHODS = {method.name: method for method in METHOD_TABLE}
+MethodName = Literal[tuple(METHODS)]
+"""The method names, as a type the recipes' command lines accept."""
 WINDOW, THRESHOLD = 8, 0.9
 
 
@@ -195,9 +196,9 @@ def check_methods(task, methods: list[str]) -> None:
 
 
 def default_methods(task) -> list[str]:
-    """sac, graph, and the graph methods of the agents the task offers."""
+    """The paper's rows (no ``study``) that the task offers: sac, graph, and the graph methods of its agents."""
     why = available_methods(task)
-    return [name for name in ("sac", "graph", "graph-qp", "graph-expert") if why[name] is None]
+    return [method.name for method in METHOD_TABLE if method.study is None and why[method.name] is None]
 
 
 def default_frames(task) -> dict[str, int]:

@@ -92,7 +92,7 @@ def make_warmup(task: GraphTask, warmup: str, env: EnvBase, *, rule_share: float
     if warmup == "rule" and task.evaluator_rule is None:
         raise ConfigError(f"task {task.name!r} offers no Evaluator rule: use --collector.warmup agents")
     if not 0.0 <= rule_share <= 1.0:
-        raise ConfigError(f"--collector.warmup-rule-share must lie in [0, 1], got {rule_share}")
+        raise ConfigError(f"--evaluator.warmup-rule-share must lie in [0, 1], got {rule_share}")
     keywords = {"warmup_policy": task.demonstrator.make(env) if warmup == "demonstrator" else None,
                 "warmup_agents": warmup in ("agents", "rule")}
     if warmup == "rule":

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Literal
 
 import cgraph_envs
 import torch
@@ -32,7 +31,8 @@ from cgraph_trl.checkpoint import load_checkpoint
 from cgraph_trl.experiments.config import (
     BufferConfig,
     ConfigError,
-    NetworkConfig,
+    EvaluatorConfig,
+    GraphNetworkConfig,
     OptimConfig,
     evaluator_settings,
     run_cli,
@@ -48,8 +48,8 @@ class SavedRun:
     """The part of a train_graph.py run's config.json that rebuilds its Evaluator kind (the other keys are not read)."""
 
     task: str
-    evaluator: Literal["reference", "categorical"]
-    network: NetworkConfig
+    evaluator: EvaluatorConfig
+    network: GraphNetworkConfig
     optim: OptimConfig
     buffer: BufferConfig
 
@@ -113,7 +113,7 @@ def main(config: Config) -> dict:
     settings = sac_settings(run.network, run.optim, run.buffer, observation_scale=task.observation_scale)
     kind, _ = make_sac_agent_kind(
         "evaluator", graph, obs_dim=obs_dim, action_dim=graph.max_degree, settings=settings,
-        evaluator=evaluator_settings(run.evaluator, run.optim))
+        evaluator=evaluator_settings(run.evaluator))
     loss = kind.updater.loss
     loss.load_state_dict(saved["loss"])
     names = graph.names

@@ -70,7 +70,7 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monke
     evaluation at 160 to the same curve; a lower cap is refused; inspect_critics.py reads its checkpoint. (A run
     resumed mid-run against the uninterrupted one: tests/recipes/test_train_graph_resume.py and the SIGINT test
     below.)"""
-    result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator", "categorical", "--option-discount",
+    result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator.policy", "categorical", "--option-discount",
                   "smdp", "--buffer.batch-size", "8", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = _only_run_dir(tmp_path, "train_graph")
@@ -79,7 +79,8 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monke
         assert (run_dir / name).is_file(), name
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["internal"] == "qp" and config["evaluator"] == "categorical" and config["option_discount"] == "smdp"
+    assert config["internal"] == "qp" and config["evaluator"]["policy"] == "categorical"
+    assert config["option_discount"] == "smdp"
     assert config["collector"]["total_frames"] == 100
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]  # batches of 20 steps
@@ -153,12 +154,12 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     (("--resume", "{tmp}/missing"), "cannot resume: no checkpoint at"),
     (("--resume", "{tmp}/corrupt"), "is not a valid checkpoint"),
     (("--extend-to", "10"), "--extend-to raises the cap of a resumed run"),
-    (("--optim.evaluator-entropy-fraction", "1.5"), "optim.evaluator_entropy_fraction must lie in [0, 1)"),
-    (("--optim.evaluator-target-twins", "mean"), "--optim.evaluator-target-twins mean needs --evaluator categorical"),
-    (("--optim.evaluator-critic-loss", "huber"), "--optim.evaluator-critic-loss huber needs --evaluator categorical"),
-    (("--optim.evaluator-critic-lr", "0"), "--optim.evaluator-critic-lr must be > 0, got 0.0"),
-    (("--collector.warmup", "rule", "--collector.warmup-rule-share", "1.5"),
-     "--collector.warmup-rule-share must lie in [0, 1], got 1.5"),
+    (("--evaluator.entropy-fraction", "1.5"), "--evaluator.entropy-fraction must lie in [0, 1)"),
+    (("--evaluator.target-twins", "mean"), "--evaluator.target-twins mean needs --evaluator.policy categorical"),
+    (("--evaluator.critic-loss", "huber"), "--evaluator.critic-loss huber needs --evaluator.policy categorical"),
+    (("--evaluator.critic-lr", "0"), "--evaluator.critic-lr must be > 0, got 0.0"),
+    (("--collector.warmup", "rule", "--evaluator.warmup-rule-share", "1.5"),
+     "--evaluator.warmup-rule-share must lie in [0, 1], got 1.5"),
 ])
 def test_bad_configuration_and_resume_errors_are_one_line(tmp_path, capsys, monkeypatch, args, message):
     """An unknown task, agent or env option, a resume folder without a checkpoint and a corrupt checkpoint each

@@ -31,11 +31,11 @@ warm-up and the first updates."""
 
 def _config(recipe, root: Path, *, evaluator: str, frames: int = FRAMES):
     return recipe.Config(
-        internal="qp", evaluator=evaluator,
+        internal="qp", evaluator=recipe.EvaluatorConfig(policy=evaluator),
         env=recipe.EnvConfig(num_envs=2, eval_episodes=4),
         collector=recipe.CollectorConfig(total_frames=frames, steps_per_batch=10, warmup_frames=20, eval_interval=40),
         buffer=recipe.BufferConfig(batch_size=8),
-        network=recipe.NetworkConfig(num_cells=16, depth=1),
+        network=recipe.GraphNetworkConfig(num_cells=16, depth=1),
         logger=recipe.LoggerConfig(root=str(root), progress=False, checkpoint_interval=40),
     )
 
@@ -149,7 +149,7 @@ def test_a_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, 
     resumed = recipe.main(recipe.Config(resume=str(run_dir)))
     assert starts == [STOP_AT]  # it went on from the checkpoint (a fresh start of the same seed would end the same)
     assert resumed["frames"] == FRAMES
-    assert json.loads((run_dir / "config.json").read_text())["evaluator"] == evaluator
+    assert json.loads((run_dir / "config.json").read_text())["evaluator"]["policy"] == evaluator
     assert _summary(run_dir) == _summary(straight(evaluator))
     _assert_same(_checkpoint(run_dir), _checkpoint(straight(evaluator)))
 
