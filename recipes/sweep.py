@@ -30,19 +30,11 @@ import cgraph_envs
 import numpy as np
 
 from cgraph_trl.errors import ConfigError
+from cgraph_trl.experiments import methods
 from cgraph_trl.experiments.config import RunnerConfig, run_subcommand_cli
-from cgraph_trl.experiments.methods import (
-    METHODS,
-    THRESHOLD,
-    WINDOW,
-    MethodName,
-    check_methods,
-    default_frames,
-    method_args,
-    steps_to_reach,
-)
 from cgraph_trl.experiments.runner import RunSpec, StopRule, latest_run, read_attempts, read_evaluations, run_all
 from cgraph_trl.experiments.training import load_task
+from cgraph_trl.trainer import TrainerConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -55,9 +47,9 @@ class Run(RunnerConfig):
 
     task: str = "cart_stem_contact"
     """the task (cgraph_envs.TASKS or 'package.module:make_task')"""
-    method: MethodName = "graph-qp"
+    method: methods.MethodName = "graph-qp"
     """the method swept (a kit method of recipes/compare.py; not sb3, which has no --optim.updates-per-frame)"""
-    updates_per_frame: list[float] = dataclasses.field(default_factory=lambda: [1.0 / 6.0, 0.5])
+    updates_per_frame: list[float] = dataclasses.field(default_factory=lambda: [TrainerConfig.updates_per_frame, 0.5])
     """gradient steps per env step per agent, one trial group per value"""
     num_cells: list[int] = dataclasses.field(default_factory=lambda: [32, 128])
     """hidden widths of every network, one trial group per value"""
@@ -104,7 +96,7 @@ def trial_name(updates_per_frame: float, num_cells: int) -> str:
 def make_specs(config: Run) -> tuple[Path, list[RunSpec], int]:
     """The trial specs, the sweep root and the cap."""
     task = load_task(config.task, cgraph_envs.make_task)
-    check_methods(task, [config.method])
+    methods.check_methods(task, [config.method])
     if config.method == "sb3":
         raise ConfigError("sb3 (Stable-Baselines3) has no --optim.updates-per-frame: sweep a kit method")
     if not 0 < config.stop_at <= 1:
@@ -113,16 +105,16 @@ def make_specs(config: Run) -> tuple[Path, list[RunSpec], int]:
                          ("--seeds", config.seeds)):
         if not values or len(set(values)) != len(values):
             raise ConfigError(f"{name} must be distinct and non-empty, got {values}")
-    cap = config.frames or default_frames(task)[config.method]
+    cap = config.frames or methods.default_frames(task)[config.method]
     root = Path(config.root).resolve() if config.root else REPO / "runs" / f"sweep_{task.name}_{config.method}"
-    stop = StopRule(at_frames=int(config.stop_at * cap), below=config.stop_below, window=WINDOW,
+    stop = StopRule(at_frames=int(config.stop_at * cap), below=config.stop_below, window=methods.WINDOW,
                     poll_s=config.stop_poll_s) \
         if config.stop_below is not None else None
     specs = []
     for seed in config.seeds:
         for updates in config.updates_per_frame:
             for cells in config.num_cells:
-                script, args = method_args(task.name, config.method, [seed], frames=cap, device=config.device,
+                script, args = methods.method_args(task.name, config.method, [seed], frames=cap, device=config.device,
                                            num_cells=cells, depth=config.depth, eval_episodes=config.eval_episodes,
                                            checkpoint_interval=config.checkpoint_interval,
                                            updates_per_frame=updates)
@@ -143,7 +135,7 @@ def launch(config: Run) -> int:
     (root / SWEEP_FILE).write_text(json.dumps({
         "task": config.task, "method": config.method, "cap": cap, "seeds": config.seeds,
         "updates_per_frame": config.updates_per_frame, "num_cells": config.num_cells, "depth": config.depth,
-        "stop_at": config.stop_at, "stop_below": config.stop_below, "window": WINDOW,
+        "stop_at": config.stop_at, "stop_below": config.stop_below, "window": methods.WINDOW,
         "command": "python recipes/sweep.py run " + " ".join(sys.argv[2:]), "started": time.strftime("%Y-%m-%d"),
     }, indent=1))
     started = time.monotonic()
@@ -165,7 +157,7 @@ def read_trial(folder: Path, recipe: str, cap: int, stop_at: float) -> dict | No
     last = attempts[-1] if attempts else {}
     steps, success = curves["steps"], curves["success"]
     index = next((i for i, step in enumerate(steps) if step >= stop_at * cap), None)
-    judged = float(np.mean(success[max(0, index + 1 - WINDOW):index + 1])) if index is not None else None
+    judged = float(np.mean(success[max(0, index + 1 - methods.WINDOW):index + 1])) if index is not None else None
     return {"steps": steps, "success": success, "status": last.get("status", "?"), "judged": judged,
             "wall": curves["wall_times"][-1] - curves["wall_times"][0], "trained": steps[-1],
             "resumed": sum(1 for attempt in attempts[1:] if attempt.get("resumed_from"))}
@@ -177,7 +169,7 @@ def write_report(config: Report) -> None:
         raise ConfigError(f"{root} is not a sweep folder (no {SWEEP_FILE}): run `python recipes/sweep.py run` first")
     sweep = json.loads((root / SWEEP_FILE).read_text())
     method, cap, stop_at = sweep["method"], sweep["cap"], sweep["stop_at"]
-    recipe = METHODS[method].recipe
+    recipe = methods.METHODS[method].recipe
     rows, trained, trials = [], 0, 0
     for updates in sweep["updates_per_frame"]:
         for cells in sweep["num_cells"]:
@@ -198,7 +190,7 @@ def write_report(config: Report) -> None:
     rule = (f"a trial is stopped when the mean success of its last {sweep['window']} evaluations (fewer if fewer "
             f"were made) at its first evaluation at or past {stop_at:.0%} of the cap ({int(stop_at * cap):,} env "
             f"steps) is below {bar}" if bar is not None else "no early stopping")
-    lines = [start, f"## {sweep['task']}, {METHODS[method].label}: update ratio x network width", "",
+    lines = [start, f"## {sweep['task']}, {methods.METHODS[method].label}: update ratio x network width", "",
              f"Command (started {sweep['started']}): `{config.command or sweep['command']}`; report: "
              f"`python recipes/sweep.py report --root {config.root}`. Machine: {config.machine or platform.platform()}."
              f" Cap {cap:,} training env steps per trial, depth {sweep['depth'] or 'the recipe default (2)'}, seeds "
@@ -208,7 +200,7 @@ def write_report(config: Report) -> None:
              "wall-clock per trial (mean) |",
              "|---:|---:|---:|---|---:|---|---|---:|---:|---:|"]
     for updates, cells, runs in rows:
-        solved, median = steps_to_reach(runs, THRESHOLD)
+        solved, median = methods.steps_to_reach(runs, methods.THRESHOLD)
         per_seed = ", ".join("–" if step is None else f"{step:,}" for step in solved)
         finals = ", ".join(f"{run['success'][-1]:.2f}" for run in runs)
         judged = ", ".join("–" if run["judged"] is None else f"{run['judged']:.2f}" for run in runs)
@@ -219,8 +211,8 @@ def write_report(config: Report) -> None:
                      f"{np.mean([run['wall'] for run in runs]) / 60:.1f} min |")
     lines += ["", f"Early stopping trained {trained:,} env steps of the {trials * cap:,} that {trials} trials run to "
               f"their cap would have ({trained / (trials * cap):.0%}). '–': not solved (rolling success "
-              f"< {THRESHOLD} over {WINDOW} evaluations) within the steps trained. 'env steps trained': the last "
-              "evaluated step of each trial, summed. Wall-clock: first to last evaluation.", end]
+              f"< {methods.THRESHOLD} over {methods.WINDOW} evaluations) within the steps trained. 'env steps "
+              "trained': the last evaluated step of each trial, summed. Wall-clock: first to last evaluation.", end]
     section = "\n".join(lines)
     output = Path(config.output)
     page = output.read_text() if output.exists() else "# Sweeps\n"

@@ -36,13 +36,11 @@ from cgraph_trl.data.selector_data import collect_labelled_states, load_selector
 from cgraph_trl.evaluation import evaluate_controller
 from cgraph_trl.experiments.config import (
     BufferConfig,
-    CollectorConfig,
     ConfigError,
-    EnvConfig,
     EvaluatorConfig,
     GraphNetworkConfig,
     GraphOptimConfig,
-    LoggerConfig,
+    TrainingRunConfig,
     evaluator_settings,
     fill_defaults,
     make_schedule,
@@ -72,7 +70,7 @@ TRANSFER_SEED = 2_000_003  # fixed episodes of the transfer experiment, apart fr
 
 
 @dataclasses.dataclass
-class Config:
+class Config(TrainingRunConfig):
     """Configuration-graph agent on a task."""
 
     task: str = "cart_stem_contact"
@@ -110,17 +108,10 @@ class Config:
     graph's disjoint union, a block of num_envs training envs and eval_episodes episodes per run; the runs share
     the Selector and the node identifiers. Internal agents 'sac' or one that reads no node, external 'sac', no rule
     warm-up, no transfer experiment or recorded episode"""
-    resume: str | None = None
-    """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
-    extend_to: int | None = None
-    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
-    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
-    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
     optim: GraphOptimConfig = dataclasses.field(default_factory=GraphOptimConfig)
     network: GraphNetworkConfig = dataclasses.field(default_factory=GraphNetworkConfig)
     evaluator: EvaluatorConfig = dataclasses.field(default_factory=EvaluatorConfig)
-    logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
 
 
 def resolve(config: Config, task: GraphTask) -> Config:

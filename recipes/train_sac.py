@@ -38,11 +38,9 @@ from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.experiments.config import (
     RECIPE_DEFAULTS,
     BufferConfig,
-    CollectorConfig,
-    EnvConfig,
-    LoggerConfig,
     NetworkConfig,
     OptimConfig,
+    TrainingRunConfig,
     fill_defaults,
     make_schedule,
     run_cli,
@@ -77,7 +75,7 @@ PRESETS = {
 
 
 @dataclasses.dataclass
-class Config:
+class Config(TrainingRunConfig):
     """SAC baseline on a task (a one-node configuration graph)."""
 
     task: str = "cart_stem_contact"
@@ -91,16 +89,9 @@ class Config:
     Stable-Baselines3's own defaults"""
     timeouts_terminal: bool = False
     """treat time-outs as terminal states (the reference's SB3 run did; off: a time-out is not terminal)"""
-    resume: str | None = None
-    """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
-    extend_to: int | None = None
-    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
-    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
-    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
-    logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
 
 
 def resolve(config: Config) -> Config:

@@ -70,7 +70,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from cgraph_trl.checkpoint import host_copy, restore_like, save_checkpoint
 from cgraph_trl.errors import CheckpointError, ConfigError
 from cgraph_trl.evaluation import EvaluationRecord, evaluate_controller
-from cgraph_trl.experiments.config import run_cli
+from cgraph_trl.experiments.config import ResumableConfig, run_cli
 from cgraph_trl.experiments.extras import require_extra
 from cgraph_trl.experiments.run_folder import config_markdown, open_run, write_run_outputs
 from cgraph_trl.graph import ConfigurationGraph
@@ -153,7 +153,7 @@ class LoggerConfig:
 
 
 @dataclasses.dataclass
-class Config:
+class Config(ResumableConfig):
     """Stable-Baselines3's SAC with its own defaults, evaluated with the kit's protocol."""
 
     task: str = "cart_stem_contact"
@@ -162,10 +162,6 @@ class Config:
     """Gymnasium id of the training env (None: the task's gym_id)"""
     seed: int = 0
     """SB3's seed (python, numpy, torch, action space); the env's first reset seed is 10 * seed"""
-    resume: str | None = None
-    """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
-    extend_to: int | None = None
-    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)

@@ -31,7 +31,9 @@ __all__ = [
     "NetworkConfig",
     "OptimConfig",
     "RECIPE_DEFAULTS",
+    "ResumableConfig",
     "RunnerConfig",
+    "TrainingRunConfig",
     "evaluator_settings",
     "fill_defaults",
     "make_schedule",
@@ -176,6 +178,27 @@ class EvaluatorConfig:
     warmup_rule_share: float = 0.5
     """with --collector.warmup rule: the share of the training environments whose Evaluator choices the task's rule
     makes in the warm-up, in [0, 1]"""
+
+
+@dataclasses.dataclass
+class ResumableConfig:
+    """The fields of a training recipe's ``Config`` that :func:`~cgraph_trl.experiments.run_folder.open_run` reads:
+    where a resumed run comes from and its new cap. Every training recipe's ``Config`` subclasses it."""
+
+    resume: str | None = None
+    """a run folder (or its checkpoint.pt) to resume; its config.json is used, the other flags are ignored"""
+    extend_to: int | None = None
+    """with --resume: raise the run's cap to this many training env steps (continues a run that reached its cap)"""
+
+
+@dataclasses.dataclass
+class TrainingRunConfig(ResumableConfig):
+    """A kit training recipe's ``Config`` base: resuming, and the env, collector and logger groups the trainer reads.
+    The recipe subclasses it and adds its own fields and groups."""
+
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
 
 
 @dataclasses.dataclass
