@@ -1,20 +1,25 @@
-"""The benchmark recipes' synthetic inputs, timing and machine record: random stacked transitions, the mean seconds
-of a call with the device synchronised around the timed loop, and where the figures come from."""
+"""The benchmark recipes' synthetic inputs, timing and record: random stacked transitions, the mean seconds of a call
+with the device synchronised around the timed loop, where the figures come from, and the bench.json they write."""
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import importlib.metadata
+import json
 import os
 import platform
 import subprocess
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict
 
-__all__ = ["machine_info", "random_batch", "random_next_node", "seconds_per_call", "synchronize"]
+__all__ = ["machine_info", "random_batch", "random_next_node", "seconds_per_call", "synchronize", "timed",
+           "write_bench"]
 
 
 def random_next_node(num_stacks: int, batch: int, boundary_fraction: float) -> torch.Tensor:
@@ -44,15 +49,35 @@ def random_batch(
 
 def seconds_per_call(fn: Callable[[], None], iterations: int, warmup: int, device: str) -> float:
     """Mean wall-clock seconds of fn (device synchronised around the timed loop)."""
-    synchronize = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    for _ in range(warmup):
-        fn()
-    synchronize()
-    start = time.perf_counter()
-    for _ in range(iterations):
-        fn()
-    synchronize()
-    return (time.perf_counter() - start) / iterations
+    return timed(device, warmup, iterations, lambda i: fn())[0]
+
+
+def timed(device: str | torch.device, warmup: int, steps: int, run_one: Callable[[int], None]) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds) per call of ``run_one(i)`` over the timed calls ``i = warmup, ...,
+    warmup + steps - 1``, after the untimed ``i = 0, ..., warmup - 1``; the device is synchronised around the timed
+    loop."""
+    for i in range(warmup):
+        run_one(i)
+    synchronize(device)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for i in range(warmup, warmup + steps):
+        run_one(i)
+    synchronize(device)
+    return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
+
+
+def write_bench(recipe: str, config: Any, info: dict, output: Path | None, **results: Any) -> dict:
+    """The benchmark's record, ``{"config": config (a dataclass; paths as strings), "machine": info, **results}``,
+    written as JSON to ``output`` (None: ``runs/<recipe>/<timestamp>/bench.json``); prints where, returns it."""
+    record = {"config": {key: str(value) if isinstance(value, Path) else value
+                         for key, value in dataclasses.asdict(config).items()},
+              "machine": info, **results}
+    if output is None:
+        output = Path("runs") / recipe / datetime.datetime.now().strftime("%Y%m%d-%H%M%S") / "bench.json"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(record, indent=2))
+    print(f"\nwrote {output}")
+    return record
 
 
 def synchronize(device: str | torch.device) -> None:

@@ -16,10 +16,7 @@ Prints a markdown table and writes ``bench.json`` (config, machine, results) to
 
 from __future__ import annotations
 
-import datetime
-import json
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +29,7 @@ wp.config.quiet = True
 from cgraph_envs import CartStemContactEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.cart_stem_contact.gym import CartStemContactGymEnv  # noqa: E402
 
-from cgraph_trl.experiments.bench import machine_info, synchronize  # noqa: E402
+from cgraph_trl.experiments.bench import machine_info, timed, write_bench  # noqa: E402
 
 
 @dataclass
@@ -59,18 +56,6 @@ class BenchConfig:
     """JSON file to write; default runs/bench_cart_stem_contact/<timestamp>/bench.json."""
 
 
-def timed(device: str, warmup: int, steps: int, run_one) -> float:
-    """Seconds per call of ``run_one(i)`` over ``steps`` calls, after ``warmup`` untimed ones."""
-    for i in range(warmup):
-        run_one(i)
-    synchronize(device)
-    start = time.perf_counter()
-    for i in range(steps):
-        run_one(i)
-    synchronize(device)
-    return (time.perf_counter() - start) / steps
-
-
 def bench_size(config: BenchConfig, num_envs: int) -> dict[str, float]:
     """Env-steps/s of the raw simulator and of the TorchRL env at ``num_envs`` environments."""
     env = CartStemContactEnv(num_envs, device=config.device, seed=config.seed)
@@ -83,7 +68,7 @@ def bench_size(config: BenchConfig, num_envs: int) -> dict[str, float]:
         env.sim.step(commands[i])
 
     env.reset()
-    sim_seconds = timed(config.device, config.warmup, config.steps, sim_step)
+    sim_seconds, _ = timed(config.device, config.warmup, config.steps, sim_step)
     state = {"td": env.reset()}
 
     def torchrl_step(i: int) -> None:
@@ -91,7 +76,7 @@ def bench_size(config: BenchConfig, num_envs: int) -> dict[str, float]:
         td["action"] = actions[i]
         _, state["td"] = env.step_and_maybe_reset(td)
 
-    torchrl_seconds = timed(config.device, config.warmup, config.steps, torchrl_step)
+    torchrl_seconds, _ = timed(config.device, config.warmup, config.steps, torchrl_step)
     return {
         "num_envs": num_envs,
         "sim_env_steps_per_s": num_envs / sim_seconds,
@@ -111,7 +96,7 @@ def bench_gym(config: BenchConfig) -> float:
         if terminated or truncated:
             env.reset()
 
-    return 1.0 / timed("cpu", config.warmup, config.gym_steps, gym_step)
+    return 1.0 / timed("cpu", config.warmup, config.gym_steps, gym_step)[0]
 
 
 def main(config: BenchConfig) -> dict:
@@ -126,7 +111,8 @@ def main(config: BenchConfig) -> dict:
     gym_rate = bench_gym(config)
     sim_single = CartStemContactEnv(1, seed=config.seed)
     single_command = wp.zeros(1, dtype=float, device="cpu")
-    sim_single_rate = 1.0 / timed("cpu", config.warmup, config.gym_steps, lambda i: sim_single.sim.step(single_command))
+    single_seconds, _ = timed("cpu", config.warmup, config.gym_steps, lambda i: sim_single.sim.step(single_command))
+    sim_single_rate = 1.0 / single_seconds
 
     info = machine_info()
     print(f"\nCartStemContact env-steps/s on {config.device} ({info.get('gpu', info['processor'])})\n")
@@ -139,19 +125,8 @@ def main(config: BenchConfig) -> dict:
     print(f"\nGymnasium single env (CPU): {gym_rate:,.0f} env-steps/s = {gym_rate / sim_single_rate:.2f} x the raw "
           f"CPU simulator at 1 env ({sim_single_rate:,.0f} env-steps/s)")
 
-    result = {
-        "config": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(config).items()},
-        "machine": info,
-        "results": rows,
-        "gym": {"env_steps_per_s": gym_rate, "cpu_sim_single_env_steps_per_s": sim_single_rate},
-    }
-    output = config.output
-    if output is None:
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        output = Path("runs") / "bench_cart_stem_contact" / stamp / "bench.json"
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {output}")
+    result = write_bench("bench_cart_stem_contact", config, info, config.output, results=rows,
+                         gym={"env_steps_per_s": gym_rate, "cpu_sim_single_env_steps_per_s": sim_single_rate})
     return result
 
 

@@ -20,10 +20,8 @@ Prints a markdown table and writes ``bench.json`` (config, machine, results) to
 
 from __future__ import annotations
 
-import datetime
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -35,7 +33,7 @@ wp.config.quiet = True
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams  # noqa: E402
 
-from cgraph_trl.experiments.bench import machine_info, synchronize  # noqa: E402
+from cgraph_trl.experiments.bench import machine_info, synchronize, timed, write_bench  # noqa: E402
 
 
 @dataclass
@@ -62,18 +60,6 @@ class BenchConfig:
     """Seed of the envs and of the random actions."""
     output: Path | None = None
     """JSON file to write; default runs/bench_rod_manipulator/<timestamp>/bench.json."""
-
-
-def timed(device: torch.device, warmup: int, steps: int, run_one) -> tuple[float, float]:
-    """(wall seconds, process CPU seconds) per call of ``run_one(i)`` over ``steps`` calls after ``warmup``."""
-    for i in range(warmup):
-        run_one(i)
-    synchronize(device)
-    wall, cpu = time.perf_counter(), time.process_time()
-    for i in range(warmup, warmup + steps):
-        run_one(i)
-    synchronize(device)
-    return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
 
 
 def bench_size(config: BenchConfig, num_worlds: int) -> dict[str, float]:
@@ -149,18 +135,7 @@ def main(config: BenchConfig) -> dict:
         cells += [f"{100 * profile[name]:.1f} %" if name in profile else "-"
                   for name in ("solver", "collision", "our_kernels", "torch_glue")]
         print("| " + " | ".join(cells) + " |")
-    result = {
-        "config": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(config).items()},
-        "machine": info,
-        "results": rows,
-    }
-    output = config.output
-    if output is None:
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        output = Path("runs") / "bench_rod_manipulator" / stamp / "bench.json"
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {output}")
+    result = write_bench("bench_rod_manipulator", config, info, config.output, results=rows)
     return result
 
 
