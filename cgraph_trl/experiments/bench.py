@@ -18,8 +18,8 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-__all__ = ["machine_info", "random_batch", "random_next_node", "seconds_per_call", "synchronize", "timed",
-           "write_bench"]
+__all__ = ["SimulatorBenchConfig", "machine_info", "random_batch", "random_next_node", "seconds_per_call",
+           "synchronize", "timed", "write_bench"]
 
 
 def random_next_node(num_stacks: int, batch: int, boundary_fraction: float) -> torch.Tensor:
@@ -66,12 +66,25 @@ def timed(device: str | torch.device, warmup: int, steps: int, run_one: Callable
     return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
 
 
-def write_bench(recipe: str, config: Any, info: dict, output: Path | None, **results: Any) -> dict:
-    """The benchmark's record, ``{"config": config (a dataclass; paths as strings), "machine": info, **results}``,
-    written as JSON to ``output`` (None: ``runs/<recipe>/<timestamp>/bench.json``); prints where, returns it."""
+@dataclasses.dataclass
+class SimulatorBenchConfig:
+    """The settings every simulator benchmark has; its recipe's ``BenchConfig`` subclasses it."""
+
+    device: str = "cpu"
+    """Torch / Warp device of the batched simulators ("cpu", "cuda:0")."""
+    seed: int = 0
+    """Seed of the envs and of the random actions."""
+    output: Path | None = None
+    """JSON file to write (None: runs/<recipe>/<timestamp>/bench.json)."""
+
+
+def write_bench(recipe: str, config: SimulatorBenchConfig, info: dict, **results: Any) -> dict:
+    """The benchmark's record, ``{"config": config (paths as strings), "machine": info, **results}``, written as
+    JSON to ``config.output`` (None: ``runs/<recipe>/<timestamp>/bench.json``); prints where, returns it."""
     record = {"config": {key: str(value) if isinstance(value, Path) else value
                          for key, value in dataclasses.asdict(config).items()},
               "machine": info, **results}
+    output = config.output
     if output is None:
         output = Path("runs") / recipe / datetime.datetime.now().strftime("%Y%m%d-%H%M%S") / "bench.json"
     output.parent.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,6 @@ Prints a markdown table and writes ``bench.json`` (config, machine, results) to
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -29,15 +28,13 @@ wp.config.quiet = True
 from cgraph_envs import CartStemContactEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.cart_stem_contact.gym import CartStemContactGymEnv  # noqa: E402
 
-from cgraph_trl.experiments.bench import machine_info, timed, write_bench  # noqa: E402
+from cgraph_trl.experiments.bench import SimulatorBenchConfig, machine_info, timed, write_bench  # noqa: E402
 
 
 @dataclass
-class BenchConfig:
-    """What to measure."""
+class BenchConfig(SimulatorBenchConfig):
+    """What to measure (the Gymnasium env always steps on the CPU)."""
 
-    device: str = "cpu"
-    """Torch / Warp device of the batched simulators ("cpu", "cuda:0"); the Gymnasium env is always CPU."""
     min_envs: int = 1
     """Smallest number of environments."""
     max_envs: int = 4096
@@ -50,10 +47,6 @@ class BenchConfig:
     """Untimed actions per size before timing (kernel load, allocator, caches)."""
     gym_steps: int = 300
     """Timed actions of the single Gymnasium env (plus the warm-up)."""
-    seed: int = 0
-    """Seed of the envs and of the random actions."""
-    output: Path | None = None
-    """JSON file to write; default runs/bench_cart_stem_contact/<timestamp>/bench.json."""
 
 
 def bench_size(config: BenchConfig, num_envs: int) -> dict[str, float]:
@@ -125,7 +118,7 @@ def main(config: BenchConfig) -> dict:
     print(f"\nGymnasium single env (CPU): {gym_rate:,.0f} env-steps/s = {gym_rate / sim_single_rate:.2f} x the raw "
           f"CPU simulator at 1 env ({sim_single_rate:,.0f} env-steps/s)")
 
-    result = write_bench("bench_cart_stem_contact", config, info, config.output, results=rows,
+    result = write_bench("bench_cart_stem_contact", config, info, results=rows,
                          gym={"env_steps_per_s": gym_rate, "cpu_sim_single_env_steps_per_s": sim_single_rate})
     return result
 

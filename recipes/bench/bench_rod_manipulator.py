@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 import tyro
@@ -33,15 +32,13 @@ wp.config.quiet = True
 from cgraph_envs import RodManipulatorEnv  # noqa: E402  (after Warp is made quiet)
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams  # noqa: E402
 
-from cgraph_trl.experiments.bench import machine_info, synchronize, timed, write_bench  # noqa: E402
+from cgraph_trl.experiments.bench import SimulatorBenchConfig, machine_info, synchronize, timed, write_bench  # noqa: E402
 
 
 @dataclass
-class BenchConfig:
+class BenchConfig(SimulatorBenchConfig):
     """What to measure."""
 
-    device: str = "cpu"
-    """Torch / Warp device ("cpu", "cuda:0")."""
     worlds: list[int] = field(default_factory=lambda: [1, 16, 64, 256])
     """Numbers of worlds (environments) to time."""
     steps: int = 20
@@ -56,10 +53,6 @@ class BenchConfig:
     """Solver substeps per action (``RodManipulatorParams.substeps``: the time step is 0.1 s / substeps)."""
     iterations: int = 5
     """VBD iterations per substep (``RodManipulatorParams.iterations``)."""
-    seed: int = 0
-    """Seed of the envs and of the random actions."""
-    output: Path | None = None
-    """JSON file to write; default runs/bench_rod_manipulator/<timestamp>/bench.json."""
 
 
 def bench_size(config: BenchConfig, num_worlds: int) -> dict[str, float]:
@@ -135,7 +128,7 @@ def main(config: BenchConfig) -> dict:
         cells += [f"{100 * profile[name]:.1f} %" if name in profile else "-"
                   for name in ("solver", "collision", "our_kernels", "torch_glue")]
         print("| " + " | ".join(cells) + " |")
-    result = write_bench("bench_rod_manipulator", config, info, config.output, results=rows)
+    result = write_bench("bench_rod_manipulator", config, info, results=rows)
     return result
 
 
