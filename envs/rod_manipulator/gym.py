@@ -1,9 +1,7 @@
 """RodManipulatorGymEnv: the single-environment Gymnasium face of RodManipulator (numpy in, numpy out).
 
-It drives a one-environment :class:`~cgraph_envs.rod_manipulator.env.RodManipulatorEnv` on the CPU through its
-tensor interface (:class:`~cgraph_envs.gym_face.GymFace`), so both faces run the same simulator and the same task code
-and cannot drift apart; this file only sets the spaces, the reset option and ``info``. SB3, CleanRL and
-Gymnasium's ``check_env`` use it as is.
+A :class:`~cgraph_envs.gym_face.GymFace` over a one-environment :class:`RodManipulatorEnv` (one simulator and task code
+for both faces); this file sets the spaces, the reset option and ``info``. SB3, CleanRL and ``check_env`` use it as is.
 
 Example:
     >>> import gymnasium as gym
