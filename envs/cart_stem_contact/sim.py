@@ -384,36 +384,31 @@ class CartStemContactSim:
                     self._contact_gap, self._contact_obstacle]  # fmt: skip
         solver = [self._jacobian, self._jacobian_base, self._stiffness_solve, self._delassus, self._rhs, self._impulse]
         thomas = [self._thomas_factor, self._thomas_inv_pivot]
-        self._integrate_launch = wp.launch(
+
+        def record(kernel, inputs: list) -> wp.Launch:
+            return wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self.device, record_cmd=True)
+
+        self._integrate_launch = record(
             kernels.integrate_actions,
-            dim=self.num_envs,
             inputs=[self.target_x, 0, 0, p.num_segments, p.segment_length, p.spring_stiffness, p.relaxation,
                     p.max_speed * p.dt, self._gravity_weight, self._stiffness_diagonal, self._off_diagonal, *thomas,
                     *geometry, p.contact_tolerance, p.penetration_tolerance, p.max_contacts_per_obstacle,
                     p.contact_passes, p.pgs_iterations, self.obstacle_x, self.tip_force, self.base_x, self.theta,
                     self.target_x, self.nodes, self.contact, self.max_penetration, self.nonfinite, self._work,
                     self._free, *contacts, *solver],
-            device=self.device,
-            record_cmd=True,
         )  # fmt: skip
-        self._reset_launch = wp.launch(
+        self._reset_launch = record(
             kernels.reset_envs,
-            dim=self.num_envs,
             inputs=[self.base_x, self.obstacle_x, self._no_mask, 0, p.num_segments, p.segment_length, *geometry,
                     p.contact_tolerance, p.max_contacts_per_obstacle, self.obstacle_x, self.base_x, self.theta,
                     self.target_x, self.nodes, self.contact, self.max_penetration, self.nonfinite,
                     self.tip_sensitivity, self._work, *contacts],
-            device=self.device,
-            record_cmd=True,
         )  # fmt: skip
-        self._sensitivity_launch = wp.launch(
+        self._sensitivity_launch = record(
             kernels.compute_tip_sensitivity,
-            dim=self.num_envs,
             inputs=[p.num_segments, p.segment_length, self._off_diagonal, *thomas, *geometry, p.contact_tolerance,
                     p.max_contacts_per_obstacle, p.pgs_iterations, self.obstacle_x, self.base_x, self.theta,
                     self.tip_sensitivity, self._work, *contacts, *solver],
-            device=self.device,
-            record_cmd=True,
         )  # fmt: skip
 
     def _mask_or_dummy(self, mask: wp.array | None) -> tuple[int, wp.array]:
