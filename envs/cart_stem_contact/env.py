@@ -25,21 +25,8 @@ from torchrl.data import Categorical, Composite, Unbounded
 
 from ..torchrl_base import BatchedWarpEnv
 from ..warp_torch import WarpTorchBridge, import_warp
+from . import task
 from .render import render_frame
-from .task import (
-    FIRST_LAGGED_GOAL_X,
-    OBSTACLE_HALF_DIAGONAL,
-    OBSTACLE_Z,
-    PIN_KEYS,
-    RESET_MODES,
-    ResetMode,
-    action_to_command,
-    compute_reward,
-    compute_success,
-    config_rule,
-    make_observation,
-    sample_reset,
-)
 
 __all__ = ["CartStemContactEnv", "NONFINITE_POLICIES"]
 
@@ -95,7 +82,7 @@ class CartStemContactEnv(BatchedWarpEnv):
         num_envs: int = 1,
         *,
         device: str | torch.device = "cpu",
-        reset_mode: ResetMode = "fixed",
+        reset_mode: task.ResetMode = "fixed",
         max_episode_steps: int = 30,
         linearisation: bool = False,
         params: Any = None,
@@ -103,8 +90,8 @@ class CartStemContactEnv(BatchedWarpEnv):
         on_nonfinite: Literal["raise", "reset"] = "raise",
         blocks: int = 1,
     ) -> None:
-        if reset_mode not in RESET_MODES:
-            raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {reset_mode!r}")
+        if reset_mode not in task.RESET_MODES:
+            raise ValueError(f"reset_mode must be one of {task.RESET_MODES}, got {reset_mode!r}")
         if on_nonfinite not in NONFINITE_POLICIES:
             raise ValueError(f"on_nonfinite must be one of {NONFINITE_POLICIES}, got {on_nonfinite!r}")
         super().__init__(num_envs, device=device, max_episode_steps=max_episode_steps, blocks=blocks)
@@ -120,7 +107,7 @@ class CartStemContactEnv(BatchedWarpEnv):
         self._warp = WarpTorchBridge(self.sim, device)
         self._x_goal = torch.zeros(num_envs, device=device)
         self._max_move = torch.ones(num_envs, device=device)
-        self._lagged_goal_x = torch.full((num_envs,), FIRST_LAGGED_GOAL_X, device=device)
+        self._lagged_goal_x = torch.full((num_envs,), task.FIRST_LAGGED_GOAL_X, device=device)
         self._make_specs()
         self._set_seed(seed)
         self.reset_tensors()
@@ -146,7 +133,7 @@ class CartStemContactEnv(BatchedWarpEnv):
     def _set_seed(self, seed: int | None) -> None:
         """Reseed the env's generator and restart the goal-lag chain, so a seed fixes the whole episode sequence."""
         super()._set_seed(seed)
-        self._lagged_goal_x.fill_(FIRST_LAGGED_GOAL_X)
+        self._lagged_goal_x.fill_(task.FIRST_LAGGED_GOAL_X)
 
     # -------------------------------------------------------------------------------------------- tensor interface
     def reset_tensors(
@@ -194,7 +181,7 @@ class CartStemContactEnv(BatchedWarpEnv):
             raise ValueError(f"'action' must have shape [{self.num_envs}, 1] (num_envs, cart target), got "
                              f"{list(action.shape)}")
         action = action.to(self.device, torch.float32)
-        command = action_to_command(action, self._max_move)
+        command = task.action_to_command(action, self._max_move)
         with self._warp.stream():
             self.sim.step(self._warp.to_warp(command, "base_x"))
         self._steps += 1
@@ -212,12 +199,12 @@ class CartStemContactEnv(BatchedWarpEnv):
     # ------------------------------------------------------------------------------------------------- internals
     def _reset_keywords(self, tensordict: TensorDictBase) -> dict[str, Any]:
         """The pinned scene entries of ``PIN_KEYS`` that a reset tensordict carries."""
-        return {"pins": {key: tensordict.get(key) for key in PIN_KEYS if key in tensordict.keys()} or None}
+        return {"pins": {key: tensordict.get(key) for key in task.PIN_KEYS if key in tensordict.keys()} or None}
 
     def _reset_masked(self, mask: torch.Tensor, pins: dict[str, torch.Tensor] | None) -> None:
         """Sample a scene for every env, apply it where ``mask`` is True; the other envs keep every bit."""
-        sample = sample_reset(self._generator, self.num_envs, mode=self.reset_mode, lagged_goal_x=self._lagged_goal_x,
-                              pins=pins, blocks=self.blocks)
+        sample = task.sample_reset(self._generator, self.num_envs, mode=self.reset_mode,
+                                   lagged_goal_x=self._lagged_goal_x, pins=pins, blocks=self.blocks)
         if pins:
             crossed = mask & ~(sample.x_left < sample.x_right)
             if bool(crossed.any()):
@@ -245,20 +232,20 @@ class CartStemContactEnv(BatchedWarpEnv):
         nodes = self._warp.view("nodes").reshape(self.num_envs, -1, 2)
         obstacle_x = self._warp.view("obstacle_x").reshape(self.num_envs, 2)
         tip = nodes[:, -1].clone()
-        observation = make_observation(self._warp.view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
+        observation = task.make_observation(self._warp.view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
         out = {
             "observation": observation,
             "contact": self._warp.view("contact").reshape(-1).to(torch.int64),
-            "config_rule": config_rule(observation, half_diagonal=self.sim.params.obstacle_half_diagonal),
+            "config_rule": task.config_rule(observation, half_diagonal=self.sim.params.obstacle_half_diagonal),
             "tip": tip,
-            "success": compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
+            "success": task.compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
             "max_move": self._max_move.unsqueeze(-1).clone(),
         }
         nonfinite = nonfinite.unsqueeze(-1)
         if after_step:
             out["terminated"] = out["success"] & ~nonfinite
             out["truncated"] = (self._steps >= self.max_episode_steps).unsqueeze(-1) | nonfinite
-            out["reward"] = compute_reward(tip[:, 0], self._x_goal, self._max_move).unsqueeze(-1)
+            out["reward"] = task.compute_reward(tip[:, 0], self._x_goal, self._max_move).unsqueeze(-1)
         else:
             out["terminated"] = out["truncated"] = torch.zeros_like(nonfinite)
         out["done"] = out["terminated"] | out["truncated"]
@@ -303,6 +290,6 @@ class CartStemContactEnv(BatchedWarpEnv):
         contacts = None
         if contact in (0, 2):
             side = 1.0 if contact == 0 else -1.0
-            contacts = np.array([[obstacle_x[contact // 2] + side * OBSTACLE_HALF_DIAGONAL, OBSTACLE_Z]])
+            contacts = np.array([[obstacle_x[contact // 2] + side * task.OBSTACLE_HALF_DIAGONAL, task.OBSTACLE_Z]])
         return render_frame(nodes, obstacle_x, float(self._x_goal[env_index]), contacts=contacts, width=width,
                             height=height)

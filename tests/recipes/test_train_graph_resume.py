@@ -21,6 +21,7 @@ from recipe_loader import load_recipe
 from tensordict import TensorDictBase
 
 from cgraph_trl.errors import TrainingStopped
+from cgraph_trl.experiments.config import CollectorConfig, EnvConfig, LoggerConfig
 
 pytestmark = pytest.mark.slow  # recipe runs (tens of seconds together)
 
@@ -32,11 +33,11 @@ warm-up and the first updates."""
 def _config(recipe, root: Path, *, evaluator: str, frames: int = FRAMES):
     return recipe.Config(
         internal="qp", evaluator=recipe.EvaluatorConfig(policy=evaluator),
-        env=recipe.EnvConfig(num_envs=2, eval_episodes=4),
-        collector=recipe.CollectorConfig(total_frames=frames, steps_per_batch=10, warmup_frames=20, eval_interval=40),
+        env=EnvConfig(num_envs=2, eval_episodes=4),
+        collector=CollectorConfig(total_frames=frames, steps_per_batch=10, warmup_frames=20, eval_interval=40),
         buffer=recipe.BufferConfig(batch_size=8),
         network=recipe.GraphNetworkConfig(num_cells=16, depth=1),
-        logger=recipe.LoggerConfig(root=str(root), progress=False, checkpoint_interval=40),
+        logger=LoggerConfig(root=str(root), progress=False, checkpoint_interval=40),
     )
 
 
