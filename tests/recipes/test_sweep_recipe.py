@@ -23,10 +23,9 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           check=False)
 
 
-@pytest.mark.slow
-def test_the_grid_is_update_ratio_by_width_by_seed(tmp_path):
+def test_the_grid_is_update_ratio_by_width_by_seed(tmp_path, capsys, monkeypatch):
     """2 update ratios x 2 widths x 2 seeds: 8 trials, one folder each, the flags and the stop rule at half the cap;
-    sb3 is refused (no update ratio flag)."""
+    sb3 is refused (no update ratio flag) by sweep.py's command line, in this process: one line, exit 2."""
     sweep = load_recipe("sweep.py", "sweep_recipe")
     root, specs, cap = sweep.make_specs(sweep.Run(method="sac", updates_per_frame=[0.25, 1.0], num_cells=[16, 32],
                                                   seeds=[0, 1], frames=4000, root=str(tmp_path)))
@@ -34,8 +33,11 @@ def test_the_grid_is_update_ratio_by_width_by_seed(tmp_path):
     assert specs[0].name == "upf_0.25-cells_16/seed_0" and specs[-1].name == "upf_1-cells_32/seed_1"
     assert "--optim.updates-per-frame" in specs[0].args and "--network.num-cells" in specs[0].args
     assert specs[0].stop == runner.StopRule(at_frames=2000, below=0.2, window=8, poll_s=10.0)
-    refused = _run("run", "--method", "sb3", "--root", str(tmp_path), "--dry-run")
-    assert refused.returncode == 2 and "updates-per-frame" in refused.stderr
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "run", "--method", "sb3", "--root", str(tmp_path), "--dry-run"])
+    with pytest.raises(SystemExit) as refused:
+        sweep.main()
+    err = capsys.readouterr().err
+    assert refused.value.code == 2 and err.startswith("error: ") and "updates-per-frame" in err and err.count("\n") == 1
 
 
 def test_the_stop_rule_reads_the_mean_success_at_its_step(tmp_path):
