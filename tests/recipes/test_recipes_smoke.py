@@ -318,11 +318,14 @@ def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demons
     assert first.step == last.step == 60 and last.value < 0.5 * first.value, (first, last)
 
 
-@pytest.mark.slow
-def test_a_demonstrator_warmup_needs_a_task_that_offers_one():
-    """CartStemContact offers no demonstrator: the recipe stops with one line that says so."""
-    result = _run("train_sac.py", *TINY, "--collector.warmup", "demonstrator")
-    assert result.returncode == 2 and "offers no demonstrator" in result.stderr, result.stderr[-2000:]
+def test_a_demonstrator_warmup_needs_a_task_that_offers_one(tmp_path, capsys, monkeypatch):
+    """CartStemContact offers no demonstrator: the recipe stops with one line that says so (its command line, in
+    this process)."""
+    with pytest.raises(SystemExit) as exit_info:
+        _cli_in_process(monkeypatch, "train_sac.py", *TINY, "--collector.warmup", "demonstrator", "--logger.root",
+                        str(tmp_path))
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "offers no demonstrator" in err and err.count("\n") == 1, err
 
 
 @pytest.mark.gpu
