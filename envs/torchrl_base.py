@@ -12,8 +12,8 @@ A subclass:
   simulator and its bookkeeping tensors (``self._<name>`` for each name of :attr:`EPISODE_KEYS`), its specs (with
   :meth:`_make_control_specs` for the action, reward and done entries), then seeds and resets;
 - implements ``reset_tensors(mask, **pins)`` and ``step_tensors(action)`` (the tensor interface the Gymnasium faces
-  and the benchmarks call), :meth:`_reset_keywords` (the pins a reset tensordict carries), and :meth:`_save_sim` /
-  :meth:`_restore_sim`.
+  and the benchmarks call), :meth:`_reset_keywords` (the pins a reset tensordict carries), :meth:`_save_sim` /
+  :meth:`_restore_sim`, and :meth:`_render_frame` (its picture; :attr:`RENDER_SIZE` the default size).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import secrets
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -48,6 +49,8 @@ class BatchedWarpEnv(EnvBase):
     EPISODE_KEYS: tuple[str, ...] = ("steps",)
     """The episode bookkeeping, each a ``[num_envs]`` tensor held as ``self._<name>``, that :meth:`save_state`
     copies and :meth:`restore_state` brings back per environment."""
+    RENDER_SIZE: tuple[int, int] = (480, 480)
+    """The (width, height) [px] of a :meth:`render` picture by default."""
 
     def __init__(self, num_envs: int, *, device: str | torch.device, max_episode_steps: int, blocks: int) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
@@ -67,6 +70,12 @@ class BatchedWarpEnv(EnvBase):
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
 
     # ----------------------------------------------------------------------------------------------- specs, seeding
+    @staticmethod
+    def _check_choice(name: str, value: Any, choices: tuple) -> None:
+        """Raises ValueError naming the keyword ``name`` and its ``choices`` when ``value`` is not one of them."""
+        if value not in choices:
+            raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+
     def _make_control_specs(self, action_dim: int) -> None:
         """The action ([-1, 1], ``[num_envs, action_dim]``), reward and done/terminated/truncated specs."""
         n, device = self.num_envs, self.device
@@ -111,6 +120,30 @@ class BatchedWarpEnv(EnvBase):
     def _as_mask(self, mask: torch.Tensor | None) -> torch.Tensor:
         """A bool [num_envs] mask on the env's device from ``mask`` ([num_envs] or [num_envs, 1]; None: all)."""
         return self._full_mask() if mask is None else mask.reshape(self.num_envs).to(self.device, torch.bool)
+
+    # ------------------------------------------------------------------------------------------------------ picture
+    def render(self, env_index: int = 0, *, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """RGB picture of one environment, uint8 [height, width, 3] (drawn by the subclass's :meth:`_render_frame`).
+
+        Args:
+            env_index: Which environment to draw.
+
+        Keyword Args:
+            width: Image width [px] (None: ``RENDER_SIZE``'s).
+            height: Image height [px] (None: ``RENDER_SIZE``'s).
+
+        Raises:
+            ValueError: ``env_index`` outside [0, num_envs).
+        """
+        if not 0 <= env_index < self.num_envs:
+            raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
+        default_width, default_height = self.RENDER_SIZE
+        return self._render_frame(env_index, default_width if width is None else width,
+                                  default_height if height is None else height)
+
+    def _render_frame(self, env_index: int, width: int, height: int) -> np.ndarray:
+        """The picture of environment ``env_index`` (a valid index), uint8 [height, width, 3]."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------------------------------------------------ state
     def _save_sim(self) -> Any:

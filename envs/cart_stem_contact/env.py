@@ -1,17 +1,17 @@
-"""CartStemContactEnv: the batched TorchRL face of the CartStemContact Warp simulator.
+"""CartStemContactEnv: the batched TorchRL face of the CartStemContact Warp simulator (a
+:class:`~cgraph_envs.torchrl_base.BatchedWarpEnv`).
 
-The simulator state stays in Warp arrays on the env's device; this class reads them and writes commands through
-zero-copy :class:`~cgraph_envs.warp_torch.WarpTorchBridge` views, so a step moves no data between host and device.
-The task (reset distribution, action scaling, observation, reward, termination, the rule label) is
-:mod:`cgraph_envs.cart_stem_contact.task`; the episode bookkeeping (goal, M, action counter) is held here as
-``[num_envs]`` tensors and updated with masks, never with Python loops over environments.
+Commands reach the simulator through zero-copy :class:`~cgraph_envs.warp_torch.WarpTorchBridge` views, so a step
+moves no data between host and device. The task (reset distribution, action scaling, observation, reward,
+termination, the rule label) is :mod:`cgraph_envs.cart_stem_contact.task`; the episode bookkeeping is the goal, M and
+the action counter.
 
 Example:
     >>> from torchrl.envs.utils import check_env_specs
-    >>> env = CartStemContactEnv(4, seed=0)
-    >>> check_env_specs(env)
-    >>> env.reset()["observation"].shape
-    torch.Size([4, 8])
+    >>> check_env_specs(CartStemContactEnv(4, seed=0))
+    >>> out = CartStemContactEnv(4, seed=0).reset()
+    >>> out["observation"].shape, out["config_rule"].shape
+    (torch.Size([4, 8]), torch.Size([4]))
 """
 
 from __future__ import annotations
@@ -90,10 +90,8 @@ class CartStemContactEnv(BatchedWarpEnv):
         on_nonfinite: Literal["raise", "reset"] = "raise",
         blocks: int = 1,
     ) -> None:
-        if reset_mode not in task.RESET_MODES:
-            raise ValueError(f"reset_mode must be one of {task.RESET_MODES}, got {reset_mode!r}")
-        if on_nonfinite not in NONFINITE_POLICIES:
-            raise ValueError(f"on_nonfinite must be one of {NONFINITE_POLICIES}, got {on_nonfinite!r}")
+        self._check_choice("reset_mode", reset_mode, task.RESET_MODES)
+        self._check_choice("on_nonfinite", on_nonfinite, NONFINITE_POLICIES)
         super().__init__(num_envs, device=device, max_episode_steps=max_episode_steps, blocks=blocks)
         device = self.device
         self.reset_mode = reset_mode
@@ -267,23 +265,9 @@ class CartStemContactEnv(BatchedWarpEnv):
         """Beam centreline of every environment, (x, z) in cm from the base (row 0) to the tip: a copy, [N, K, 2]."""
         return self._warp.view("nodes").reshape(self.num_envs, -1, 2).clone()
 
-    def render(self, env_index: int = 0, *, width: int = 480, height: int = 480) -> np.ndarray:
-        """RGB picture of one environment (see :func:`~cgraph_envs.cart_stem_contact.render.render_frame`).
-
-        The touched obstacle's inner corner (from the simulated ``contact`` label) is drawn as the contact point.
-
-        Args:
-            env_index: Which environment to draw.
-
-        Keyword Args:
-            width: Image width [px].
-            height: Image height [px].
-
-        Returns:
-            uint8 array [height, width, 3].
-        """
-        if not 0 <= env_index < self.num_envs:
-            raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
+    def _render_frame(self, env_index: int, width: int, height: int) -> np.ndarray:
+        """See :func:`~cgraph_envs.cart_stem_contact.render.render_frame`; the touched obstacle's inner corner (from
+        the simulated ``contact`` label) is drawn as the contact point."""
         nodes = self._warp.view("nodes").reshape(self.num_envs, -1, 2)[env_index].cpu().numpy().copy()
         obstacle_x = self._warp.view("obstacle_x").reshape(self.num_envs, 2)[env_index].cpu().numpy()
         contact = int(self._warp.view("contact").reshape(-1)[env_index])

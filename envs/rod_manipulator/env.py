@@ -98,6 +98,7 @@ class RodManipulatorEnv(BatchedWarpEnv):
     """
 
     EPISODE_KEYS = ("goal", "steps")
+    RENDER_SIZE = (480, 360)
 
     def __init__(
         self,
@@ -114,10 +115,8 @@ class RodManipulatorEnv(BatchedWarpEnv):
         start: Literal["rest", "grasped"] = "rest",
         blocks: int = 1,
     ) -> None:
-        if on_diverged not in DIVERGED_POLICIES:
-            raise ValueError(f"on_diverged must be one of {DIVERGED_POLICIES}, got {on_diverged!r}")
-        if start not in START_STATES:
-            raise ValueError(f"start must be one of {START_STATES}, got {start!r}")
+        self._check_choice("on_diverged", on_diverged, DIVERGED_POLICIES)
+        self._check_choice("start", start, START_STATES)
         super().__init__(num_envs, device=device, max_episode_steps=max_episode_steps, blocks=blocks)
         device = self.device
         self.on_diverged = on_diverged
@@ -296,23 +295,10 @@ class RodManipulatorEnv(BatchedWarpEnv):
         with self._warp.stream():
             self.sim.restore_state(state, None if mask is None else self._warp.mask(self._as_mask(mask)))
 
-    def render(self, env_index: int = 0, *, width: int = 480, height: int = 360) -> np.ndarray:
-        """RGB picture of one environment (see :func:`~cgraph_envs.rod_manipulator.render.render_frame`).
-
-        Args:
-            env_index: Which environment to draw.
-
-        Keyword Args:
-            width: Image width [px].
-            height: Image height [px].
-
-        Returns:
-            uint8 array [height, width, 3].
-        """
+    def _render_frame(self, env_index: int, width: int, height: int) -> np.ndarray:
+        """See :func:`~cgraph_envs.rod_manipulator.render.render_frame`."""
         from .render import render_frame
 
-        if not 0 <= env_index < self.num_envs:
-            raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
         centroids = self.sim.contact_centroid.numpy()[env_index]
         touching = bool(self._warp.view("contact")[env_index] > 0)
         return render_frame(self.sim.body_poses()[env_index], self.sim.scene_geometry(),
