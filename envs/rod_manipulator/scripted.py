@@ -1,8 +1,9 @@
 """A scripted RodManipulator controller: squeeze grasp, turn, and one reconfiguration by the reference's expert option.
 
 Not the reference's: the scripted internal agents of the simulator's checks (docs/envs/rod_manipulator.md,
-"Limitations"), kept as one batched module so that the measurement recipe (``recipes/studies/measure_rod_single_grasp.py``)
-and the learners' demonstration warm-up (``--collector.warmup demonstrator``) play the same script.
+"Limitations"), kept as one batched module so that the measurement recipe
+(``recipes/studies/measure_rod_single_grasp.py``) and the learners' demonstration warm-up
+(``--collector.warmup demonstrator``) play the same script.
 
 Per environment the script runs four phases:
 
