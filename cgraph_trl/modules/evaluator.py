@@ -28,7 +28,12 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType
 
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.modules.sac import StackedTwinQ, is_deterministic_exploration, tanh_gaussian_sample
+from cgraph_trl.modules.sac import (
+    StackedNodePolicy,
+    StackedTwinQ,
+    is_deterministic_exploration,
+    tanh_gaussian_sample,
+)
 from cgraph_trl.modules.stacked import StackedMLP, gather_stacks
 
 __all__ = [
@@ -287,7 +292,7 @@ class StackedCategoricalEvaluatorCritic(nn.Module):
         return values.gather(-1, slot.expand(2, -1, -1).unsqueeze(-1)).squeeze(-1)
 
 
-class EvaluatorPolicy(TensorDictModuleBase):
+class EvaluatorPolicy(StackedNodePolicy):
     """Collection module of the Evaluator: each environment's node chooses a slot of its neighbourhood.
 
     ``ExplorationType.RANDOM`` samples the actor's action; every other type takes its deterministic one (the reference
@@ -316,16 +321,12 @@ class EvaluatorPolicy(TensorDictModuleBase):
         log_prob_key: NestedKey = ("evaluator", "log_prob"),
         default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     ) -> None:
-        super().__init__()
-        self.actor = actor
-        self.observation_key = observation_key
-        self.node_key = node_key
+        super().__init__(actor, observation_key=observation_key, node_key=node_key,
+                         default_exploration_type=default_exploration_type)
         self.probs_key = probs_key
         self.slot_key = slot_key
         self.goal_key = goal_key
         self.log_prob_key = log_prob_key
-        self.default_exploration_type = default_exploration_type
-        self.in_keys = [observation_key, node_key]
         self.out_keys = [probs_key, slot_key, goal_key, log_prob_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -30,6 +30,7 @@ from cgraph_trl.modules.stacked import StackedMLP, gather_stacks
 __all__ = [
     "GoalConditionedSACPolicy",
     "NodeSACPolicy",
+    "StackedNodePolicy",
     "StackedTanhGaussianActor",
     "StackedTwinQ",
     "is_deterministic_exploration",
@@ -188,7 +189,29 @@ def is_deterministic_exploration(default: ExplorationType) -> bool:
     return (default if current is None else current) != ExplorationType.RANDOM
 
 
-class NodeSACPolicy(TensorDictModuleBase):
+class StackedNodePolicy(TensorDictModuleBase):
+    """Base of the collection modules over stacked per-node networks (:class:`NodeSACPolicy`,
+    :class:`~cgraph_trl.modules.evaluator.EvaluatorPolicy`): holds the actor, the observation and node input keys
+    (``in_keys``) and the exploration default; a subclass adds its output keys and ``forward``.
+
+    Args:
+        actor: The stacked network, one stack per node.
+        observation_key: Input observation [N, obs].
+        node_key: Input node of each environment [N] int64, the stack to use.
+        default_exploration_type: Behaviour outside any ``set_exploration_type`` context.
+    """
+
+    def __init__(self, actor: nn.Module, *, observation_key: NestedKey, node_key: NestedKey,
+                 default_exploration_type: ExplorationType) -> None:
+        super().__init__()
+        self.actor = actor
+        self.observation_key = observation_key
+        self.node_key = node_key
+        self.default_exploration_type = default_exploration_type
+        self.in_keys = [observation_key, node_key]
+
+
+class NodeSACPolicy(StackedNodePolicy):
     """Collection policy of K stacked agents: each environment acts with its current node's agent.
 
     Every stack is evaluated on the environments' batch and each row gathered by its node, so there is no loop over
@@ -214,14 +237,10 @@ class NodeSACPolicy(TensorDictModuleBase):
         log_prob_key: NestedKey = "action_log_prob",
         default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     ) -> None:
-        super().__init__()
-        self.actor = actor
-        self.node_key = node_key
-        self.observation_key = observation_key
+        super().__init__(actor, observation_key=observation_key, node_key=node_key,
+                         default_exploration_type=default_exploration_type)
         self.action_key = action_key
         self.log_prob_key = log_prob_key
-        self.default_exploration_type = default_exploration_type
-        self.in_keys = [observation_key, node_key]
         self.out_keys = [action_key, log_prob_key]
 
     def actor_input(self, tensordict: TensorDictBase) -> torch.Tensor:
