@@ -195,7 +195,8 @@ class RodManipulatorParams:
                 if field.name in _SIGNED:
                     continue
                 if value < 0.0 or (value == 0.0 and field.name not in _MAY_BE_ZERO):
-                    raise ValueError(f"RodManipulatorParams.{field.name} must be > 0, got {value!r}")
+                    bound = ">= 0" if field.name in _MAY_BE_ZERO else "> 0"
+                    raise ValueError(f"RodManipulatorParams.{field.name} must be {bound}, got {value!r}")
         if len(self.bar_size) != 3 or not all(math.isfinite(v) and v > 0 for v in self.bar_size):
             raise ValueError(f"RodManipulatorParams.bar_size must be three positive lengths, got {self.bar_size!r}")
         if not 0.0 <= self.poissons_ratio < 0.5:

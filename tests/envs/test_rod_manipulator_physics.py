@@ -215,3 +215,18 @@ def test_contact_penetration_matches_the_bar_height():
     assert depth["bar-floor"][0] < 0.05
     for kind in ("finger-bar", "finger-finger", "finger-floor"):
         assert depth[kind].max() == 0.0
+
+
+@pytest.mark.parametrize(("keywords", "message"), [
+    ({"substeps": 0}, "substeps must be a positive int"),
+    ({"iterations": 2.5}, "iterations must be a positive int"),
+    ({"friction": -0.1}, "friction must be >= 0"),
+    ({"contact_stiffness": 0.0}, "contact_stiffness must be > 0"),
+    ({"action_time": float("nan")}, "action_time must be a finite number"),
+    ({"finger_weight": 1}, "finger_weight must be a bool"),
+    ({"poissons_ratio": 0.5}, r"poissons_ratio must lie in \[0, 0.5\)"),
+    ({"bar_size": (80.0, 20.0)}, "bar_size must be three positive lengths"),
+])
+def test_bad_parameters_are_named(keywords, message):
+    with pytest.raises(ValueError, match=message):
+        RodManipulatorParams(**keywords)
