@@ -18,7 +18,7 @@ one per agent kind, each of variable length and built with masks and boolean ind
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -99,7 +99,8 @@ class TransitionRouter:
 
     Args:
         graph: The :class:`~cgraph_trl.graph.ConfigurationGraph` (reads ``neighbour_index``, ``neighbour_mask``,
-            ``slot_of`` and, for the default goal code, ``goal_code``).
+            ``slot_of`` and ``goal_code``: the code appended to the external agents' states, the graph's mode,
+            which the external policies also use).
         num_envs: Number N of environments collected in parallel.
 
     Keyword Args:
@@ -111,9 +112,6 @@ class TransitionRouter:
         option_discount: One of :data:`OPTION_DISCOUNT_MODES`.
         gamma: Discount used by the "smdp" option sums.
         her_rewards: (R_step, R_succ, R_fail) of the external relabelling (reference config: -1, 20, -2).
-        goal_code: Callable (start_node [M], goal_node [M]) -> float codes [M, code_dim] appended to the external
-            agents' states; defaults to ``graph.goal_code`` (the graph's mode: identifiers h_g detached, or the one-hot
-            of the goal's slot), which the external policies also use.
         flush_segment_at_episode_end: The reference's ``-ft``: at an episode end without a node change, the segment
             is still stored for every candidate goal, every step with R_step and no terminal flag.
         option_lengths: The controller's fixed option length per start node (``HierarchicalController.option_lengths``;
@@ -144,7 +142,6 @@ class TransitionRouter:
         option_discount: str = "none",
         gamma: float = 0.99,
         her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0),
-        goal_code: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
         flush_segment_at_episode_end: bool = False,
         timeouts_terminal: bool = False,
         option_lengths: Sequence[int] | None = None,
@@ -162,8 +159,6 @@ class TransitionRouter:
             raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}.")
         if len(her_rewards) != 3:
             raise ValueError(f"her_rewards must be (R_step, R_succ, R_fail), got {her_rewards!r}.")
-        if goal_code is not None and not callable(goal_code):
-            raise TypeError(f"goal_code must be a callable (start_node, goal_node) -> codes, got {goal_code!r}.")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.num_envs = num_envs
         self.obs_dim = obs_dim
@@ -180,7 +175,7 @@ class TransitionRouter:
         if len(lengths) != graph.num_nodes or min(lengths) < 0:
             raise ValueError(f"option_lengths needs {graph.num_nodes} non-negative lengths, got {option_lengths!r}.")
         self.option_lengths = torch.tensor(lengths, dtype=torch.long, device=self.device)
-        self._goal_code = goal_code if goal_code is not None else functools.partial(_graph_goal_code, graph)
+        self._goal_code = functools.partial(_graph_goal_code, graph)
 
         self.neighbour_index = torch.as_tensor(graph.neighbour_index, dtype=torch.long).to(self.device)
         self.neighbour_mask = torch.as_tensor(graph.neighbour_mask, dtype=torch.bool).to(self.device)
@@ -368,9 +363,6 @@ class TransitionRouter:
         final_reward = torch.where(goal == reached, r_succ, torch.where(flush[env], r_step, r_fail))
         reward = torch.where(last, final_reward, torch.full_like(final_reward, r_step))
         code = self._goal_code(owner, goal).detach().to(device=self.device, dtype=s["segment_observation"].dtype)
-        if code.ndim != 2 or code.shape[0] != goal.shape[0]:
-            raise ValueError(f"goal_code must return codes of shape [M, code_dim], got {list(code.shape)} for "
-                             f"M={goal.shape[0]}.")
         transitions = self._transitions(
             observation=torch.cat([s["segment_observation"][env, k], code], dim=-1),
             action=s["segment_action"][env, k], reward=reward,
