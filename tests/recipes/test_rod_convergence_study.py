@@ -45,3 +45,16 @@ def test_the_grasp_turns_the_bar_each_way_at_the_defaults():
     assert turn["diverged"] == back["diverged"] == 0
     assert turn["penetration"]["finger-bar"] > 0.0
     assert len(turn["angles"]) == len(study.SEQUENCES["grasp_turn"])
+
+
+@pytest.mark.heavy
+def test_the_recommended_setting_is_converged():
+    """At 100 substeps x 40 iterations the squeeze grasp's turns each way end within 1 degree and 1 mm of a solve
+    with half the time step and twice the iterations, and 1e-6 of action noise moves them by less than 0.5 degree
+    (docs/envs/rod_manipulator.md#convergence; minutes on a CPU)."""
+    config = study.Config(sequences=["grasp_turn", "grasp_turn_back"], jitter_worlds=2)
+    coarse, fine = study.run_setting("100x40", config), study.run_setting("200x80", config)
+    for name in config.sequences:
+        assert coarse[name]["final_angle"] == pytest.approx(fine[name]["final_angle"], abs=1.0)
+        assert coarse[name]["centre"] == pytest.approx(fine[name]["centre"], abs=1.0)
+        assert coarse[name]["spread"] < 0.5 and coarse[name]["diverged"] == 0
