@@ -27,6 +27,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .warp_torch import check_positive_int
+
 __all__ = ["BatchedWarpEnv"]
 
 
@@ -53,12 +55,10 @@ class BatchedWarpEnv(EnvBase):
     """The (width, height) [px] of a :meth:`render` picture by default."""
 
     def __init__(self, num_envs: int, *, device: str | torch.device, max_episode_steps: int, blocks: int) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        check_positive_int("num_envs", num_envs)
         if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1 or num_envs % blocks:
             raise ValueError(f"blocks must be a positive int dividing num_envs={num_envs}, got {blocks!r}")
-        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+        check_positive_int("max_episode_steps", max_episode_steps)
         device = torch.device(device)
         if device.type == "cuda" and device.index is None:
             device = torch.device("cuda", torch.cuda.current_device())

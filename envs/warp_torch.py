@@ -8,11 +8,32 @@ device. Warp is imported only when an env is built, never by this module, so tha
 from __future__ import annotations
 
 import contextlib
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
-__all__ = ["WarpTorchBridge", "import_warp", "warp_stream"]
+__all__ = ["WarpTorchBridge", "check_positive_int", "import_warp", "sim_params", "warp_stream"]
+
+ParamsT = TypeVar("ParamsT")
+
+
+def check_positive_int(name: str, value: Any) -> None:
+    """Raises ValueError naming the argument ``name`` when ``value`` is not a positive int (a bool is not one)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
+def sim_params(params: ParamsT | None, kind: type[ParamsT]) -> ParamsT:
+    """A simulator's ``params`` argument: ``kind()`` when it is None, else ``params`` itself.
+
+    Raises:
+        TypeError: ``params`` is not a ``kind``.
+    """
+    if params is None:
+        return kind()
+    if not isinstance(params, kind):
+        raise TypeError(f"params must be a {kind.__name__}, got {type(params).__name__}")
+    return params
 
 
 def import_warp() -> Any:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import warp as wp
 
+from ..warp_torch import check_positive_int, sim_params
 from . import kernels
 
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
@@ -202,12 +203,8 @@ class CartStemContactSim:
     """
 
     def __init__(self, num_envs: int, *, device: str = "cpu", params: CartStemContactParams | None = None) -> None:
-        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
-        if params is None:
-            params = CartStemContactParams()
-        if not isinstance(params, CartStemContactParams):
-            raise TypeError(f"params must be a CartStemContactParams, got {type(params).__name__}")
+        check_positive_int("num_envs", num_envs)
+        params = sim_params(params, CartStemContactParams)
         self.num_envs = num_envs
         self.params = params
         self.device = wp.get_device(device)
