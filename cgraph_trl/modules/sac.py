@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -265,36 +266,16 @@ class GoalConditionedSACPolicy(NodeSACPolicy):
         graph: The configuration graph (gives the goal code, "paper" identifiers or local one-hots).
         goal_key: Input goal node [N] int64: ``("option", "goal")`` during an option, ``("evaluator", "goal")`` for
             the Evaluator's fresh choice.
-        observation_key: Input observation [N, obs_dim].
-        node_key: Input current node [N] int64 (the option's start node while the option runs).
-        action_key: Output action [N, action_dim].
-        log_prob_key: Output log-density [N].
-        default_exploration_type: As :class:`NodeSACPolicy`.
+        **keys: :class:`NodeSACPolicy`'s keys and exploration default, with its defaults (the node key is the
+            option's start node while the option runs; the observation is [N, obs_dim]).
     """
 
-    def __init__(
-        self,
-        actor: StackedTanhGaussianActor,
-        graph: ConfigurationGraph,
-        *,
-        goal_key: NestedKey = ("option", "goal"),
-        observation_key: NestedKey = "observation",
-        node_key: NestedKey = "node",
-        action_key: NestedKey = "action",
-        log_prob_key: NestedKey = "action_log_prob",
-        default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
-    ) -> None:
-        super().__init__(
-            actor,
-            observation_key=observation_key,
-            node_key=node_key,
-            action_key=action_key,
-            log_prob_key=log_prob_key,
-            default_exploration_type=default_exploration_type,
-        )
+    def __init__(self, actor: StackedTanhGaussianActor, graph: ConfigurationGraph, *,
+                 goal_key: NestedKey = ("option", "goal"), **keys: Any) -> None:
+        super().__init__(actor, **keys)
         self.graph = graph
         self.goal_key = goal_key
-        self.in_keys = [observation_key, node_key, goal_key]
+        self.in_keys = [self.observation_key, self.node_key, goal_key]
 
     def actor_input(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The actor's input rows [N, obs_dim + goal_code_dim]: observation and goal code."""
