@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.envs.utils import ExplorationType
 
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.sac import (
@@ -300,29 +300,25 @@ class EvaluatorPolicy(StackedNodePolicy):
 
     Args:
         actor: A StackedEvaluatorActor or StackedCategoricalEvaluatorActor.
-        observation_key: Input observation [N, obs].
-        node_key: Input current node [N] int64.
         probs_key: Output p [N, max_degree] (zero on padding; the categorical Evaluator's one-hot choice).
         slot_key: Output chosen local slot [N] int64 (argmax p; ties go to the lowest slot, i.e. "stay" first).
         goal_key: Output chosen global node [N] int64 (``neighbour_index[node, slot]``).
         log_prob_key: Output log-density of p (log-probability of the categorical choice) [N].
-        default_exploration_type: Behaviour outside any ``set_exploration_type`` context.
+        **keys: :class:`~cgraph_trl.modules.sac.StackedNodePolicy`'s input keys (observation [N, obs], current
+            node) and exploration default.
     """
 
     def __init__(
         self,
         actor: StackedEvaluatorActor | StackedCategoricalEvaluatorActor,
         *,
-        observation_key: NestedKey = "observation",
-        node_key: NestedKey = "node",
         probs_key: NestedKey = ("evaluator", "probs"),
         slot_key: NestedKey = ("evaluator", "slot"),
         goal_key: NestedKey = ("evaluator", "goal"),
         log_prob_key: NestedKey = ("evaluator", "log_prob"),
-        default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+        **keys: Any,
     ) -> None:
-        super().__init__(actor, observation_key=observation_key, node_key=node_key,
-                         default_exploration_type=default_exploration_type)
+        super().__init__(actor, **keys)
         self.probs_key = probs_key
         self.slot_key = slot_key
         self.goal_key = goal_key

@@ -199,11 +199,12 @@ class StackedNodePolicy(TensorDictModuleBase):
         actor: The stacked network, one stack per node.
         observation_key: Input observation [N, obs].
         node_key: Input node of each environment [N] int64, the stack to use.
-        default_exploration_type: Behaviour outside any ``set_exploration_type`` context.
+        default_exploration_type: Behaviour outside any ``set_exploration_type`` context (torchrl's convention is
+            deterministic; collectors set RANDOM).
     """
 
-    def __init__(self, actor: nn.Module, *, observation_key: NestedKey, node_key: NestedKey,
-                 default_exploration_type: ExplorationType) -> None:
+    def __init__(self, actor: nn.Module, *, observation_key: NestedKey = "observation", node_key: NestedKey = "node",
+                 default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC) -> None:
         super().__init__()
         self.actor = actor
         self.observation_key = observation_key
@@ -220,26 +221,14 @@ class NodeSACPolicy(StackedNodePolicy):
 
     Args:
         actor: A StackedTanhGaussianActor (one stack per node).
-        observation_key: Input observation [N, in].
-        node_key: Input node of each environment [N] int64, the stack to use.
         action_key: Output action [N, action_dim].
         log_prob_key: Output log-density of the action [N].
-        default_exploration_type: Behaviour outside any ``set_exploration_type`` context (torchrl's convention is
-            deterministic; collectors set RANDOM).
+        **keys: :class:`StackedNodePolicy`'s input keys (observation [N, in], node) and exploration default.
     """
 
-    def __init__(
-        self,
-        actor: StackedTanhGaussianActor,
-        *,
-        observation_key: NestedKey = "observation",
-        node_key: NestedKey = "node",
-        action_key: NestedKey = "action",
-        log_prob_key: NestedKey = "action_log_prob",
-        default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
-    ) -> None:
-        super().__init__(actor, observation_key=observation_key, node_key=node_key,
-                         default_exploration_type=default_exploration_type)
+    def __init__(self, actor: StackedTanhGaussianActor, *, action_key: NestedKey = "action",
+                 log_prob_key: NestedKey = "action_log_prob", **keys: Any) -> None:
+        super().__init__(actor, **keys)
         self.action_key = action_key
         self.log_prob_key = log_prob_key
         self.out_keys = [action_key, log_prob_key]
@@ -266,8 +255,8 @@ class GoalConditionedSACPolicy(NodeSACPolicy):
         graph: The configuration graph (gives the goal code, "paper" identifiers or local one-hots).
         goal_key: Input goal node [N] int64: ``("option", "goal")`` during an option, ``("evaluator", "goal")`` for
             the Evaluator's fresh choice.
-        **keys: :class:`NodeSACPolicy`'s keys and exploration default, with its defaults (the node key is the
-            option's start node while the option runs; the observation is [N, obs_dim]).
+        **keys: :class:`NodeSACPolicy`'s keys and exploration default (the node key is the option's start node
+            while the option runs; the observation is [N, obs_dim]).
     """
 
     def __init__(self, actor: StackedTanhGaussianActor, graph: ConfigurationGraph, *,
