@@ -115,13 +115,29 @@ def save_config(path: str | Path, config: Any) -> Path:
     return path
 
 
-def load_config(cls: type, path: str | Path) -> Any:
+def load_config(cls: type, path: str | Path, *, partial: bool = False) -> Any:
     """Rebuilds a nested dataclass config of type ``cls`` from :func:`save_config` output (lists become tuples
-    where the field's default is a tuple)."""
+    where the field's default is a tuple; a field the file lacks keeps its default). ``partial``: ``cls`` reads a
+    subset of the file's settings on purpose, and the others are skipped.
+
+    Raises:
+        ConfigError: Unless ``partial``, the file holds a setting ``cls`` does not have, or a group that is not a
+            mapping (a config written by another version of the recipe): it names the settings, so that a resumed
+            run never drops one silently.
+    """
     import dataclasses
     import typing
 
-    def build(kind, data):
+    def build(kind, data, where: str):
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{path}: setting {where!r} is {data!r}, but this recipe reads a group of settings "
+                              "there (the config was written by another version of the recipe)")
+        names = {field.name for field in dataclasses.fields(kind)}
+        unknown = sorted(set(data) - names)
+        if unknown and not partial:
+            prefix = f"{where}." if where else ""
+            raise ConfigError(f"{path}: settings {[prefix + name for name in unknown]} are not read by this recipe "
+                              "(the config was written by another version of the recipe); resuming would drop them")
         hints = typing.get_type_hints(kind)
         values = {}
         for field in dataclasses.fields(kind):
@@ -130,13 +146,13 @@ def load_config(cls: type, path: str | Path) -> Any:
             value = data[field.name]
             hint = hints[field.name]
             if dataclasses.is_dataclass(hint):
-                value = build(hint, value)
+                value = build(hint, value, f"{where}.{field.name}" if where else field.name)
             elif isinstance(value, list):
                 value = tuple(value)
             values[field.name] = value
         return kind(**values)
 
-    return build(cls, json.loads(Path(path).read_text()))
+    return build(cls, json.loads(Path(path).read_text()), "")
 
 
 def new_run_dir(root: str | Path, recipe: str) -> Path:

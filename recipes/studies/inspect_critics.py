@@ -103,7 +103,7 @@ def main(config: Config) -> dict:
         raise ConfigError(f"{config.run} is not a train_graph.py run folder (needs config.json and checkpoint.pt)")
     if config.last < 1:
         raise ConfigError(f"--last must be a positive number of transitions, got {config.last}")
-    run = load_config(SavedRun, config.run / "config.json")
+    run = load_config(SavedRun, config.run / "config.json", partial=True)
     task = load_task(run.task, cgraph_envs.make_task)
     state = load_checkpoint(config.run / "checkpoint.pt", required=("frames", "agents"))
     saved = state["agents"]["evaluator"]
