@@ -85,17 +85,9 @@ class TransitionRouter:
     * ``store_evaluator`` [N] or [N, 1] bool: whether Evaluator transitions may be stored at this step (False during
       the reference's 500-step warm-up, reference step 8).
 
-    An option ends when its first node change happens (j differs from the option's start node; for a fixed-length
-    option, see ``option_lengths``, when j is its goal node), when the episode ends, or when the controller has
-    stopped it without such a change (a fixed-length expert option that ran its length): the router
-    sees that one step later, as an inactive step or a new option (``("option", "steps")`` = 0) where its record is
-    not empty, and then closes the record with s_{t+1} = the current state and j = the current node (not terminal,
-    since an episode end would have closed it already). Its transitions are (s_k, p_opt, R_k, s_end, terminated,
-    start node, node at s_end) for every step k of the option, with R_k = sum_{t'=k}^{end} r_t' (undiscounted in the
-    reference mode) and p_opt the p recorded at the option's first step.
-
-    The per-env records are cleared after an episode end (``("next", "done")``), after a node change (segments) and
-    after an option end.
+    An option's transitions (one per step k, return R_k, p_opt its first step's p) are emitted when it ends; the
+    per-env records are cleared at an episode end, a node change and an option end. Which transition goes where and
+    when an option ends: docs/method.md#transition-routing.
 
     Args:
         graph: The :class:`~cgraph_trl.graph.ConfigurationGraph` (reads ``neighbour_index``, ``neighbour_mask``,

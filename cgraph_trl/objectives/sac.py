@@ -53,20 +53,10 @@ dense on CUDA, where it is launch-bound and may be captured."""
 class StackedSACLoss(nn.Module):
     """SAC losses of K independent agents, computed for all of them at once.
 
-    Critic target for a sample of agent i with next node j:
-    y = r + gamma (1 - done) (min_m Qbar_{m,j}(s', a') - alpha_i log pi_j(a' | s')), a' ~ pi_j(s'),
-    where j = ("next", "node") with ``neighbour_bootstrap=True`` (docs/method.md#neighbour-bootstrapping: a boundary
-    transition is bootstrapped from node j's actor and target critics, node i's temperature multiplies node j's
-    log-prob) and j = i otherwise.
-    ``bootstrap`` picks how (:data:`BOOTSTRAP_PATHS`, no per-sample loop either way): "dense" evaluates every agent's
-    actor and target critics on all K B next states and gathers each sample's j; "sparse" evaluates each agent on
-    its own B next states plus the boundary samples (j != i, a few % of a buffer) that bootstrap from it. Both give
-    the same target up to the random draws of a'.
-
-    Losses per agent k (each a mean over its batch; summing them over k keeps each agent's gradient its own):
-    critic MSE(Q_1, y) + MSE(Q_2, y); actor mean(alpha_k log pi - min_m Q_m(s, a~)) with the critics frozen;
-    temperature -log alpha_k mean(log pi + target_entropy_k) with log pi detached. ``ready`` [K] bool zeroes the
-    losses (hence the gradients) of agents whose buffer is not ready.
+    The critic target, the actor and temperature losses and the neighbour bootstrap (a sample of agent i with next
+    node j bootstraps from node j's actor and target critics, node i's temperature) are docs/method.md#sac-update and
+    docs/method.md#neighbour-bootstrapping. Each loss is [K], a mean over each agent's batch (their sum keeps each
+    agent's gradient its own); ``ready`` [K] bool zeroes the losses of agents whose buffer is not ready.
 
     Args:
         actor: A stacked actor (StackedTanhGaussianActor or StackedEvaluatorActor; the categorical Evaluators
@@ -77,14 +67,14 @@ class StackedSACLoss(nn.Module):
         gamma: Discount of the bootstrap.
         neighbour_bootstrap: Bootstrap from the next node's agent (internal agents, Evaluators).
         bootstrap: One of :data:`BOOTSTRAP_PATHS` ("auto": sparse on the CPU, dense on CUDA); used only with
-            ``neighbour_bootstrap``. Never "sparse" under CUDA-graph capture.
+            ``neighbour_bootstrap``; both give the same targets. Never "sparse" under CUDA-graph capture.
         alpha_init: Initial temperature (log alpha starts at log alpha_init; reference 1).
         backup_entropy: Keep the temperature term in the critic target (soft values, SAC's and the reference's);
             False drops it (y = r + gamma (1 - done) min_m Qbar): the critics learn the policy's plain values and the
             entropy only regularises the actor (docs/method.md#decision-10-categorical-evaluator).
         target_twins: One of :data:`TARGET_TWINS`: how the twin target critics combine in the bootstrap (written
-            min_m above; the actor loss keeps the minimum of the online critics either way).
-        critic_loss: One of :data:`CRITIC_LOSSES` (written MSE below).
+            the min in docs/method.md#sac-update; the actor loss keeps the minimum of the online critics either way).
+        critic_loss: One of :data:`CRITIC_LOSSES` (MSE in docs/method.md#sac-update).
         huber_delta: The Huber loss's delta (> 0), used with ``critic_loss="huber"``.
 
     Example:
