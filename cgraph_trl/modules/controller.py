@@ -79,25 +79,19 @@ class HierarchicalController(TensorDictModuleBase):
         warmup_policy: a tensordict module writing ``"action"`` that replaces the uniform actions of the random
             phase (a task's scripted demonstrator: the warm-up then fills the buffers with its transitions); None:
             uniform actions.
-        warmup_agents: in the random phase the agents act (internal agents where staying, options where one runs)
-            and only the Evaluator is random: its random choices then cause the moves that follow, and the trainer
-            stores its transitions (an exploration phase for the Evaluators of non-learned agents). Excludes
-            ``warmup_policy``.
+        warmup_agents: in the random phase the agents act and only the Evaluator is random (the trainer then
+            stores its transitions). Excludes ``warmup_policy``.
         warmup_evaluator: a tensordict module writing the Evaluator's keys (a task's hand-set rule) that makes the
-            random phase's choices in the first ``warmup_evaluator_share`` of the environments (by index; the others
-            keep the random Evaluator): Evaluator demonstrations. The agents act as with ``warmup_agents``, which it
-            implies, so the trainer stores the rule's transitions. Excludes ``warmup_policy``.
-        warmup_evaluator_share: the share of the environments, in [0, 1], whose warm-up choices the
-            ``warmup_evaluator`` makes (rounded half up to whole environments).
+            random phase's choices in the first ``warmup_evaluator_share`` of the environments (by index); implies
+            ``warmup_agents``. Excludes ``warmup_policy``.
+        warmup_evaluator_share: that share, in [0, 1] (rounded half up to whole environments).
 
     Sampling follows torchrl's ``set_exploration_type``: ``RANDOM`` (the collector's default) samples, any other type
     (or none set) is deterministic and passes the type on to the Selector, Evaluator and agents.
 
     Attributes:
-        random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the Evaluator is replaced by
-            ``p = softmax(z)``, ``z ~ N(0, I)`` over the valid slots (or, in its share of the environments, by the
-            ``warmup_evaluator``) and every action is uniform, or the ``warmup_policy``'s, or (``warmup_agents``) the
-            agents' (docs/method.md#control-loop).
+        random_phase: while ``True`` (the trainer's warm-up) and sampling stochastically, the warm-up of
+            docs/method.md#control-loop runs (why the variants: Decisions 8, 9 and 12 there).
         track_counters: whether calls update the logging counters (the trainer turns it off for evaluation).
 
     Example:

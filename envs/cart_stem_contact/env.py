@@ -59,8 +59,7 @@ class CartStemContactEnv(BatchedWarpEnv):
         params: Simulator parameters (``CartStemContactParams``); the defaults are the paper's V2 scene.
         seed: Seed of the env's own generator; ``None`` draws one from the OS.
         blocks: The batch is this many equal blocks of environments that draw the same scenes (obstacles, start,
-            goal) at every reset (block ``b`` is environments ``b * num_envs / blocks`` onward; block 0 draws what an
-            env of ``num_envs / blocks`` draws with the same seed): stacked runs evaluate on the same fixed episodes.
+            goal) at every reset; block 0 draws what an env of ``num_envs / blocks`` draws with the same seed.
         on_nonfinite: "raise" (default): a step that leaves some simulation non-finite raises ``RuntimeError``
             naming the environments (reset them to go on). "reset": those environments are reset inside the step,
             returned with ``truncated`` and a ``nonfinite`` [num_envs, 1] flag, so no NaN ever reaches the output
@@ -69,10 +68,7 @@ class CartStemContactEnv(BatchedWarpEnv):
     Raises:
         ValueError: A bad argument (non-positive sizes, unknown mode or policy).
 
-    Host syncs: a step reads one flag to reject NaN/inf actions (the contract's ``ValueError``) and, with
-    ``on_nonfinite="raise"``, one flag for the divergence check; nothing else leaves the device. On CUDA every
-    reset (every step with ``on_nonfinite="reset"``) copies its draws from the CPU generator to the device, a
-    blocking copy (its cost is not measured).
+    Host syncs (two flags a step, a copy per reset on CUDA): docs/envs/cart_stem_contact.md#simulator-state.
     """
 
     EPISODE_KEYS = ("x_goal", "max_move", "steps", "lagged_goal_x")

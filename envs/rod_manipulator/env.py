@@ -72,9 +72,8 @@ class RodManipulatorEnv(BatchedWarpEnv):
         max_episode_steps: Actions per episode before ``truncated``.
         params: Simulator parameters (``RodManipulatorParams``); the defaults are the reference scene.
         seed: Seed of the env's own generator; ``None`` draws one from the OS.
-        blocks: The batch is this many equal blocks of environments that draw the same goals at every reset
-            (block ``b`` is environments ``b * num_envs / blocks`` onward; block 0 draws what an env of
-            ``num_envs / blocks`` draws with the same seed): stacked runs evaluate on the same fixed episodes.
+        blocks: The batch is this many equal blocks of environments that draw the same goals at every reset; block
+            0 draws what an env of ``num_envs / blocks`` draws with the same seed.
         on_diverged: "reset" (default): an environment whose simulation diverges (non-finite or runaway state) is
             reset inside the step and returned, reset, with ``truncated`` and ``diverged`` set, so no NaN reaches the
             outputs (this draws goals every step, so its random stream differs from "raise"); "raise": the step raises
@@ -85,16 +84,12 @@ class RodManipulatorEnv(BatchedWarpEnv):
         clip_angle_reward: Whether reward_ang is clipped at -1, the untouched bar's value (not the reference's).
         start: "rest" (default, the paper's task): every episode starts from the settled rest state; "grasped": from
             the state the checks' squeeze grasp (``experts.SQUEEZE_GRASP``, 8 actions played once at construction)
-            leaves, both fingers pressing the bar's side faces, tot_ang counted from there. A curriculum and a
-            diagnosis (can an agent learn to turn once it holds the bar?), not the paper's task.
+            leaves, both fingers pressing the bar's side faces, tot_ang counted from there (not the paper's task).
 
     Raises:
         ValueError: A bad argument (non-positive sizes, unknown policy).
 
-    Host syncs: a step reads one flag to reject NaN/inf actions (the contract's ``ValueError``) and, with
-    ``on_diverged="raise"``, one flag for the divergence check; nothing else leaves the device. On CUDA every
-    reset (every step with ``on_diverged="reset"``, the default) copies its goals from the CPU generator to the
-    device, a blocking copy (its cost is not measured).
+    Host syncs (two flags a step, a copy per reset on CUDA): docs/envs/rod_manipulator.md#state-checkpoints-determinism.
     """
 
     EPISODE_KEYS = ("goal", "steps")
