@@ -33,9 +33,8 @@ class QPInternalAgent(nn.Module):
 
     Keyword Args:
         eps: Weight of the regularising energy 0.5 eps ||u||^2 (the reference solver's epsilon, 1e-3).
-        eps_abs: ProxSuite's absolute stopping tolerance, on the primal and dual residuals and on the duality gap (the
-            gap check matters: with a nearly flat direction of the objective, small residuals alone leave u ~1e-5
-            off).
+        eps_abs: ProxSuite's absolute stopping tolerance, on the primal and dual residuals and on the duality gap
+            (why the gap: docs/method.md#qp-internal-agent).
         max_iter: ProxSuite's iteration cap per QP (a QP that reaches it falls back).
         bound_tolerance: How far outside the box a returned u may lie before it counts as a failure.
         num_threads: Threads of ``solve_in_parallel`` (None: ProxSuite's default, the OpenMP maximum).

@@ -30,12 +30,9 @@ class StackedMLP(nn.Module):
         depth: Number of hidden layers (3 in the reference: Linear-ReLU x 3, then the output Linear).
         activation: Hidden activation class, instantiated once.
         input_scale: Fixed multipliers of the first ``len(input_scale)`` input entries (the rest are kept), applied
-            before the first layer: inputs in other units than the rest (angles in degrees beside positions of order
-            1) would otherwise dominate the first layer's pre-activations. Not trained, and not saved in the state
-            dict (the task that declares it gives it again), so checkpoints from before it still load.
+            before the first layer; not trained and not in the state dict (docs/method.md#decision-7-observation-scale).
         layer_norm: Normalise every hidden layer's pre-activations over its features (zero mean, unit variance, no
-            learned scale or shift, so the state dict is the same) before the activation. A critic built so can
-            grow no faster than its output layer's weights, whatever its input
+            learned scale or shift, so the state dict is the same) before the activation
             (docs/method.md#decision-14-critic-layer-normalisation).
 
     Example:
