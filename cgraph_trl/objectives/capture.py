@@ -1,7 +1,7 @@
 """CUDA-graph capture of a stacked SAC update: one replay instead of hundreds of kernel launches.
 
-An eager update of 3x512 networks is bound by Python and kernel launches on a GPU (docs/benchmarks.md: torchrl's eager
-SACLoss ran 123 updates/s on an H100). :class:`StackedSACUpdater` has no host syncs and no
+An eager update of 3x512 networks is bound by Python and kernel launches on a GPU (docs/benchmarks.md).
+:class:`StackedSACUpdater` has no host syncs and no
 data-dependent shapes, so its whole update (forward, backward, Adam, Polyak) can be captured once and replayed on
 fresh batches copied into static input tensors.
 """

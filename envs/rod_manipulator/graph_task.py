@@ -32,10 +32,8 @@ NODE_NAMES = ("none", "cross_f1_top", "nocross_f1_top", "cross_f2_top", "nocross
 GOAL_CLASSES = ((0.0, 90.0), (90.0, 180.0), (180.0, 270.0), (270.0, 360.0))
 """Goal ranges [deg] of the per-class success rates; the last one is beyond any single grasp's turn."""
 SINGLE_GRASP_ROTATION = 206.5
-"""The largest bar rotation [deg] one grasp gave on this simulator: the checks' squeeze grasp, then a scripted turn
-(the fingers' lower ends led round a circle about the bar centre) until the bar stopped following, over a grid of 30
-leads and radii (``python recipes/studies/measure_rod_single_grasp.py``, 2026-12-17, CPU; ``docs/bench/
-rod_manipulator_single_grasp.json``). Goals from this plus the 5-degree tolerance up need more than one grasp."""
+"""The largest bar rotation [deg] one grasp gives on this simulator; goals from this plus the 5-degree tolerance up
+need more than one grasp. How it was found: docs/envs/rod_manipulator.md#limitations."""
 OBSERVATION_SCALE = (1.0,) * (OBSERVATION_DIM - 2) + (1.0 / 180.0, 1.0 / 180.0)
 """What the learned networks multiply the observation by: the positions are of order 1 already, tot_ang and the goal
 (degrees, up to several hundred) come down to the same order (docs/method.md#decision-7-observation-scale)."""
