@@ -1,10 +1,8 @@
 """Tet-FEM reference for the bending stiffness of the RodManipulator finger.
 
-Why this module exists: the environment models each finger as a Newton rod, a chain of capsules with the finger's
-radius profile. Euler-Bernoulli stiffness per section (EI = E pi r^4 / 4) leaves out shear, the 45-degree taper and neck
-transitions, the base flange and the finite size of the rigid node groups through which the finger is driven. This
-module solves the same solid of revolution as a small-strain linear-elastic continuum, under load cases a rod can
-reproduce exactly, so that the rod's stiffness can be calibrated against a number rather than a formula.
+It solves the finger's solid of revolution as a small-strain linear-elastic continuum, under load cases a Newton rod
+can reproduce exactly, so that the rod's stiffness is calibrated against a number rather than a formula (why, and the
+mesh and accuracy findings: docs/envs/rod_manipulator.md#calibration).
 
 Geometry (mm, z up, axis at x = y = 0). The finger hangs from z = 0 to z = -120 and its radius r(z) is:
 a base flange of radius 13 for z in [-3, 0]; radius 10 down to z = -56; a linear taper to a neck of radius 6 at z = -60
@@ -16,22 +14,14 @@ Compliances are reported in mm/N. The finger's 0.1 kg is spread with uniform den
 
 Mesh (:func:`revolved_tet_mesh`): a polar cross-section (a centre node, ``n_rings`` rings, ``n_sectors`` sectors, ring
 radii scaled by r(z)) extruded through layers whose levels include every profile knot and every face of the rigid
-node boxes. Each extruded triangle is a prism split into three tetrahedra by the smallest-global-index rule, which
-makes neighbouring prisms choose the same diagonal on their shared face and needs no special case on the axis (the
-fan triangles around the centre node give prisms with an edge on the axis, not degenerate ones). Order 2 adds
-mid-edge nodes placed at the mean radius and mean angle of the edge's ends, so the lateral surface, the tapers and
-the flange are curved exactly to second order (straight-sided tetrahedra would leave a polygon whose second moment of
-area is a few per cent short). The neck is a 90-degree V groove whose root (r = 6, z = -60) makes the strain field
-singular, as do the clamp edge and the edges of the rigid zones: with uniform layers the compliance crept up by about
-1 % per halving of the layer height. The layers therefore shrink to ``refined_layer_height`` at those heights and
-the rings are packed toward the surface (``ring_grading``), where the notch root and the largest bending strains are.
+node boxes; each prism is split into three tetrahedra by the smallest-global-index rule; order 2 adds curved mid-edge
+nodes; the layers shrink to ``refined_layer_height`` at the strain singularities and the rings are packed toward the
+surface (``ring_grading``).
 
 FEM (:func:`stiffness_matrix`): isotropic linear elasticity on 4-node or 10-node isoparametric tetrahedra, the
-4-point Gauss rule (exact for straight 10-node tetrahedra), COO assembly into scipy.sparse. Linear 4-node
-tetrahedra lock in bending: on this finger their tip compliance came out 29 % low with 356 nodes (the size of the
-original finger mesh), 17 % low with 1,700 and 7 % low with 12,000, so the reference uses 10-node tetrahedra.
-Dirichlet and rigid-group conditions are eliminated through a sparse reduction matrix T (u = T q); the reduced system
-T^T K T is factorised once per constraint set by SuperLU.
+4-point Gauss rule, COO assembly into scipy.sparse (the reference uses 10-node tetrahedra). Dirichlet and rigid-group
+conditions are eliminated through a sparse reduction matrix T (u = T q); T^T K T is factorised once per constraint
+set by SuperLU.
 
 Constraints, as in the environment:
 
@@ -59,11 +49,6 @@ Load cases (:data:`LOAD_CASES`, values from :func:`reference_tip_compliance`, in
 - ``clamped_tip_axial``: base fixed, tip group rigid, 0.1 N along -z at the tip centre; the tip's descent per newton.
 - ``clamped_gravity`` (d): base fixed, tip group rigid, the 0.1 kg weight as a uniform body force along -z; the tip's
   descent per newton of weight (times 0.981 N gives the gravity stretch in mm, 0.063 mm).
-
-Accuracy, measured on 2026-12-16 (PRODUCTION against FINE, every resolution parameter refined): the clamped, axial and
-gravity cases and the distal cantilever change by 0.1-0.25 %. The two cases whose guided section is the mid group's
-box core (``guided_mid_proximal``, ``guided_mid_tip_distal``) change by 1.1-1.3 %: which nodes stand for the box
-|x|, |y| <= 6 depends on the rings and sectors, so those two carry about +-1.5 % of mesh noise.
 
 :func:`beam_theory_compliance` gives the Euler-Bernoulli (and, with shear, Timoshenko) value of each case from the
 same radius profile, with the rigid group zones (z in [-120, -111] and [-61, -51]) taken as rigid, so the ratio
@@ -809,8 +794,8 @@ PRODUCTION_COMPLIANCE: dict[str, float] = {
     "guided_mid_tip_distal": 0.8980,
 }
 """The production mesh's compliances [mm/N] of the cases the rod fingers are calibrated on, as
-:func:`reference_tip_compliance` computed them (2026-12-16; a heavy test recomputes them): the calibration test reads
-these instead of solving the 69,021-dof FEM (about a minute and 3 GB) in every test run."""
+:func:`reference_tip_compliance` computes them (a heavy test checks that): the calibration test reads these instead of
+solving the production FEM in every test run."""
 
 
 @functools.cache
