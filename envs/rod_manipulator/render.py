@@ -3,8 +3,8 @@
 A small numpy ray caster, headless and without a GUI: one ray per pixel from a pinhole camera, intersected
 analytically with every collision capsule of the fingers, the bar (an oriented box), the finger mounts and the floor
 (a checkered square); Lambert shading under one light, the nearest hit wins. The goal is drawn on the floor as the
-bar axis it asks for (green), and the simulated finger-bar contact centroids as red balls. A 480 x 360 frame took
-about 2 s on the project's shared 2-core VM.
+bar axis it asks for (green), and the simulated finger-bar contact centroids as red balls. Its cost:
+docs/envs/rod_manipulator.md#rendering.
 
 Example:
     >>> from cgraph_envs.rod_manipulator.env import RodManipulatorEnv

@@ -114,7 +114,7 @@ def newton_compliances(params: RodManipulatorParams | None = None, *, iterations
     bias the settled state); the mid / tip frames are held or free as the case says. After the deflection settles
     (a held action changes it by less than 2e-4 mm) the load is the spring's stretch times its stiffness. A settled
     state is VBD's fixed point, the static equilibrium, whatever the iteration count; ``iterations`` only speeds the
-    settling (the environment's 5 reach the same compliance within 0.1 %, slower).
+    settling (the environment's 5 reach the same compliance, slower; docs/envs/rod_manipulator.md#calibration).
     """
     import warp as wp
 
