@@ -51,16 +51,16 @@ LIFT = (squeeze_action(0.33, 0.0, CENTRED_PITCH, lean=LEAN), squeeze_action(0.33
 that leaves the bar in place besides the expert option (opening the fingers at the bar releases the couple the turn
 built up and flings it, docs/envs/rod_manipulator.md#limitations)."""
 TIP_MAP = {"k_x": 42.79046430541522, "k_y": 43.67895559407773, "y_0": -5.483715068548922}
-""":func:`fit_tip_map` on the CPU (2026-12-16, ``docs/bench/rod_manipulator_single_grasp.json``; max residual
-0.94 mm): the demonstrator's map, so that building one costs no simulation."""
+""":func:`fit_tip_map`'s result at the default solver settings (``docs/bench/rod_manipulator_single_grasp.json``):
+the demonstrator's map, so that building one costs no simulation."""
 DEMONSTRATION = {"lead": 75.0, "radius": 21.0, "release": 130.0, "near_goal_lead": (90.0, 40.0)}
-"""The demonstrator's turn: the lead [deg] and radius [mm] of the largest single-grasp rotation (206.5 degrees) and
-a release angle [deg] at which that setting solved the 280-degree goal after one reconfiguration (action 24 of 30;
-``docs/bench/rod_manipulator_regrasp.json``), and toward goals below 90 degrees a goal lead of 40 degrees (the bar
-lags the fingers more early in a turn: with ``GOAL_LEAD`` it stalls 6-17 degrees short of such goals)."""
+"""The demonstrator's turn: the lead [deg] and radius [mm] of the largest single-grasp rotation, a release angle
+[deg] at which that setting solved the 280-degree goal after one reconfiguration, and a goal lead [deg] toward goals
+below 90 degrees (searched at the default solver settings; the search and its figures:
+``docs/envs/rod_manipulator.md#scripted-controller-and-demonstrator``)."""
 SINGLE_GRASP_REACH = 200.0
-"""Goals [deg] above this are out of one grasp's reach (206.5 degrees at best, less the bar's lag): the
-demonstrator reconfigures for them and turns straight to the others."""
+"""Goals [deg] above this are out of one grasp's reach (the single-grasp limit less the bar's lag, at the default
+solver settings): the demonstrator reconfigures for them and turns straight to the others."""
 
 
 def fit_tip_map(num_rolls: int = 5, num_pitches: int = 4) -> dict[str, float]:

@@ -107,14 +107,11 @@ class RodManipulatorParams:
         bending_scale_lower: The same for the lower joints.
         shear_scale: Factor on the Timoshenko shear stiffness of every joint (calibration).
         rayleigh_stiffness: Damping of the bend and twist joint modes as a fraction of their stiffness [s] (a
-            Rayleigh stiffness coefficient; the reference's is 0.1, this one is larger because with the few VBD
-            iterations per substep a lower value lets the fingers overshoot, docs "Solver settings"). The stiff
-            stretch and shear modes are left undamped: damping them stiffens their rows in VBD's local solves and,
-            measured, slows the iterations' convergence so much that the fingers lag and swing.
+            Rayleigh stiffness coefficient; the stretch and shear modes stay undamped; why it differs from the
+            reference's 0.1: ``docs/envs/rod_manipulator.md#solver-settings``).
         finger_mass: Mass of each finger [kg], spread over its volume.
-        finger_weight: Whether the fingers' weight acts (False: it is compensated, see the docs page: with the
-            iteration counts this simulator can afford, gravity's explicit predictor term sags the finger chain
-            by millimetres instead of the reference's 0.06 mm).
+        finger_weight: Whether the fingers' weight acts (False: it is compensated;
+            ``docs/envs/rod_manipulator.md#model`` says why).
         frame_spring: Stiffness of the springs that hold the mid and tip frames near their drivers [N/m]
             (1 N/m = the reference's 1 mN/mm).
         drive_mid_frames: Whether the mid frames' orientations are imposed (False only for calibration tests).
