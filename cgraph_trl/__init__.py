@@ -31,7 +31,7 @@ from cgraph_trl.modules.selector import AttentionSelector, BlockSelector, LabelS
 from cgraph_trl.objectives.capture import CudaGraphUpdater
 from cgraph_trl.objectives.sac import StackedSACLoss, StackedSACUpdater
 from cgraph_trl.objectives.selector import SelectorLoss, train_selector
-from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration, UniformExploration, env_sizes
+from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration, RecipeDefaults, UniformExploration, env_sizes
 from cgraph_trl.trainer import GraphTrainer, TrainerConfig, seed_everything
 
 __version__ = "0.2.0"
@@ -56,6 +56,7 @@ __all__ = [
     "NodeReplayBuffers",
     "NodeSACPolicy",
     "QPInternalAgent",
+    "RecipeDefaults",
     "RuleSelector",
     "SACSettings",
     "SelectorLoss",

@@ -33,6 +33,7 @@ __all__ = [
     "ExplorationPolicy",
     "GraphTask",
     "HeldSignExploration",
+    "RecipeDefaults",
     "UniformExploration",
     "check_agent_choice",
     "check_selector_choice",
@@ -123,6 +124,61 @@ class AgentOffer:
 
 
 @dataclasses.dataclass(frozen=True)
+class RecipeDefaults:
+    """What the recipes run on a task when a setting is left unset (``None`` on the command line).
+
+    Attributes:
+        selector: The graph recipe's Selector (``--selector``); None: the task's first Selector.
+        internal: The graph recipe's internal agent (``--internal``): "sac" or an offered internal agent.
+        external: The graph recipe's external agent (``--external``): "sac" or an offered external agent.
+        total_frames: Training env steps of a graph run (``train_graph.py``; ``compare.py``'s cap of the graph
+            methods).
+        sac_total_frames: Training env steps of a SAC baseline run (``train_sac.py``; ``compare.py``'s cap of the
+            SAC methods).
+        transfer_swaps: The graph recipe's transfer experiment after a run with SAC internal agents: for each swap
+            (its name), the nodes whose internal agent the offered one replaces; None: each offered internal agent in
+            every node (``<offer>_all_nodes``), and ``compare.py`` labels no swap.
+
+    Raises:
+        TypeError: A field of the wrong type (an unknown field is Python's own TypeError, which names it).
+        ValueError: A run length below 1 or a swap with a negative node; :class:`GraphTask` also checks the agent
+            and Selector names and the swaps' nodes against what the task offers.
+    """
+
+    selector: str | None = None
+    internal: str = "sac"
+    external: str = "sac"
+    total_frames: int = 100_000
+    sac_total_frames: int = 250_000
+    transfer_swaps: Mapping[str, tuple[int, ...]] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("selector", "internal", "external"):
+            value = getattr(self, name)
+            if not (isinstance(value, str) and value) and not (name == "selector" and value is None):
+                raise TypeError(f"RecipeDefaults.{name} must be a non-empty string"
+                                f"{' or None' if name == 'selector' else ''}, got {value!r}")
+        for name in ("total_frames", "sac_total_frames"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"RecipeDefaults.{name} must be an int, got {value!r}")
+            if value < 1:
+                raise ValueError(f"RecipeDefaults.{name} must be >= 1, got {value}")
+        if self.transfer_swaps is None:
+            return
+        if not isinstance(self.transfer_swaps, Mapping):
+            raise TypeError(f"RecipeDefaults.transfer_swaps must be a mapping of swap name to a tuple of nodes or "
+                            f"None, got {self.transfer_swaps!r}")
+        for key, nodes in self.transfer_swaps.items():
+            if not isinstance(key, str) or not isinstance(nodes, tuple) or \
+                    any(isinstance(node, bool) or not isinstance(node, int) for node in nodes):
+                raise TypeError(f"RecipeDefaults.transfer_swaps maps a swap name to a tuple of node indices, got "
+                                f"{key!r}: {nodes!r}")
+            if any(node < 0 for node in nodes):
+                raise ValueError(f"RecipeDefaults.transfer_swaps[{key!r}] has a negative node: {nodes}")
+
+
+@dataclasses.dataclass(frozen=True)
 class GraphTask:
     """One environment, described to the kit (see the module docstring).
 
@@ -165,7 +221,8 @@ class GraphTask:
         observation_scale: Fixed multipliers of the first observation entries at the learned networks' input
             (None: raw), for entries whose units dwarf the rest (docs/method.md#decision-7-observation-scale); the
             observation itself, which metrics and Selectors read, is unchanged.
-        defaults: Recipe defaults of this task (e.g. ``{"internal": "qp", "total_frames": 60_000}``).
+        defaults: What the recipes run on this task when a setting is left unset (:class:`RecipeDefaults`);
+            its agent and Selector names must be ones the task offers, its swaps' nodes nodes of the graph.
         gym_id: The Gymnasium id of the single-environment face (for off-the-shelf agents such as
             Stable-Baselines3), or None.
         docs: The task's documentation page, relative to the repository (``docs/envs/<name>.md``).
@@ -192,7 +249,7 @@ class GraphTask:
     positions_label: str = "position"
     env_options: type | None = None
     observation_scale: tuple[float, ...] | None = None
-    defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    defaults: RecipeDefaults = dataclasses.field(default_factory=RecipeDefaults)
     gym_id: str | None = None
     docs: str = ""
 
@@ -210,15 +267,21 @@ class GraphTask:
             raise TypeError(f"task {self.name!r}: env_options must be a dataclass type, got {self.env_options!r}")
         if self.showcase_classes and self.goal_classes is None:
             raise ValueError(f"task {self.name!r}: showcase_classes need goal_classes")
+        if not isinstance(self.defaults, RecipeDefaults):
+            raise TypeError(f"task {self.name!r}: defaults must be a RecipeDefaults, got {self.defaults!r}")
+        if self.defaults.selector is not None:
+            check_selector_choice(self, self.defaults.selector)
+        check_agent_choice(self, "internal", self.defaults.internal)
+        check_agent_choice(self, "external", self.defaults.external)
+        for key, nodes in (self.defaults.transfer_swaps or {}).items():
+            if any(node >= self.num_nodes for node in nodes):
+                raise ValueError(f"task {self.name!r}: transfer swap {key!r} names nodes {nodes} of a "
+                                 f"{self.num_nodes}-node graph")
 
     @property
     def num_nodes(self) -> int:
         """Nodes of the task's graph."""
         return len(self.neighbours)
-
-    def default(self, key: str, fallback: Any) -> Any:
-        """The task's recipe default for ``key``, else ``fallback``."""
-        return self.defaults.get(key, fallback)
 
     def env_features(self, *agent_names: str) -> frozenset[str]:
         """The env features the named internal / external agents read (unknown and "sac" names read none)."""

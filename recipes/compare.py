@@ -247,7 +247,7 @@ def swap_labels(task) -> dict[str, str]:
     """Labels of the transfer experiment's swaps, from the task's ``transfer_swaps`` default and node names."""
     labels = {}
     offers = list(task.internal_agents) or ["offered agent"]
-    for key, nodes in task.default("transfer_swaps", {}).items():
+    for key, nodes in (task.defaults.transfer_swaps or {}).items():
         agent = next((offer for offer in offers if key.startswith(offer)), offers[0])
         names = [f"{node} ({task.node_names[node]})" for node in nodes]
         where = "every node" if len(nodes) == task.num_nodes else \

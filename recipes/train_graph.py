@@ -119,11 +119,11 @@ def resolve(config: Config, task: GraphTask) -> Config:
     resolved config is what config.json records."""
     config = dataclasses.replace(
         config,
-        selector=config.selector or task.default("selector", next(iter(task.selectors))),
-        internal=config.internal or task.default("internal", "sac"),
-        external=config.external or task.default("external", "sac"),
+        selector=config.selector or task.defaults.selector or next(iter(task.selectors)),
+        internal=config.internal or task.defaults.internal,
+        external=config.external or task.defaults.external,
         collector=dataclasses.replace(config.collector, total_frames=config.collector.total_frames
-                                      or task.default("total_frames", 100_000)),
+                                      or task.defaults.total_frames),
     )
     config = fill_defaults(config)
     check_choices(task, selector=config.selector, internal=config.internal, external=config.external)
@@ -175,7 +175,9 @@ def transfer_experiment(config: Config, task: GraphTask, graph: ConfigurationGra
     learned_internal = [internal] * graph.num_nodes
     results = {}
     for offer_name, offer in task.internal_agents.items() if config.internal == "sac" else ():
-        swaps = task.default("transfer_swaps", {f"{offer_name}_all_nodes": tuple(range(graph.num_nodes))})
+        swaps = task.defaults.transfer_swaps
+        if swaps is None:
+            swaps = {f"{offer_name}_all_nodes": tuple(range(graph.num_nodes))}
         base = make_env(task, config.env, config.transfer_episodes, seed=0, features=offer.env_features)
         agent = offer.make(base).to(config.env.device)
         for name, nodes in {"learned": (), **swaps}.items():

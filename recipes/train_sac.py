@@ -100,7 +100,7 @@ def resolve(config: Config) -> Config:
     task = load_task(config.task, cgraph_envs.make_task)
     config = fill_defaults(config, PRESETS[config.preset])
     return dataclasses.replace(config, collector=dataclasses.replace(
-        config.collector, total_frames=config.collector.total_frames or task.default("sac_total_frames", 250_000)))
+        config.collector, total_frames=config.collector.total_frames or task.defaults.sac_total_frames))
 
 
 def single_node(observation: torch.Tensor) -> torch.Tensor:

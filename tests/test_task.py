@@ -18,6 +18,7 @@ from cgraph_trl.task import (
     AgentOffer,
     GraphTask,
     HeldSignExploration,
+    RecipeDefaults,
     UniformExploration,
     check_agent_choice,
     check_selector_choice,
@@ -72,6 +73,37 @@ def test_task_validation_and_choices():
         check_agent_choice(task, "internal", "qp")
     with pytest.raises(ValueError, match=r"no Selector 'oracle'; choose from \['rule', 'learned'\]"):
         check_selector_choice(task, "oracle")
+
+
+def test_recipe_defaults_are_typed_and_checked_against_the_task():
+    """An unknown or mistyped default, a run length below 1, an agent or Selector the task does not offer and a
+    swap outside the graph are refused with their names; unset fields are the recipes' own defaults."""
+    assert _task().defaults == RecipeDefaults()
+    assert (RecipeDefaults().internal, RecipeDefaults().total_frames, RecipeDefaults().transfer_swaps) == \
+        ("sac", 100_000, None)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'totl_frames'"):
+        RecipeDefaults(totl_frames=10)
+    for fields, error, message in (
+            ({"total_frames": "60k"}, TypeError, "RecipeDefaults.total_frames must be an int, got '60k'"),
+            ({"sac_total_frames": 0}, ValueError, "RecipeDefaults.sac_total_frames must be >= 1, got 0"),
+            ({"internal": None}, TypeError, "RecipeDefaults.internal must be a non-empty string, got None"),
+            ({"selector": 3}, TypeError, "RecipeDefaults.selector must be a non-empty string or None, got 3"),
+            ({"transfer_swaps": {"all": [0, 1]}}, TypeError, r"a tuple of node indices, got 'all': \[0, 1\]"),
+            ({"transfer_swaps": {"all": (-1,)}}, ValueError, r"transfer_swaps\['all'\] has a negative node")):
+        with pytest.raises(error, match=message):
+            RecipeDefaults(**fields)
+    with pytest.raises(TypeError, match="defaults must be a RecipeDefaults, got {'internal': 'qp'}"):
+        _task(defaults={"internal": "qp"})
+    with pytest.raises(ValueError, match=r"no internal agent 'qp'; choose from \['sac'\]"):
+        _task(defaults=RecipeDefaults(internal="qp"))
+    with pytest.raises(ValueError, match="no external agent 'expert'"):
+        _task(defaults=RecipeDefaults(external="expert"))
+    with pytest.raises(ValueError, match="no Selector 'contact'"):
+        _task(defaults=RecipeDefaults(selector="contact"))
+    with pytest.raises(ValueError, match=r"transfer swap 'far' names nodes \(1, 2\) of a 2-node graph"):
+        _task(defaults=RecipeDefaults(transfer_swaps={"far": (1, 2)}))
+    assert _task(defaults=RecipeDefaults(selector="rule", transfer_swaps={"y": (1,)})).defaults.transfer_swaps == \
+        {"y": (1,)}
 
 
 def test_the_warmup_choices_need_what_the_task_offers():

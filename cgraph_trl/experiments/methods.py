@@ -60,7 +60,7 @@ class Method:
         if self.recipe != "train_graph" or self.evaluator_rule:
             return False
         flags = list(self.flags)
-        external = flags[flags.index("--external") + 1] if "--external" in flags else task.default("external", "sac")
+        external = flags[flags.index("--external") + 1] if "--external" in flags else task.defaults.external
         return external == "sac"
 
 
@@ -203,8 +203,8 @@ def default_methods(task) -> list[str]:
 
 def default_frames(task) -> dict[str, int]:
     """Cap of training env steps per method: the task's ``total_frames`` for the graph methods, its
-    ``sac_total_frames`` for the SAC ones (the recipes' own fallbacks where the task has none)."""
-    graph, sac = task.default("total_frames", 100_000), task.default("sac_total_frames", 250_000)
+    ``sac_total_frames`` for the SAC ones (:class:`~cgraph_trl.task.RecipeDefaults`)."""
+    graph, sac = task.defaults.total_frames, task.defaults.sac_total_frames
     return {name: graph if method.family == "graph" else sac for name, method in METHODS.items()}
 
 

@@ -20,7 +20,7 @@ import torch
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.evaluator import EvaluatorRule
 from cgraph_trl.modules.selector import LabelSelector, RuleSelector
-from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration
+from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration, RecipeDefaults
 
 from .task import OBSTACLE_HALF_DIAGONAL, config_rule
 
@@ -185,9 +185,9 @@ def make_task() -> GraphTask:
         episode_positions=episode_positions,
         positions_label="x [cm]",
         env_options=CartStemContactOptions,
-        defaults={"selector": "rule", "internal": "qp", "external": "sac", "total_frames": 60_000,
-                  "sac_total_frames": 250_000,
-                  "transfer_swaps": {"qp_node_1": (1,), "qp_nodes_0_2": (0, 2), "qp_all_nodes": (0, 1, 2)}},
+        defaults=RecipeDefaults(selector="rule", internal="qp", external="sac", total_frames=60_000,
+                                sac_total_frames=250_000,
+                                transfer_swaps={"qp_node_1": (1,), "qp_nodes_0_2": (0, 2), "qp_all_nodes": (0, 1, 2)}),
         gym_id="cgraph/CartStemContact-v0",
         docs="docs/envs/cart_stem_contact.md",
     )

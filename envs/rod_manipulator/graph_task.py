@@ -18,7 +18,7 @@ import torch
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.modules.expert import ExpertTrajectoryAgent
 from cgraph_trl.modules.selector import LabelSelector
-from cgraph_trl.task import AgentOffer, GraphTask, UniformExploration
+from cgraph_trl.task import AgentOffer, GraphTask, RecipeDefaults, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
 from .scripted import ReconfigureOnce, make_demonstrator, make_turn_agent
@@ -227,8 +227,8 @@ def make_task() -> GraphTask:
         positions_label="angle [deg]",
         env_options=RodManipulatorOptions,
         observation_scale=OBSERVATION_SCALE,
-        defaults={"selector": "contact", "internal": "sac", "external": "expert", "total_frames": 200_000,
-                  "sac_total_frames": 200_000},
+        defaults=RecipeDefaults(selector="contact", internal="sac", external="expert", total_frames=200_000,
+                                sac_total_frames=200_000),
         gym_id="cgraph/RodManipulator-v0",
         docs="docs/envs/rod_manipulator.md",
     )

@@ -20,6 +20,7 @@ from recipe_loader import load_recipe
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.experiments import methods
 from cgraph_trl.experiments.runner import read_attempts
+from cgraph_trl.task import RecipeDefaults
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "recipes" / "compare.py"
@@ -224,10 +225,7 @@ def test_method_availability_follows_the_task_offers():
         external_agents = {"expert": None}
         env_options = None
         gym_id = None
-
-        @staticmethod
-        def default(key, fallback):
-            return {"total_frames": 1_000}.get(key, fallback)
+        defaults = RecipeDefaults(total_frames=1_000)
 
     why = methods.available_methods(Task)
     assert why["graph-qp"] and why["graph-expert"] is None and why["sb3"]
