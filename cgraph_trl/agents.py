@@ -4,14 +4,21 @@ A graph has up to three learned kinds (docs/method.md#networks): the internal ag
 external agents (goal-conditioned, move between nodes) and the Evaluators (stay or move). Each kind is K stacked
 agents, one per node, updated together by one :class:`~cgraph_trl.objectives.sac.StackedSACUpdater` from per-node
 replay buffers.
+
+What an agent logs is its own to say, never found by name: a learned kind gives its buffer sizes
+(:meth:`AgentKind.buffer_scalars`); any module of the controller (a non-learned agent, or a solver inside one) that
+has scalars of its own implements :class:`LoggedScalars` (e.g. a QP agent's fallback count), and the trainer logs
+:func:`agent_scalars` of the controller after every batch.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from collections.abc import Iterable, Mapping
+from typing import Literal, Protocol, runtime_checkable
 
 import torch
+from torch import nn
 
 from cgraph_trl.data.buffers import NodeReplayBuffers
 from cgraph_trl.graph import ConfigurationGraph
@@ -22,7 +29,9 @@ __all__ = [
     "AgentKind",
     "AgentKindName",
     "EvaluatorSettings",
+    "LoggedScalars",
     "SACSettings",
+    "agent_scalars",
     "clone_behaviour",
     "make_sac_agent_kind",
 ]
@@ -52,6 +61,36 @@ class AgentKind:
     def __post_init__(self) -> None:
         if self.name not in AGENT_KIND_NAMES:
             raise ValueError(f"AgentKind.name must be one of {AGENT_KIND_NAMES}, got {self.name!r}")
+
+    def buffer_scalars(self) -> dict[str, int]:
+        """What the kind logs of its buffers: ``buffer/<name>/node_<k>/size``, the transitions stored per node."""
+        return {f"buffer/{self.name}/node_{node}/size": size
+                for node, size in enumerate(self.buffers.lengths().tolist())}
+
+
+@runtime_checkable
+class LoggedScalars(Protocol):
+    """A module of the controller that logs scalars of its own (structural: implement the method, import nothing).
+
+    ``logged_scalars()`` returns its TensorBoard scalars by tag, e.g. ``{"qp/fallbacks": count}``; a module reports
+    its own quantities only (a wrapper does not repeat those of a module inside it: :func:`agent_scalars` visits
+    every submodule).
+    """
+
+    def logged_scalars(self) -> Mapping[str, float | torch.Tensor]: ...
+
+
+def agent_scalars(modules: Iterable[nn.Module]) -> dict[str, float]:
+    """The scalars of every :class:`LoggedScalars` among ``modules`` (e.g. ``controller.modules()``, each distinct
+    module once), each tag summed over the modules that log it (two QP agents' fallbacks add up); {} when none logs.
+    """
+    totals: dict[str, float] = {}
+    for module in modules:
+        if isinstance(module, LoggedScalars):
+            for tag, value in module.logged_scalars().items():
+                value = value.item() if isinstance(value, torch.Tensor) else value
+                totals[tag] = totals.get(tag, 0) + value
+    return totals
 
 
 @dataclasses.dataclass

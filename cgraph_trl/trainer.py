@@ -37,7 +37,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
-from cgraph_trl.agents import AgentKind, clone_behaviour
+from cgraph_trl.agents import AgentKind, agent_scalars, clone_behaviour
 from cgraph_trl.checkpoint import (
     collector_carrier,
     host_copy,
@@ -150,7 +150,8 @@ class GraphTrainer:
         env: The training env, batch size [N], with ``state_dict()`` / ``load_state_dict()`` (checkpoints) and
             ``max_episode_steps``; wrapped here with ``InitTracker`` and the controller's option primer.
         eval_env: The evaluation env, batch size [E] (E fixed episodes, default 100, run as one batch).
-        controller: The hierarchical controller (Selector, Evaluator, agents).
+        controller: The hierarchical controller (Selector, Evaluator, agents); every batch logs the scalars its
+            modules say they log (:class:`~cgraph_trl.agents.LoggedScalars`, e.g. ``qp/fallbacks``).
         router: The ``TransitionRouter`` of N environments.
         agents: The learned agent kinds, in update order (external, internal, Evaluator); a kind the router fills
             but that is not listed (e.g. internal with QP agents) is not stored.
@@ -402,13 +403,10 @@ class GraphTrainer:
         scalars = {**self._selector_scalars(steps),
                    **controller_scalars(self.controller.counters(), names=self.controller.node_names),
                    "train/update_rounds": rounds}
-        for name, count in counts.items():
-            scalars[f"train/{name}_transitions"] = count
-            for node, size in enumerate(next(k for k in self.agents if k.name == name).buffers.lengths().tolist()):
-                scalars[f"buffer/{name}/node_{node}/size"] = size
-        fallbacks = [buffer for name, buffer in self.controller.named_buffers() if name.endswith("fallbacks")]
-        if fallbacks:
-            scalars["qp/fallbacks"] = sum(int(b) for b in fallbacks)
+        for kind in self.agents:
+            scalars[f"train/{kind.name}_transitions"] = counts[kind.name]
+            scalars.update(kind.buffer_scalars())
+        scalars.update(agent_scalars(self.controller.modules()))
         self.evaluator_choices += self.controller.evaluator_choices.cpu()
         self.controller.reset_counters()
         self._log(scalars)

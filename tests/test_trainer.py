@@ -19,6 +19,7 @@ from cgraph_trl.evaluation import steps_to_solve
 from cgraph_trl.graph import ConfigurationGraph
 from cgraph_trl.logging import TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
+from cgraph_trl.modules.qp import QPInternalAgent
 from cgraph_trl.modules.selector import BlockSelector, RuleSelector
 from cgraph_trl.trainer import GraphTrainer, TrainerConfig
 
@@ -90,6 +91,25 @@ def test_a_warmup_where_the_agents_act_stores_the_evaluators_transitions(tmp_pat
     trainer.train()
     evaluator_counts = [value for _, value in trainer.logger.history["train/evaluator_transitions"]]
     assert len(evaluator_counts) == 2 and sum(evaluator_counts) > 0, evaluator_counts
+
+
+def test_the_logged_scalars_are_what_each_agent_says_it_logs(tmp_path):
+    """Each learned kind logs its buffer sizes; a controller module with logged_scalars (QP agents, however deeply
+    nested) adds its own tags, summed over the modules; without one there is no qp/ tag."""
+    config = TrainerConfig(total_frames=20, steps_per_batch=10, warmup_frames=20, eval_interval=20)
+    plain = _graph_trainer(tmp_path / "plain", seed=0, config=config)
+    plain.train()
+    assert not any(tag.startswith("qp/") for tag in plain.logger.history)
+    internal = next(kind for kind in plain.agents if kind.name == "internal")
+    assert plain.logger.history["buffer/internal/node_1/size"][-1][1] == float(internal.buffers.lengths()[1])
+
+    trainer = _graph_trainer(tmp_path / "qp", seed=0, config=config)
+    solvers = [QPInternalAgent(), QPInternalAgent()]
+    solvers[0].fallbacks += 2
+    solvers[1].fallbacks += 3
+    trainer.controller.solvers = torch.nn.ModuleList([solvers[0], torch.nn.Sequential(solvers[1])])
+    trainer.train()
+    assert [value for _, value in trainer.logger.history["qp/fallbacks"]] == [5.0]  # one batch
 
 
 def test_evaluation_is_reproducible_and_leaves_training_rng_untouched(tmp_path):

@@ -29,7 +29,8 @@ class QPInternalAgent(nn.Module):
     plain 0 where the bounds are unusable): "hold the actuators". This happens for non-finite inputs, an empty box
     (lower > upper) or a solver status other than solved (or a non-finite / out-of-box result); such problems never
     reach the solver or are discarded after it, and each one is counted in :attr:`fallbacks` (cumulative, int64
-    scalar buffer, e.g. for TensorBoard) and flagged in :attr:`last_fallback` ([N] bool, the latest call).
+    scalar buffer; logged as ``qp/fallbacks`` through :meth:`logged_scalars`) and flagged in :attr:`last_fallback`
+    ([N] bool, the latest call).
 
     Keyword Args:
         eps: Weight of the regularising energy 0.5 eps ||u||^2 (the reference solver's epsilon, 1e-3).
@@ -70,6 +71,11 @@ class QPInternalAgent(nn.Module):
         self.num_threads = num_threads
         self.register_buffer("fallbacks", torch.zeros((), dtype=torch.long))
         self.last_fallback = torch.zeros(0, dtype=torch.bool)
+
+    def logged_scalars(self) -> dict[str, torch.Tensor]:
+        """What the trainer logs of this agent (:class:`cgraph_trl.agents.LoggedScalars`): ``qp/fallbacks``, the
+        cumulative fallback count."""
+        return {"qp/fallbacks": self.fallbacks}
 
     def forward(
         self,
