@@ -87,8 +87,8 @@ def contact_selector(env) -> LabelSelector:
 
 
 RULE_RELEASE = 150.0
-"""tot_ang [deg] from which the Evaluator rule reconfigures a turned grasp (with ``--internal turn`` it solved 0.80
-of the 50 evaluation episodes at 130 and at 150 degrees, 0.70 at 170; docs/results.md)."""
+"""tot_ang [deg] from which the Evaluator rule reconfigures a turned grasp (chosen by the release-angle table of
+docs/envs/rod_manipulator.md, "The turn as internal agent, and a hand-set Evaluator rule")."""
 
 
 def make_evaluator_rule(env, *, release: float = RULE_RELEASE) -> ReconfigureOnce:
