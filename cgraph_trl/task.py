@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import typing
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NamedTuple, Protocol
+from pathlib import Path
+from typing import Any, Literal, NamedTuple, Protocol
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -33,6 +34,7 @@ __all__ = [
     "ExplorationPolicy",
     "GraphTask",
     "HeldSignExploration",
+    "Method",
     "RecipeDefaults",
     "UniformExploration",
     "check_agent_choice",
@@ -179,6 +181,37 @@ class RecipeDefaults:
 
 
 @dataclasses.dataclass(frozen=True)
+class Method:
+    """A comparison method (a row of ``recipes/compare.py``): a recipe of the repository and the flags that make it.
+    The kit's rows are ``cgraph_trl.experiments.methods.METHOD_TABLE``; a task adds its studies' rows
+    (:attr:`GraphTask.methods`)."""
+
+    name: str
+    """the method's name (``compare.py run --methods <name>``)"""
+    script: str
+    """the recipe, relative to the repository"""
+    flags: tuple[str, ...]
+    """its flags that make this method"""
+    label: str
+    """the row name in the report"""
+    family: Literal["sac", "graph"]
+    """SAC baselines (one-node, capped at the task's sac_total_frames) or graph agents (total_frames)"""
+    needs: tuple[str, str] | None = None
+    """(role, agent) the task must offer: ("internal", "qp"), ("external", "expert"); or ("env_option", name): an
+    env option the task must have"""
+    demonstrator: bool = False
+    """the warm-up plays the task's demonstrator (the task must offer one)"""
+    evaluator_rule: bool = False
+    """the warm-up's Evaluator choices are partly the task's Evaluator rule's (the task must offer one)"""
+    study: str | None = None
+    """the page of docs/studies/ whose question the row answers (None: a row of the kit)"""
+
+    @property
+    def recipe(self) -> str:
+        return Path(self.script).stem
+
+
+@dataclasses.dataclass(frozen=True)
 class GraphTask:
     """One environment, described to the kit (see the module docstring).
 
@@ -223,6 +256,8 @@ class GraphTask:
             observation itself, which metrics and Selectors read, is unchanged.
         defaults: What the recipes run on this task when a setting is left unset (:class:`RecipeDefaults`);
             its agent and Selector names must be ones the task offers, its swaps' nodes nodes of the graph.
+        methods: The task's study rows of ``recipes/compare.py`` beside the kit's (:class:`Method`), each with its
+            ``study`` page; their names must differ from the kit's.
         gym_id: The Gymnasium id of the single-environment face (for off-the-shelf agents such as
             Stable-Baselines3), or None.
         docs: The task's documentation page, relative to the repository (``docs/envs/<name>.md``).
@@ -250,6 +285,7 @@ class GraphTask:
     env_options: type | None = None
     observation_scale: tuple[float, ...] | None = None
     defaults: RecipeDefaults = dataclasses.field(default_factory=RecipeDefaults)
+    methods: tuple[Method, ...] = ()
     gym_id: str | None = None
     docs: str = ""
 
@@ -277,6 +313,12 @@ class GraphTask:
             if any(node >= self.num_nodes for node in nodes):
                 raise ValueError(f"task {self.name!r}: transfer swap {key!r} names nodes {nodes} of a "
                                  f"{self.num_nodes}-node graph")
+        if not isinstance(self.methods, tuple) or not all(isinstance(method, Method) for method in self.methods):
+            raise TypeError(f"task {self.name!r}: methods must be a tuple of Method, got {self.methods!r}")
+        names = [method.name for method in self.methods]
+        if len(set(names)) != len(names) or any(not method.study for method in self.methods):
+            raise ValueError(f"task {self.name!r}: each of its methods needs a name of its own and a study page, got "
+                             f"{[(method.name, method.study) for method in self.methods]}")
 
     @property
     def num_nodes(self) -> int:

@@ -1,12 +1,13 @@
 """Compare the methods on a task over seeds: run them (on Ray, or a local process pool), then write the comparison
 section of docs/results.md.
 
-Methods: the rows of ``cgraph_trl.experiments.methods.METHOD_TABLE`` (``run --help`` lists their names), each a
-recipe of this folder and its flags (same simulator, same evaluation, 100 fixed episodes every 600 env steps). The
-paper's rows come first: ``sac`` (``train_sac.py --preset same-settings``, the internal agents' settings), ``graph``
-(``train_graph.py --internal sac --external sac``, every agent learned), ``graph-qp`` (``--internal qp``) and
-``graph-expert`` (``--external expert``) where the task offers those agents; ``run`` without ``--methods`` runs
-them. Every other row belongs to a study and names its page of docs/studies/.
+Methods: the kit's rows (``cgraph_trl.experiments.methods.METHOD_TABLE``) and the task's study rows
+(``GraphTask.methods``, e.g. ``envs/rod_manipulator/study_methods.py``, each naming its page of docs/studies/); ``list
+--task <task>`` lists them. Each is a recipe of this folder and its flags (same simulator, same evaluation, 100 fixed
+episodes every 600 env steps). The paper's rows come first: ``sac`` (``train_sac.py --preset same-settings``, the
+internal agents' settings), ``graph`` (``train_graph.py --internal sac --external sac``, every agent learned),
+``graph-qp`` (``--internal qp``) and ``graph-expert`` (``--external expert``) where the task offers those agents;
+``run`` without ``--methods`` runs them.
 
 Every run is one recipe process with its own folder ``<root>/<method>/seed_<k>/`` (``stack_<k>x<G>/`` for G stacked
 seeds: SAC, and the graph methods with SAC external agents and no Evaluator rule), where the recipe writes
@@ -21,6 +22,7 @@ Caps: the graph methods run to the task's ``total_frames`` default, the SAC ones
 (``--frames graph-qp=100000 sac=150000`` overrides); a run also stops 8 evaluations after it is solved.
 
 Run:
+    python recipes/compare.py list --task rod_manipulator
     python recipes/compare.py run --methods sac graph graph-qp --seeds 0 1 2 3 4
     python recipes/compare.py run --task cart_stem_contact --methods sac --seeds 0 1 2 3 4 --stack 5 \\
         --device cuda:0 --gpus-per-run 0.5 --address auto
@@ -49,14 +51,15 @@ import numpy as np
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.experiments.config import RunnerConfig, run_subcommand_cli
 from cgraph_trl.experiments.methods import (
-    METHODS,
     THRESHOLD,
     WINDOW,
-    MethodName,
+    available_methods,
     check_methods,
     default_frames,
     default_methods,
     method_args,
+    methods_for,
+    stackable,
     steps_to_reach,
 )
 from cgraph_trl.experiments.runner import RunSpec, latest_run, read_evaluations, resume_marks, run_all
@@ -81,12 +84,12 @@ def title(task: str) -> str:
 
 
 def parse_frames(items: list[str], caps: dict[str, int]) -> dict[str, int]:
-    """``caps`` with ``method=N`` overrides."""
+    """``caps`` (one per method of the task) with ``method=N`` overrides."""
     caps = dict(caps)
     for item in items:
         name, _, value = item.partition("=")
-        if name not in METHODS or not value.strip().isdigit() or int(value) < 1:
-            raise ConfigError(f"--frames takes method=N with a method of {list(METHODS)} and N >= 1, got {item!r}")
+        if name not in caps or not value.strip().isdigit() or int(value) < 1:
+            raise ConfigError(f"--frames takes method=N with a method of {list(caps)} and N >= 1, got {item!r}")
         caps[name] = int(value)
     return caps
 
@@ -103,8 +106,9 @@ class Run(RunnerConfig):
 
     task: str = "cart_stem_contact"
     """the task (cgraph_envs.TASKS or 'package.module:make_task')"""
-    methods: list[MethodName] | None = None
-    """methods to run (None: sac, graph, and graph-qp / graph-expert where the task offers them)"""
+    methods: list[str] | None = None
+    """methods to run (None: sac, graph, and graph-qp / graph-expert where the task offers them); the task's are
+    listed by `compare.py list --task <task>`"""
     seeds: list[int] = dataclasses.field(default_factory=lambda: [0, 1, 2, 3, 4])
     """seeds of every method"""
     root: str | None = None
@@ -137,6 +141,14 @@ class Run(RunnerConfig):
 
 
 @dataclasses.dataclass
+class ListMethods:
+    """List the task's methods: name, report label, study page, and why the task cannot run it."""
+
+    task: str = "cart_stem_contact"
+    """the task (cgraph_envs.TASKS or 'package.module:make_task')"""
+
+
+@dataclasses.dataclass
 class Report:
     """Write the comparison section."""
 
@@ -163,6 +175,7 @@ def make_specs(config: Run) -> list[RunSpec]:
     task = load_task(config.task, cgraph_envs.make_task)
     methods = list(config.methods) if config.methods is not None else default_methods(task)
     check_methods(task, methods)
+    table = methods_for(task)
     if config.stack < 1:
         raise ConfigError(f"--stack must be >= 1, got {config.stack}")
     if len(set(config.seeds)) != len(config.seeds) or not config.seeds:
@@ -171,12 +184,12 @@ def make_specs(config: Run) -> list[RunSpec]:
     root = Path(config.root).resolve() if config.root else default_root(task.name)
     queue = []
     for method in methods:
-        size = config.stack if METHODS[method].stackable(task) else 1
+        size = config.stack if stackable(table[method], task) else 1
         queue += [(method, config.seeds[i:i + size]) for i in range(0, len(config.seeds), size)]
     queue.sort(key=lambda item: item[1][0])
     specs = []
     for method, seeds in queue:
-        script, args = method_args(task.name, method, seeds, frames=caps[method], device=config.device,
+        script, args = method_args(task, method, seeds, frames=caps[method], device=config.device,
                                    num_cells=config.num_cells, depth=config.depth,
                                    eval_episodes=config.eval_episodes, eval_interval=config.eval_interval,
                                    checkpoint_interval=config.checkpoint_interval, num_envs=config.num_envs)
@@ -200,15 +213,24 @@ def launch(config: Run) -> int:
     return int(any(result.status in ("failed", "lost") for result in results))
 
 
+def list_methods(config: ListMethods) -> None:
+    """Prints one line per method of the task: name, label, study page, and why the task cannot run it."""
+    task = load_task(config.task, cgraph_envs.make_task)
+    why = available_methods(task)
+    for name, method in methods_for(task).items():
+        study = f" [docs/studies/{method.study}]" if method.study else ""
+        print(f"{name}: {method.label}{study}" + (f" (unavailable: {why[name]})" if why[name] else ""))
+
+
 # ---------------------------------------------------------------------------------------------- report
-def read_runs(folder: Path, recipe: str) -> list[dict]:
+def read_runs(folder: Path, recipe: str, methods: dict) -> list[dict]:
     """Evaluation curves, wall clock, device and resume marks of the run(s) of one (method, seed) folder: one run,
-    or each group of a stacked process (with ``"group"`` set)."""
+    or each group of a stacked process (with ``"group"`` set); ``methods``: the task's, by name."""
     run_dir = latest_run(folder, recipe)
     if run_dir is None:
         others = sorted(path.name for path in folder.iterdir() if path.is_dir())
         if others:
-            owners = sorted({name for name, method in METHODS.items() if method.recipe in others})
+            owners = sorted({name for name, method in methods.items() if method.recipe in others})
             print(f"warning: {folder} holds no {recipe} run (it has {others}): skipped; "
                   + (f"runs of {others} belong to method(s) {owners}: move them to "
                      f"{folder.parent.parent}/<method>/{folder.name}" if owners else "not a run of this runner"),
@@ -228,8 +250,9 @@ def read_runs(folder: Path, recipe: str) -> list[dict]:
     return runs
 
 
-def collect(root: Path, methods=METHODS) -> dict[str, list[dict]]:
-    """Every method's runs under ``root`` (seed folders in seed order), each with its ``"seed"`` name."""
+def collect(root: Path, methods: dict) -> dict[str, list[dict]]:
+    """Every method's runs under ``root`` (``methods``: the task's, by name; seed folders in seed order), each with
+    its ``"seed"`` name."""
     results: dict[str, list[dict]] = {}
     for method, spec in methods.items():
         folders = [path for path in (root / method).glob("*_*") if path.is_dir()
@@ -237,7 +260,7 @@ def collect(root: Path, methods=METHODS) -> dict[str, list[dict]]:
         folders.sort(key=lambda path: (int(path.name.split("_", 1)[1].split("x")[0]), path.name))
         for folder in folders:
             first = folder.name.split("_", 1)[1].split("x")[0]
-            for run in read_runs(folder, spec.recipe):
+            for run in read_runs(folder, spec.recipe, methods):
                 seed = first if run["group"] is None else f"{first}.{run['group']}"
                 results.setdefault(method, []).append(run | {"seed": seed})
     return results
@@ -259,9 +282,9 @@ def swap_labels(task) -> dict[str, str]:
 def transfer_lines(root: Path, task) -> list[str]:
     """The transfer experiment of every finished graph (SAC internal) run, from its summary.json: the change of mean
     return when its internal agents are swapped for the task's offered agents, per seed and on average."""
-    results, episodes = {}, set()
+    results, episodes, recipe = {}, set(), methods_for(task)["graph"].recipe
     for folder in sorted((root / "graph").glob("seed_*")):
-        run_dir = latest_run(folder, METHODS["graph"].recipe)
+        run_dir = latest_run(folder, recipe)
         summary_file = run_dir / "summary.json" if run_dir else None
         if summary_file is None or not summary_file.is_file():
             continue
@@ -304,9 +327,9 @@ def final_metric_lines(results: dict[str, list[dict]], task) -> list[str]:
     names = sorted(classes, key=natural_key) + list(task.metric_names or ())
     if not names:
         return []
-    methods = list(results)
+    methods, table = list(results), methods_for(task)
     lines = ["", "Last evaluation of each run (mean over its seeds; '–': not logged, e.g. no solved episode to "
-             "average over):", "", "| quantity | " + " | ".join(METHODS[m].label for m in methods) + " |",
+             "average over):", "", "| quantity | " + " | ".join(table[m].label for m in methods) + " |",
              "|---|" + "---:|" * len(methods)]
     for name in names:
         cells = []
@@ -375,7 +398,8 @@ def write_report(config: Report) -> None:
     heading = f"{title(task.name)} ({config.label})" if config.label else title(task.name)
     root = Path(config.runs) if config.runs else default_root(task.name)
     output = Path(config.output)
-    results = collect(root)
+    table = methods_for(task)
+    results = collect(root, table)
     if not results:
         raise ConfigError(f"no run with evaluations under {root}: run `python recipes/compare.py run --task {name}`")
     figures = output.parent / "figures"
@@ -394,14 +418,14 @@ def write_report(config: Report) -> None:
             with warnings.catch_warnings():  # windows before the first full one are all NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, spread = np.nanmean(curves, 0), np.nanstd(curves, 0)
-            line, = axis.plot(steps, mean, label=f"{METHODS[method].label} ({len(runs)} seeds)")
+            line, = axis.plot(steps, mean, label=f"{table[method].label} ({len(runs)} seeds)")
             axis.fill_between(steps, mean - spread, mean + spread, alpha=0.2)
             # each evaluation's mean over seeds, faint: the curve of a run shorter than a window has no line
             axis.plot(steps, np.mean(np.array(padded, dtype=float), 0), ".", color=line.get_color(), alpha=0.35)
         solved, median = steps_to_reach(runs, THRESHOLD)
         reached, lower_median = steps_to_reach(runs, LOWER_BAR)
         cap = max(run["steps"][-1] for run in runs)
-        if METHODS[method].family == "sac":
+        if table[method].family == "sac":
             baselines[method] = {"median": median, "lower_median": lower_median, "cap": cap,
                                  "final": final_rolling(runs)}
         rows.append((method, runs, solved, median, reached, lower_median))
@@ -437,10 +461,10 @@ def write_report(config: Report) -> None:
         "",
     ]
     if best is not None:
-        lines += [f"Ratios are to the strongest SAC row, **{METHODS[best[0]].label}**: {best[1]}.", ""]
+        lines += [f"Ratios are to the strongest SAC row, **{table[best[0]].label}**: {best[1]}.", ""]
     lines += [
         "| method | seeds | steps to solve per seed | median |"
-        + (f" ratio to {METHODS[best[0]].label} |" if best else "")
+        + (f" ratio to {table[best[0]].label} |" if best else "")
         + " final success (mean) | evaluated up to | wall-clock per run (mean) | device |",
         "|---|---:|---|---:|" + ("---:|" if best else "") + "---:|---:|---:|---|",
     ]
@@ -450,18 +474,18 @@ def write_report(config: Report) -> None:
         wall = np.mean([run["wall"] for run in runs])
         shown = f"{median:,.0f}" if np.isfinite(median) else "–"
         devices = ", ".join(sorted({run["device"] for run in runs}))
-        lines.append(f"| {METHODS[method].label} | {len(runs)} | {seed_list(solved, runs)} | {shown} |"
+        lines.append(f"| {table[method].label} | {len(runs)} | {seed_list(solved, runs)} | {shown} |"
                      + against(median, best, "median")
                      + f" {final:.2f} | {last:,} | {wall / 60:.1f} min | {devices} |")
     lines += ["", f"Steps to a rolling success of {LOWER_BAR} (a lower bar than the paper's criterion, for the methods "
               "that do not solve within their cap)"
-              + (f"; ratios to the strongest SAC row at this bar, **{METHODS[best_lower[0]].label}** "
+              + (f"; ratios to the strongest SAC row at this bar, **{table[best_lower[0]].label}** "
                  f"({best_lower[1]})" if best_lower else "") + ":", "",
-              "| method | per seed | median |" + (f" ratio to {METHODS[best_lower[0]].label} |" if best_lower else ""),
+              "| method | per seed | median |" + (f" ratio to {table[best_lower[0]].label} |" if best_lower else ""),
               "|---|---|---:|" + ("---:|" if best_lower else "")]
     for method, runs, _, _, reached, lower_median in rows:
         shown = f"{lower_median:,.0f}" if np.isfinite(lower_median) else "–"
-        lines.append(f"| {METHODS[method].label} | {seed_list(reached, runs)} | {shown} |"
+        lines.append(f"| {table[method].label} | {seed_list(reached, runs)} | {shown} |"
                      + against(lower_median, best_lower, "lower_median"))
     lines += final_metric_lines(results, task)
     lines += transfer_lines(root, task)
@@ -494,7 +518,8 @@ def write_report(config: Report) -> None:
 
 
 def main() -> None:
-    run_subcommand_cli({"run": (Run, launch), "report": (Report, write_report)}, prog="compare.py")
+    run_subcommand_cli({"run": (Run, launch), "list": (ListMethods, list_methods), "report": (Report, write_report)},
+                       prog="compare.py")
 
 
 if __name__ == "__main__":

@@ -47,8 +47,9 @@ class Run(RunnerConfig):
 
     task: str = "cart_stem_contact"
     """the task (cgraph_envs.TASKS or 'package.module:make_task')"""
-    method: methods.MethodName = "graph-qp"
-    """the method swept (a kit method of recipes/compare.py; not sb3, which has no --optim.updates-per-frame)"""
+    method: str = "graph-qp"
+    """the method swept, one of recipes/compare.py's (`compare.py list --task <task>` lists them; not sb3, which has
+    no --optim.updates-per-frame)"""
     updates_per_frame: list[float] = dataclasses.field(default_factory=lambda: [TrainerConfig.updates_per_frame, 0.5])
     """gradient steps per env step per agent, one trial group per value"""
     num_cells: list[int] = dataclasses.field(default_factory=lambda: [32, 128])
@@ -114,7 +115,7 @@ def make_specs(config: Run) -> tuple[Path, list[RunSpec], int]:
     for seed in config.seeds:
         for updates in config.updates_per_frame:
             for cells in config.num_cells:
-                script, args = methods.method_args(task.name, config.method, [seed], frames=cap, device=config.device,
+                script, args = methods.method_args(task, config.method, [seed], frames=cap, device=config.device,
                                            num_cells=cells, depth=config.depth, eval_episodes=config.eval_episodes,
                                            checkpoint_interval=config.checkpoint_interval,
                                            updates_per_frame=updates)
@@ -169,13 +170,13 @@ def write_report(config: Report) -> None:
         raise ConfigError(f"{root} is not a sweep folder (no {SWEEP_FILE}): run `python recipes/sweep.py run` first")
     sweep = json.loads((root / SWEEP_FILE).read_text())
     method, cap, stop_at = sweep["method"], sweep["cap"], sweep["stop_at"]
-    recipe = methods.METHODS[method].recipe
+    spec = methods.methods_for(load_task(sweep["task"], cgraph_envs.make_task))[method]
     rows, trained, trials = [], 0, 0
     for updates in sweep["updates_per_frame"]:
         for cells in sweep["num_cells"]:
             runs = []
             for seed in sweep["seeds"]:
-                trial = read_trial(root / trial_name(updates, cells) / f"seed_{seed}", recipe, cap, stop_at)
+                trial = read_trial(root / trial_name(updates, cells) / f"seed_{seed}", spec.recipe, cap, stop_at)
                 if trial is not None:
                     runs.append(trial | {"seed": seed})
             if not runs:
@@ -190,7 +191,7 @@ def write_report(config: Report) -> None:
     rule = (f"a trial is stopped when the mean success of its last {sweep['window']} evaluations (fewer if fewer "
             f"were made) at its first evaluation at or past {stop_at:.0%} of the cap ({int(stop_at * cap):,} env "
             f"steps) is below {bar}" if bar is not None else "no early stopping")
-    lines = [start, f"## {sweep['task']}, {methods.METHODS[method].label}: update ratio x network width", "",
+    lines = [start, f"## {sweep['task']}, {spec.label}: update ratio x network width", "",
              f"Command (started {sweep['started']}): `{config.command or sweep['command']}`; report: "
              f"`python recipes/sweep.py report --root {config.root}`. Machine: {config.machine or platform.platform()}."
              f" Cap {cap:,} training env steps per trial, depth {sweep['depth'] or 'the recipe default (2)'}, seeds "

@@ -35,6 +35,7 @@ def test_the_comparison_refuses_its_sb3_row_without_stable_baselines3(monkeypatc
 
     class Task:
         name = "fake"
+        methods = ()
         internal_agents: dict = {}
         external_agents: dict = {}
         env_options = None

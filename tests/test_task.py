@@ -18,6 +18,7 @@ from cgraph_trl.task import (
     AgentOffer,
     GraphTask,
     HeldSignExploration,
+    Method,
     RecipeDefaults,
     UniformExploration,
     check_agent_choice,
@@ -104,6 +105,12 @@ def test_recipe_defaults_are_typed_and_checked_against_the_task():
         _task(defaults=RecipeDefaults(transfer_swaps={"far": (1, 2)}))
     assert _task(defaults=RecipeDefaults(selector="rule", transfer_swaps={"y": (1,)})).defaults.transfer_swaps == \
         {"y": (1,)}
+    row = Method("x", "recipes/train_graph.py", (), "x", "graph", study="x.md")
+    assert _task(methods=(row,)).methods == (row,)
+    with pytest.raises(TypeError, match="methods must be a tuple of Method"):
+        _task(methods=[row])
+    with pytest.raises(ValueError, match="a name of its own and a study page"):
+        _task(methods=(row, dataclasses.replace(row, study=None)))
 
 
 def test_the_warmup_choices_need_what_the_task_offers():

@@ -7,7 +7,8 @@
 - :mod:`~cgraph_trl.experiments.training`: the steps every training recipe shares (the task from the recipe's
   registry, its environments, training under a progress bar, a recorded episode).
 - :mod:`~cgraph_trl.experiments.runner`: many recipe command lines on Ray or a local pool, resumed when a worker dies.
-- :mod:`~cgraph_trl.experiments.methods`: the comparison's methods, each a recipe and its flags.
+- :mod:`~cgraph_trl.experiments.methods`: the comparison's methods, each a recipe and its flags (the kit's
+  rows, and a task's own).
 - :mod:`~cgraph_trl.experiments.bench`: the benchmarks' synthetic inputs and timing.
 - :mod:`~cgraph_trl.experiments.extras`: the optional dependencies (``[ray]``, ``[sb3]``) and the error naming the
   one to install.

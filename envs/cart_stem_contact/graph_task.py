@@ -22,6 +22,7 @@ from cgraph_trl.modules.evaluator import EvaluatorRule
 from cgraph_trl.modules.selector import LabelSelector, RuleSelector
 from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration, RecipeDefaults
 
+from .study_methods import STUDY_METHODS
 from .task import OBSTACLE_HALF_DIAGONAL, config_rule
 
 __all__ = ["METRIC_NAMES", "CartStemContactOptions", "ContactForGoal", "episode_metrics", "make_task"]
@@ -188,6 +189,7 @@ def make_task() -> GraphTask:
         defaults=RecipeDefaults(selector="rule", internal="qp", external="sac", total_frames=60_000,
                                 sac_total_frames=250_000,
                                 transfer_swaps={"qp_node_1": (1,), "qp_nodes_0_2": (0, 2), "qp_all_nodes": (0, 1, 2)}),
+        methods=STUDY_METHODS,
         gym_id="cgraph/CartStemContact-v0",
         docs="docs/envs/cart_stem_contact.md",
     )

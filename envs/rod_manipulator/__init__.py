@@ -4,8 +4,9 @@ Modules: ``kernels`` (Warp kernels of the drivers, markers, contact label and an
 (``RodManipulatorSim``, the Newton scene, Warp arrays only), ``task`` (action mapping, reward, success, goal sampling;
 pure torch), ``env`` (``RodManipulatorEnv``, TorchRL), ``gym`` (``RodManipulatorGymEnv``, Gymnasium), ``render`` (RGB
 frames, GIFs), ``experts`` (the reference's expert trajectories), ``stiffness`` (the rod finger's closed-form
-compliance and its calibration fit), ``calibration`` (the tet-FEM reference) and ``graph_task`` (the task as the kit
-sees it). Classes load on first use so that importing the package pulls in neither TorchRL, Warp nor Newton.
+compliance and its calibration fit), ``calibration`` (the tet-FEM reference), ``graph_task`` (the task as the kit
+sees it) and ``study_methods`` (its studies' rows of ``recipes/compare.py``). Classes load on first use so that
+importing the package pulls in neither TorchRL, Warp nor Newton.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from cgraph_trl.task import AgentOffer, GraphTask, RecipeDefaults, UniformExplor
 
 from .experts import EXPERT_HOLD, direction, expert_table
 from .scripted import ReconfigureOnce, make_demonstrator, make_turn_agent
+from .study_methods import STUDY_METHODS
 from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, fingers_lifted
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
@@ -229,6 +230,7 @@ def make_task() -> GraphTask:
         observation_scale=OBSERVATION_SCALE,
         defaults=RecipeDefaults(selector="contact", internal="sac", external="expert", total_frames=200_000,
                                 sac_total_frames=200_000),
+        methods=STUDY_METHODS,
         gym_id="cgraph/RodManipulator-v0",
         docs="docs/envs/rod_manipulator.md",
     )

@@ -3,6 +3,7 @@ the report's section per task, the method checks, and the strongest-SAC rule of 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -15,6 +16,8 @@ from pathlib import Path
 
 import cgraph_envs
 import pytest
+from cgraph_envs.cart_stem_contact.study_methods import STUDY_METHODS as CART_ROWS
+from cgraph_envs.rod_manipulator.study_methods import STUDY_METHODS as ROD_ROWS
 from recipe_loader import load_recipe
 
 from cgraph_trl.errors import ConfigError
@@ -159,6 +162,12 @@ def test_methods_the_task_does_not_offer_are_refused_in_one_line(tmp_path, capsy
     assert "offers no external agent 'expert'" in err and "Available: ['sac'" in err
     code, _, err = cli("run", "--frames", "graph=ten", "--root", str(tmp_path))
     assert code == 2 and "--frames takes method=N" in err
+    code, _, err = cli("run", "--methods", "graph-turn", "--root", str(tmp_path))  # a RodManipulator study row
+    assert code == 2 and "unknown method(s) ['graph-turn'] for task 'cart_stem_contact'; choose from ['sac'" in err
+    assert "'graph-upf1'" in err and err.count("\n") == 1
+    code, out, _ = cli("list", "--task", "rod_manipulator")
+    assert code == 0 and "graph-turn: graph + scripted turn [docs/studies/rod_evaluators_scripted_turn.md]" in out
+    assert "sac: SAC\n" in out and "graph-qp: graph + QP (unavailable: " in out and "graph-upf1" not in out
     code, out, err = cli("run", "--dry-run", "--methods", "sac-sb3-terminal", "sb3", "--seeds", "3", "--root",
                          str(tmp_path), "--num-cells", "64", "--depth", "3")
     assert code == 0, err
@@ -196,6 +205,8 @@ def test_the_last_evaluation_table_lists_goal_classes_in_order_and_the_task_metr
     compare = load_recipe("compare.py", "compare_recipe")
 
     class Task:
+        name = "fake"
+        methods = ()
         metric_names = ("abs_error", "reconfigurations_per_solved_episode")
 
     def run(**final):
@@ -216,9 +227,11 @@ def test_the_last_evaluation_table_lists_goal_classes_in_order_and_the_task_metr
 
 
 def test_method_availability_follows_the_task_offers():
-    """A task without "qp" but with "expert": graph-qp is refused, graph-expert offered (and a default method)."""
+    """A task without "qp" but with "expert" (and both environments' study rows): graph-qp is refused, graph-expert
+    offered (and a default method)."""
     class Task:
         name = "fake"
+        methods = CART_ROWS + ROD_ROWS
         internal_agents: dict = {}
         demonstrator = None
         evaluator_rule = None
@@ -273,9 +286,10 @@ def test_the_transfer_table_is_labelled_from_the_task(tmp_path):
 def test_graph_upf1_is_the_graph_method_at_one_update_per_env_step():
     """The row the comparison needs at SB3's update ratio: every agent learned, 1 gradient step per env step."""
     compare = load_recipe("compare.py", "compare_recipe")
-    _, graph = compare.method_args("cart_stem_contact", "graph", [0], frames=600)
-    script, upf1 = compare.method_args("cart_stem_contact", "graph-upf1", [0], frames=600)
-    assert script == "recipes/train_graph.py" and compare.METHODS["graph-upf1"].family == "graph"
+    task = cgraph_envs.make_task("cart_stem_contact")
+    _, graph = compare.method_args(task, "graph", [0], frames=600)
+    script, upf1 = compare.method_args(task, "graph-upf1", [0], frames=600)
+    assert script == "recipes/train_graph.py" and compare.methods_for(task)["graph-upf1"].family == "graph"
     assert set(upf1) - set(graph) == {"--optim.updates-per-frame", "1"}
     assert upf1[upf1.index("--optim.updates-per-frame") + 1] == "1" and "--optim.updates-per-frame" not in graph
 
@@ -300,3 +314,27 @@ def test_graph_methods_stack_where_their_agents_read_no_node_number():
                                          seeds=[0, 1], stack=2, backend="local"))
     assert sorted(spec.name for spec in rod) == ["graph-expert/seed_0", "graph-expert/seed_1", "graph-turn/seed_0",
                                                  "graph-turn/seed_1", "graph/stack_0x2"]
+
+
+def test_study_rows_live_with_their_task_and_the_kit_rows_name_no_environment():
+    """Each environment's study rows are its task's alone, each on a study page of that environment; the kit's rows
+    name no study page, env option or agent of an environment (only the kit's generic qp and expert kinds)."""
+    tasks = {name: cgraph_envs.make_task(name) for name in ("cart_stem_contact", "rod_manipulator")}
+    assert tasks["cart_stem_contact"].methods == CART_ROWS and tasks["rod_manipulator"].methods == ROD_ROWS
+    for (name, task), prefix, (other_name, other) in zip(tasks.items(), ("cart_", "rod_"), reversed(tasks.items()),
+                                                            strict=True):
+        assert all(method.study.startswith(prefix) and (REPO / "docs" / "studies" / method.study).is_file()
+                   for method in task.methods), name
+        offered = methods.methods_for(other)
+        assert not [method.name for method in task.methods if method.name in offered], (name, other_name)
+        assert set(methods.default_methods(task)) <= {method.name for method in methods.PAPER_METHODS}
+    facts = {field.name for task in tasks.values() for field in dataclasses.fields(task.env_options)}
+    facts |= {agent for task in tasks.values() for agent in (*task.internal_agents, *task.external_agents)}
+    facts -= {"qp", "expert"}
+    assert "turn" in facts and "distance_term" in facts
+    for method in methods.METHOD_TABLE:
+        words = {word for flag in method.flags for word in flag.split("=")} | set(method.needs or ())
+        assert method.study is None and not words & facts, method
+    with pytest.raises(ConfigError, match=r"redefines the kit's method\(s\) \['sac'\]"):
+        methods.methods_for(dataclasses.replace(tasks["cart_stem_contact"], methods=(
+            dataclasses.replace(methods.PAPER_METHODS[0], study="cart_sb3_sac.md"),)))
