@@ -13,7 +13,10 @@ A subclass:
   :meth:`_make_control_specs` for the action, reward and done entries), then seeds and resets;
 - implements ``reset_tensors(mask, **pins)`` and ``step_tensors(action)`` (the tensor interface the Gymnasium faces
   and the benchmarks call), :meth:`_reset_keywords` (the pins a reset tensordict carries), :meth:`_save_sim` /
-  :meth:`_restore_sim`, and :meth:`_render_frame` (its picture; :attr:`RENDER_SIZE` the default size).
+  :meth:`_restore_sim`, and :meth:`_render_frame` (its picture; :attr:`RENDER_SIZE` the default size);
+- for an env with a goal, names its bookkeeping entry (:attr:`GOAL_KEY`), the goals its reset draws
+  (:attr:`GOAL_RANGE`, :attr:`GOAL_UNIT`), and gives its resets the goals of :meth:`_goal_with_pins` (those of
+  :meth:`pin_goals` where the reset itself pins none).
 """
 
 from __future__ import annotations
@@ -53,6 +56,12 @@ class BatchedWarpEnv(EnvBase):
     copies and :meth:`restore_state` brings back per environment."""
     RENDER_SIZE: tuple[int, int] = (480, 480)
     """The (width, height) [px] of a :meth:`render` picture by default."""
+    GOAL_KEY: str | None = None
+    """The :attr:`EPISODE_KEYS` entry that holds each episode's goal (None: the env has no goal to set)."""
+    GOAL_RANGE: tuple[float, float] = (-float("inf"), float("inf"))
+    """The closed interval the reset draws goals from: the goals :meth:`pin_goals` accepts, in :attr:`GOAL_UNIT`."""
+    GOAL_UNIT: str = ""
+    """The goal's unit (messages, figures)."""
 
     def __init__(self, num_envs: int, *, device: str | torch.device, max_episode_steps: int, blocks: int) -> None:
         check_positive_int("num_envs", num_envs)
@@ -68,6 +77,7 @@ class BatchedWarpEnv(EnvBase):
         self.blocks = blocks
         self._generator = torch.Generator()  # on the CPU on every device: one seed, one set of episodes
         self._steps = torch.zeros(num_envs, dtype=torch.int64, device=device)
+        self._goal_pins: torch.Tensor | None = None  # pin_goals': the goal of every later reset, NaN = draw
 
     # ----------------------------------------------------------------------------------------------- specs, seeding
     @staticmethod
@@ -97,6 +107,59 @@ class BatchedWarpEnv(EnvBase):
     def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         """Advance every environment by one action and return the outputs."""
         raise NotImplementedError
+
+    # ------------------------------------------------------------------------------------------------------ goals
+    def pin_goals(self, goals: Any) -> None:
+        """Gives every later reset of environment i the goal ``goals[i]`` (NaN: drawn as usual), until
+        ``pin_goals(None)``: a trained agent played on goals of one's choice. The reset's draws are still taken, so
+        the rest of each episode (e.g. the obstacles and the start) and the generator's stream are those of the
+        unpinned env; a goal the reset itself pins (an entry of its tensordict) comes first. The pins are a setting,
+        not episode state: :meth:`state_dict` leaves them out.
+
+        Args:
+            goals: One goal per environment ([num_envs]) or one for all, in :attr:`GOAL_UNIT`, within
+                :attr:`GOAL_RANGE`; None removes the pins.
+
+        Raises:
+            ValueError: The env has no goal (:attr:`GOAL_KEY` None), the number of goals is neither 1 nor num_envs,
+                or a goal lies outside :attr:`GOAL_RANGE` (the message names them and the range).
+        """
+        if self.GOAL_KEY is None:
+            raise ValueError(f"{type(self).__name__} has no goal to pin")
+        if goals is None:
+            self._goal_pins = None
+            return
+        goals = torch.as_tensor(goals, dtype=torch.float32, device=self.device).reshape(-1)
+        if goals.numel() not in (1, self.num_envs):
+            raise ValueError(f"pin_goals got {goals.numel()} goals, expected 1 or num_envs={self.num_envs}")
+        goals = goals.expand(self.num_envs).clone()
+        low, high = self.GOAL_RANGE
+        outside = ~torch.isnan(goals) & ((goals < low) | (goals > high))
+        if bool(outside.any()):
+            unit = f" {self.GOAL_UNIT}" if self.GOAL_UNIT else ""
+            raise ValueError(f"goals {goals[outside].tolist()} lie outside [{low:g}, {high:g}]{unit}, the goals "
+                             f"{type(self).__name__} draws")
+        self._goal_pins = goals
+
+    def _goal_with_pins(self, goal: torch.Tensor | None) -> torch.Tensor | None:
+        """The goals of a reset: those the reset pins (``goal``, NaN = none), else :meth:`pin_goals`' (None: none
+        pinned at all)."""
+        if self._goal_pins is None:
+            return goal
+        if goal is None:
+            return self._goal_pins
+        goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(-1)  # [num_envs] or [1]
+        return torch.where(torch.isnan(goal), self._goal_pins, goal)
+
+    def episode_goals(self) -> torch.Tensor:
+        """The goal of each environment's episode in progress, float [num_envs] (a copy), in :attr:`GOAL_UNIT`.
+
+        Raises:
+            ValueError: The env has no goal (:attr:`GOAL_KEY` None).
+        """
+        if self.GOAL_KEY is None:
+            raise ValueError(f"{type(self).__name__} has no goal")
+        return getattr(self, f"_{self.GOAL_KEY}").float().clone()
 
     # ---------------------------------------------------------------------------------------------- TorchRL hooks
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

@@ -25,6 +25,7 @@ __all__ = [
     "open_run",
     "repository_runs",
     "save_config",
+    "saved_run_files",
     "write_learning_curve",
     "write_run_outputs",
     "write_summary",
@@ -118,7 +119,9 @@ def save_config(path: str | Path, config: Any) -> Path:
 def load_config(cls: type, path: str | Path, *, partial: bool = False) -> Any:
     """Rebuilds a nested dataclass config of type ``cls`` from :func:`save_config` output (lists become tuples
     where the field's default is a tuple; a field the file lacks keeps its default). ``partial``: ``cls`` reads a
-    subset of the file's settings on purpose, and the others are skipped.
+    subset of the file's settings on purpose, and the others are skipped. Settings a config class names in its
+    ``RETIRED_SETTINGS`` class attribute (flags older versions of the recipe wrote that no longer change anything)
+    are skipped too, so that older runs still resume.
 
     Raises:
         ConfigError: Unless ``partial``, the file holds a setting ``cls`` does not have, or a group that is not a
@@ -133,7 +136,7 @@ def load_config(cls: type, path: str | Path, *, partial: bool = False) -> Any:
             raise ConfigError(f"{path}: setting {where!r} is {data!r}, but this recipe reads a group of settings "
                               "there (the config was written by another version of the recipe)")
         names = {field.name for field in dataclasses.fields(kind)}
-        unknown = sorted(set(data) - names)
+        unknown = sorted(set(data) - names - set(getattr(kind, "RETIRED_SETTINGS", ())))
         if unknown and not partial:
             prefix = f"{where}." if where else ""
             raise ConfigError(f"{path}: settings {[prefix + name for name in unknown]} are not read by this recipe "
@@ -168,6 +171,22 @@ def new_run_dir(root: str | Path, recipe: str) -> Path:
     return path
 
 
+def saved_run_files(path: str | Path, *, problem: str) -> tuple[Path, Path]:
+    """A saved run's folder and checkpoint, from the folder or its ``checkpoint.pt``.
+
+    Raises:
+        ConfigError: There is no checkpoint or no ``config.json``; the message starts with ``problem`` (what cannot
+            be done, e.g. "cannot resume").
+    """
+    path = Path(path)
+    run_dir, checkpoint = (path.parent, path) if path.is_file() else (path, path / "checkpoint.pt")
+    if not checkpoint.is_file():
+        raise ConfigError(f"{problem}: no checkpoint at {checkpoint}")
+    if not (run_dir / "config.json").is_file():
+        raise ConfigError(f"{problem}: no config.json in {run_dir}")
+    return run_dir, checkpoint
+
+
 def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path | None = None,
              extend_to: int | None = None) -> tuple[Path, Any, dict[str, Any] | None]:
     """Starts a run folder, or reopens one to resume.
@@ -196,12 +215,7 @@ def open_run(recipe: str, config: Any, *, root: str | Path, resume: str | Path |
         run_dir = new_run_dir(root, recipe)
         save_config(run_dir / "config.json", config)
         return run_dir, config, None
-    path = Path(resume)
-    run_dir, checkpoint = (path.parent, path) if path.is_file() else (path, path / "checkpoint.pt")
-    if not checkpoint.is_file():
-        raise ConfigError(f"cannot resume: no checkpoint at {checkpoint}")
-    if not (run_dir / "config.json").is_file():
-        raise ConfigError(f"cannot resume: no config.json in {run_dir}")
+    run_dir, checkpoint = saved_run_files(resume, problem="cannot resume")
     try:
         saved = load_config(type(config), run_dir / "config.json")
     except (ValueError, TypeError, KeyError) as error:

@@ -26,7 +26,7 @@ from cgraph_trl.trainer import GraphTrainer, TrainerConfig
 from cgraph_trl.views import episode_nodes_figure, write_episode
 
 __all__ = ["check_choices", "load_task", "make_env", "make_trainer", "make_warmup", "record_episode",
-           "train_with_progress", "write_outputs"]
+           "train_with_progress", "write_episode_views", "write_outputs"]
 
 
 def load_task(name: str, make_task: Callable[[str], GraphTask]) -> GraphTask:
@@ -160,15 +160,23 @@ def record_episode(trainer: GraphTrainer, task: GraphTask, run_dir: Path, *, fps
     if not episodes:
         return None
     index = task.showcase_episode(episodes)
-    write_episode(trainer.episode_frames(index), run_dir / "episode.gif", fps=fps)
+    write_episode_views(task, trainer.episode_frames(index), episodes, index, gif=run_dir / "episode.gif",
+                        nodes=run_dir / "episode_nodes.png", fps=fps)
+    return index
+
+
+def write_episode_views(task: GraphTask, frames: Sequence[Any], episodes: Mapping[str, Any], index: int, *,
+                        gif: Path, nodes: Path, fps: float = 4.0) -> None:
+    """Writes episode ``index`` of a rollout trace (:func:`~cgraph_trl.evaluation.rollout`'s ``episodes``) as the
+    GIF ``gif`` of its ``frames`` and its node timeline (options shaded, the task's positions below) as the PNG
+    ``nodes``."""
+    write_episode(frames, gif, fps=fps)
     length = int(episodes["length"][index])
     observation = episodes["observation"][index, :length]
     positions = task.episode_positions(observation) if task.episode_positions is not None else None
     figure = episode_nodes_figure(episodes["node"][index, :length], in_option=episodes["in_option"][index, :length],
                                   positions=positions, names=task.node_names, positions_label=task.positions_label)
-    figure.savefig(run_dir / "episode_nodes.png", dpi=110)
+    figure.savefig(nodes, dpi=110)
     import matplotlib.pyplot as plt
 
     plt.close(figure)
-    return index
-

@@ -46,6 +46,8 @@ class CartStemContactEnv(BatchedWarpEnv):
 
     ``reset`` honours a ``"_reset"`` mask [num_envs, 1] (the other environments are left bitwise untouched) and
     optional pinning entries ``x_left``, ``x_right``, ``x_cart``, ``x_goal`` [num_envs] in cm, NaN meaning "sample".
+    :meth:`pin_goals` sets the goal x of every later reset (within ``GOAL_RANGE``, [-6, 6] cm), the rest of the scene
+    drawn as usual.
 
     Args:
         num_envs: Number of environments simulated together (the batch size).
@@ -72,6 +74,9 @@ class CartStemContactEnv(BatchedWarpEnv):
     """
 
     EPISODE_KEYS = ("x_goal", "max_move", "steps", "lagged_goal_x")
+    GOAL_KEY = "x_goal"
+    GOAL_RANGE = task.GOAL_RANGE
+    GOAL_UNIT = "cm"
 
     def __init__(
         self,
@@ -197,6 +202,9 @@ class CartStemContactEnv(BatchedWarpEnv):
 
     def _reset_masked(self, mask: torch.Tensor, pins: dict[str, torch.Tensor] | None) -> None:
         """Sample a scene for every env, apply it where ``mask`` is True; the other envs keep every bit."""
+        goal = self._goal_with_pins((pins or {}).get("x_goal"))
+        if goal is not None:
+            pins = {**(pins or {}), "x_goal": goal}
         sample = task.sample_reset(self._generator, self.num_envs, mode=self.reset_mode,
                                    lagged_goal_x=self._lagged_goal_x, pins=pins, blocks=self.blocks)
         if pins:

@@ -27,6 +27,7 @@ import torch
 __all__ = [
     "CUBE_SIZE",
     "FIRST_LAGGED_GOAL_X",
+    "GOAL_RANGE",
     "OBSTACLE_HALF_DIAGONAL",
     "OBSTACLE_Z",
     "PIN_KEYS",
@@ -62,6 +63,9 @@ SUCCESS_DISTANCE = 0.15
 """Tip-to-goal distance (cm) below which an episode succeeds and terminates."""
 FIRST_LAGGED_GOAL_X = 7.0
 """Goal x (cm) of the first episode in "sofagym2022" mode (SofaGym's default ``goalPos`` [7, 0, 20])."""
+GOAL_RANGE: tuple[float, float] = (-6.0, 6.0)
+"""The span (cm) of the goals :func:`sample_reset` draws: within ``GOAL_OFFSET_RANGE`` of the goal-side obstacle's
+centre, towards the middle, the centres lying in [-6, -4] and [4, 6]."""
 PIN_KEYS: tuple[str, ...] = ("x_left", "x_right", "x_cart", "x_goal")
 """Reset options that pin a scene value (cm) instead of sampling it."""
 

@@ -27,6 +27,7 @@ from ..torchrl_base import BatchedWarpEnv
 from ..warp_torch import WarpTorchBridge, import_warp, warp_stream
 from .task import (
     ACTION_DIM,
+    GOAL_RANGE,
     OBSERVATION_DIM,
     XY_SCALE,
     Z_SCALE,
@@ -63,6 +64,7 @@ class RodManipulatorEnv(BatchedWarpEnv):
     optional ``"pinned_goal"`` entry [num_envs] (or [num_envs, 1]) in degrees, NaN meaning "sample" (not ``"goal"``:
     a collector passes the last step's outputs, ``"goal"`` among them, to the reset of a finished episode). Every
     episode starts from the same settled physical state; only the goal varies (integers in [1, 359] by default).
+    :meth:`pin_goals` sets the goal of every later reset (within ``GOAL_RANGE``, [1, 359] degrees).
 
     Args:
         num_envs: Number of environments simulated together (the batch size).
@@ -93,6 +95,9 @@ class RodManipulatorEnv(BatchedWarpEnv):
     """
 
     EPISODE_KEYS = ("goal", "steps")
+    GOAL_KEY = "goal"
+    GOAL_RANGE = tuple(float(bound) for bound in GOAL_RANGE)
+    GOAL_UNIT = "deg"
     RENDER_SIZE = (480, 360)
 
     def __init__(
@@ -220,6 +225,7 @@ class RodManipulatorEnv(BatchedWarpEnv):
     def _reset_masked(self, mask: torch.Tensor, goal: torch.Tensor | None) -> None:
         """Restore the settled state where ``mask`` is True, with a fresh goal; the other envs keep every bit."""
         sampled = sample_goal(self._generator, self.num_envs, device=self.device, blocks=self.blocks)
+        goal = self._goal_with_pins(goal)
         if goal is not None:
             sampled = torch.where(torch.isnan(goal), sampled, goal)
         with self._warp.stream():
