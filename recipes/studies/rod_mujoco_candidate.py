@@ -121,44 +121,44 @@ class Config:
     vbd: list[str] = field(default_factory=list)
     """VBD reference runs of the same sequence on the project's simulator, as SxI (S substeps of 0.1 s / S, I
     iterations), e.g. 10x5 (the defaults) 20x40"""
+    speed: list[int] = field(default_factory=list)
+    """world counts of a speed run instead of the rows (--engine warp, first --dt / --tolerance / --iterations): per
+    count, the settle and the squeeze grasp played, then --speed-steps solver steps holding the grasp, timed eagerly
+    and as a captured CUDA graph (on a CUDA device)"""
+    speed_steps: int = 200
     device: str = "cpu"
     output: Path | None = None
     """JSON file for the rows"""
 
 
-def frame_quat(roll_deg: float, pitch_deg: float) -> np.ndarray:
-    """Ry(pitch) Rx(roll) as a quaternion (x, y, z, w), kernels.frame_rotation's convention."""
-    r, p = math.radians(roll_deg) / 2.0, math.radians(pitch_deg) / 2.0
-    qx = np.array([math.sin(r), 0.0, 0.0, math.cos(r)])
-    qy = np.array([0.0, math.sin(p), 0.0, math.cos(p)])
+def frame_quat(roll_deg, pitch_deg) -> np.ndarray:
+    """Ry(pitch) Rx(roll) as quaternions (x, y, z, w) [..., 4], kernels.frame_rotation's convention."""
+    r, p = np.radians(np.asarray(roll_deg, dtype=float)) / 2.0, np.radians(np.asarray(pitch_deg, dtype=float)) / 2.0
+    zero = np.zeros_like(r)
+    qx = np.stack([np.sin(r), zero, zero, np.cos(r)], axis=-1)
+    qy = np.stack([zero, np.sin(p), zero, np.cos(p)], axis=-1)
     return quat_mul(qy, qx)
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+    """Hamilton products of quaternions (x, y, z, w) [..., 4]."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([-q[0], -q[1], -q[2], q[3]])
-
-
-def quat_angle(q: np.ndarray) -> float:
-    """Rotation angle [rad] of a unit quaternion."""
-    return 2.0 * math.atan2(float(np.linalg.norm(q[:3])), abs(float(q[3])))
+    return np.asarray(q) * np.array([-1.0, -1.0, -1.0, 1.0])
 
 
 def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float) -> np.ndarray:
-    """World angular velocity taking q0 to q1 in dt: q1 = exp(w dt) q0."""
+    """World angular velocities [..., 3] taking q0 to q1 [..., 4] in dt: q1 = exp(w dt) q0."""
     d = quat_mul(q1, quat_conj(q0))
-    if d[3] < 0.0:
-        d = -d
-    s = float(np.linalg.norm(d[:3]))
-    if s < 1e-12:
-        return 2.0 * d[:3] / dt
-    return d[:3] / s * 2.0 * math.atan2(s, d[3]) / dt
+    d = np.where(d[..., 3:] < 0.0, -d, d)
+    s = np.linalg.norm(d[..., :3], axis=-1, keepdims=True)
+    scale = np.where(s < 1e-12, 2.0, 2.0 * np.arctan2(s, d[..., 3:]) / np.maximum(s, 1e-12))
+    return d[..., :3] * scale / dt
 
 
 def action_targets(action: list[float]) -> np.ndarray:
@@ -309,7 +309,7 @@ class Episode:
                                for w in range(worlds)])
         self.drv_qd = np.array([[qd_start[w * lay.joints_per_world + j] for j in lay.driver_joint]
                                 for w in range(worlds)])
-        self.driver_pos = [(x * MM, 0.0, z * MM) for x in FINGER_X for z in (MID_FRAME_Z, TIP_FRAME_Z)]
+        self.driver_pos = np.array([(x * MM, 0.0, z * MM) for x in FINGER_X for z in (MID_FRAME_Z, TIP_FRAME_Z)])
         self.rest = np.array([1.0, 0.0, 0.0, 0.0])  # Rx(pi) as (x, y, z, w)
         geom_to_shape = self.solver.mjc_geom_to_newton_shape.numpy()
         self.geom_role = np.where(geom_to_shape >= 0, self.roles[np.maximum(geom_to_shape, 0)], -1)
@@ -327,26 +327,28 @@ class Episode:
 
     # -- drive -------------------------------------------------------------------------------------------------------
 
-    def _frame_quats(self, command: np.ndarray) -> list[np.ndarray]:
+    @staticmethod
+    def _frame_quats(command: np.ndarray) -> np.ndarray:
+        """The imposed orientations [..., 4 (mid 0, tip 0, mid 1, tip 1), 4] of commands [..., 9]."""
         out = []
         for finger in range(2):
             c = 4 * finger
-            out.append(frame_quat(command[c + 2], command[c + 3]))
-            out.append(frame_quat(command[c + 0] + command[c + 2], command[c + 1] + command[c + 3]))
-        return out
+            out.append(frame_quat(command[..., c + 2], command[..., c + 3]))
+            out.append(frame_quat(command[..., c + 0] + command[..., c + 2], command[..., c + 1] + command[..., c + 3]))
+        return np.stack(out, axis=-2)
 
     def _drive(self, new: np.ndarray) -> None:
         """Writes each world's kinematic coordinates at the current command and the velocities to ``new``."""
         q = self.state0.joint_q.numpy()
         qd = self.state0.joint_qd.numpy()
-        for w in range(self.worlds):
-            old = self.command[w]
-            for f in range(2):
-                q[self.base_q[w, f]] = old[8] * MM
-                qd[self.base_qd[w, f]] = (new[w, 8] - old[8]) * MM / self.dt
-            for d, (q0, q1) in enumerate(zip(self._frame_quats(old), self._frame_quats(new[w]), strict=True)):
-                q[self.drv_q[w, d]:self.drv_q[w, d] + 7] = [*self.driver_pos[d], *q0]
-                qd[self.drv_qd[w, d]:self.drv_qd[w, d] + 6] = [0.0, 0.0, 0.0, *angular_velocity(q0, q1, self.dt)]
+        old = self.command
+        q[self.base_q] = old[:, 8:9] * MM
+        qd[self.base_qd] = (new[:, 8:9] - old[:, 8:9]) * MM / self.dt
+        q0, q1 = self._frame_quats(old), self._frame_quats(new)
+        q[self.drv_q[:, :, None] + np.arange(7)] = np.concatenate(
+            [np.broadcast_to(self.driver_pos, q0.shape[:-1] + (3,)), q0], axis=-1)
+        qd[self.drv_qd[:, :, None] + np.arange(6)] = np.concatenate(
+            [np.zeros(q0.shape[:-1] + (3,)), angular_velocity(q0, q1, self.dt)], axis=-1)
         self.state0.joint_q.assign(q)
         self.state0.joint_qd.assign(qd)
         self.command = new.copy()
@@ -426,11 +428,10 @@ class Episode:
         for k, v in depth.items():
             np.maximum(self.max_depth[k], v, out=self.max_depth[k])
         body_q = self.state0.body_q.numpy().reshape(self.worlds, self.layout.bodies_per_world, 7)
-        for w in range(self.worlds):
-            for d, want in enumerate(self._frame_quats(self.command[w])):
-                zone = body_q[w, self.layout.zone_body[d], 3:]
-                err = math.degrees(quat_angle(quat_mul(quat_conj(quat_mul(want, self.rest)), zone)))
-                self.max_frame_error[w] = max(self.max_frame_error[w], err)
+        zone = body_q[:, self.layout.zone_body, 3:]
+        error = quat_mul(quat_conj(quat_mul(self._frame_quats(self.command), self.rest)), zone)
+        angle = 2.0 * np.arctan2(np.linalg.norm(error[..., :3], axis=-1), np.abs(error[..., 3]))
+        np.maximum(self.max_frame_error, np.degrees(angle).max(axis=-1), out=self.max_frame_error)
         if self.cfg.engine == "c":
             self.solver_iterations.append(int(self.solver.mj_data.solver_niter[0]))
         else:
@@ -498,10 +499,79 @@ def run_vbd(setting: str, hold: int) -> dict:
             "seconds_per_action_per_world": wall / len(sequence)}
 
 
+def time_solver(ep: Episode, steps: int, capture: bool) -> float:
+    """Seconds per solver step of ``ep`` holding its command (no drive writes), eager or as one captured graph."""
+    def advance() -> None:
+        ep.solver.step(ep.state0, ep.state1, ep.control, None, ep.dt)
+        ep.state0, ep.state1 = ep.state1, ep.state0
+
+    if not capture:
+        advance()
+        wp.synchronize_device(ep.model.device)
+        start = time.perf_counter()
+        for _ in range(steps):
+            advance()
+        wp.synchronize_device(ep.model.device)
+        return (time.perf_counter() - start) / steps
+    with wp.ScopedCapture(device=ep.model.device) as capture_pair:
+        advance()
+        advance()  # an even count: the graph's last state is its first input again
+    graph = capture_pair.graph
+    wp.capture_launch(graph)
+    wp.synchronize_device(ep.model.device)
+    start = time.perf_counter()
+    for _ in range(steps // 2):
+        wp.capture_launch(graph)
+    wp.synchronize_device(ep.model.device)
+    return (time.perf_counter() - start) / (2 * (steps // 2))
+
+
+def run_speed(newton, cfg: Config) -> list[dict]:
+    """The speed rows of ``--speed``: solver seconds per step and env-steps/s against worlds, in a grasped state."""
+    rows = []
+    dt, tolerance, iterations = cfg.dt[0], cfg.tolerance[0], cfg.iterations[0]
+    steps_per_action = round(ACTION_SECONDS / dt)
+    for worlds in cfg.speed:
+        start = time.perf_counter()
+        ep = Episode(newton, RodManipulatorParams(), cfg, worlds, dt, tolerance, iterations)
+        build_s = time.perf_counter() - start
+        ep.settle()
+        ep.step_seconds = 0.0
+        for action in SQUEEZE_GRASP:
+            ep.play(np.tile(np.asarray(action, dtype=float), (worlds, 1)), measure_every=steps_per_action)
+        played = ep.step_seconds / (len(SQUEEZE_GRASP) * steps_per_action)
+        grasp = ep.contact_summary()[0]
+        row = {"worlds": worlds, "dt": dt, "tolerance": tolerance, "iterations": iterations, "device": cfg.device,
+               "build_seconds": round(build_s, 2), "seconds_per_step_with_host_drive": played,
+               "two_finger_grasps": int(np.sum(np.all(grasp > 0, axis=1))),
+               "finite": bool(np.all(np.isfinite(ep.bar_centre)))}
+        for capture in (False, True) if wp.get_device(cfg.device).is_cuda else (False,):
+            key = "graph" if capture else "eager"
+            try:
+                seconds = time_solver(ep, cfg.speed_steps, capture)
+            except Exception as error:  # noqa: BLE001 - a capture failure is a result of the study, reported as such
+                row[f"{key}_error"] = f"{type(error).__name__}: {error}"[:300]
+                continue
+            row[f"{key}_seconds_per_step"] = seconds
+            row[f"{key}_env_steps_per_s"] = worlds / (steps_per_action * seconds)
+        row["solver_iterations_max"] = int(ep.solver.mjw_data.solver_niter.numpy().max())
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
 def main(cfg: Config) -> None:
     import newton
 
     wp.set_device(cfg.device)
+    if cfg.speed:
+        if cfg.engine != "warp":
+            raise SystemExit("--speed measures MuJoCo Warp: pass --engine warp")
+        rows = run_speed(newton, cfg)
+        if cfg.output is not None:
+            cfg.output.write_text(json.dumps({"config": asdict(cfg) | {"output": str(cfg.output)}, "rows": rows},
+                                             indent=1))
+        return
     noise = np.random.default_rng(0).uniform(-cfg.jitter, cfg.jitter, (cfg.worlds, 8))
     noise[0] = 0.0
     jitters = list(noise)
