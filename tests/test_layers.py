@@ -62,7 +62,7 @@ def test_the_core_does_not_import_the_recipe_layer():
 ENV_FACES = """
 import importlib, sys
 for name in ("cart_stem_contact", "rod_manipulator"):
-    for module in ("env", "gym", "sim", "task", "render"):
+    for module in ("env", "gym", "sim", "mdp", "render"):
         importlib.import_module(f"cgraph_envs.{name}.{module}")
 from cgraph_envs import CartStemContactEnv
 CartStemContactEnv(2, seed=0).rollout(3)
@@ -71,7 +71,7 @@ print(sorted(name for name in sys.modules if name.split(".")[0] == "cgraph_trl")
 
 
 def test_the_simulators_and_their_torchrl_and_gymnasium_faces_load_nothing_of_the_kit():
-    """The environments' simulators, tasks, renderers and TorchRL / Gymnasium faces (a CartStemContact rollout
+    """The environments' simulators, MDP modules, renderers and TorchRL / Gymnasium faces (a CartStemContact rollout
     included) leave ``cgraph_trl`` unloaded: SB3 users take the environments alone. Only the modules that describe an
     environment to the kit (``graph_task.py``, the QP adapter, the scripted agents) import it."""
     result = subprocess.run([sys.executable, "-c", ENV_FACES], capture_output=True, text=True, timeout=300,

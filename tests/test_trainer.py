@@ -9,7 +9,7 @@ import signal
 import pytest
 import torch
 from cgraph_envs import CartStemContactEnv
-from cgraph_envs.cart_stem_contact.task import config_rule
+from cgraph_envs.cart_stem_contact.mdp import config_rule
 from torchrl.envs.utils import step_mdp
 
 from cgraph_trl.agents import SACSettings, make_sac_agent_kind

@@ -1,7 +1,7 @@
 """CartStemContact: a clamped elastic stem on a sliding cart, bent around diamond obstacles to reach a goal x.
 
-Modules: ``kernels`` (Warp kernels), ``sim`` (``CartStemContactSim``, Warp arrays only), ``task`` (reset
-distribution, observation, reward, rule label; pure torch), ``env`` (``CartStemContactEnv``, TorchRL), ``gym``
+Modules: ``kernels`` (Warp kernels), ``sim`` (``CartStemContactSim``, Warp arrays only), ``mdp`` (the MDP:
+reset distribution, observation, reward, rule label; pure torch), ``env`` (``CartStemContactEnv``, TorchRL), ``gym``
 (``CartStemContactGymEnv``, Gymnasium), ``render`` (RGB frames, GIF/MP4), ``graph_task`` (the task as the kit sees
 it) and ``study_methods`` (its studies' rows of ``recipes/compare.py``). Classes load on first use so that
 importing the package pulls in neither TorchRL nor Warp.

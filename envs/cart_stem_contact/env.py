@@ -2,8 +2,8 @@
 :class:`~cgraph_envs.torchrl_base.BatchedWarpEnv`).
 
 Commands reach the simulator through zero-copy :class:`~cgraph_envs.warp_torch.WarpTorchBridge` views, so a step
-moves no data between host and device. The task (reset distribution, action scaling, observation, reward,
-termination, the rule label) is :mod:`cgraph_envs.cart_stem_contact.task`; the episode bookkeeping is the goal, M and
+moves no data between host and device. The MDP (reset distribution, action scaling, observation, reward,
+termination, the rule label) is :mod:`cgraph_envs.cart_stem_contact.mdp`; the episode bookkeeping is the goal, M and
 the action counter.
 
 Example:
@@ -25,7 +25,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 
 from ..torchrl_base import BatchedWarpEnv
 from ..warp_torch import WarpTorchBridge, import_warp
-from . import task
+from . import mdp
 from .render import render_frame
 
 __all__ = ["CartStemContactEnv", "NONFINITE_POLICIES"]
@@ -75,7 +75,7 @@ class CartStemContactEnv(BatchedWarpEnv):
 
     EPISODE_KEYS = ("x_goal", "max_move", "steps", "lagged_goal_x")
     GOAL_KEY = "x_goal"
-    GOAL_RANGE = task.GOAL_RANGE
+    GOAL_RANGE = mdp.GOAL_RANGE
     GOAL_UNIT = "cm"
 
     def __init__(
@@ -83,7 +83,7 @@ class CartStemContactEnv(BatchedWarpEnv):
         num_envs: int = 1,
         *,
         device: str | torch.device = "cpu",
-        reset_mode: task.ResetMode = "fixed",
+        reset_mode: mdp.ResetMode = "fixed",
         max_episode_steps: int = 30,
         linearisation: bool = False,
         params: Any = None,
@@ -91,7 +91,7 @@ class CartStemContactEnv(BatchedWarpEnv):
         on_nonfinite: Literal["raise", "reset"] = "raise",
         blocks: int = 1,
     ) -> None:
-        self._check_choice("reset_mode", reset_mode, task.RESET_MODES)
+        self._check_choice("reset_mode", reset_mode, mdp.RESET_MODES)
         self._check_choice("on_nonfinite", on_nonfinite, NONFINITE_POLICIES)
         super().__init__(num_envs, device=device, max_episode_steps=max_episode_steps, blocks=blocks)
         device = self.device
@@ -106,7 +106,7 @@ class CartStemContactEnv(BatchedWarpEnv):
         self._warp = WarpTorchBridge(self.sim, device)
         self._x_goal = torch.zeros(num_envs, device=device)
         self._max_move = torch.ones(num_envs, device=device)
-        self._lagged_goal_x = torch.full((num_envs,), task.FIRST_LAGGED_GOAL_X, device=device)
+        self._lagged_goal_x = torch.full((num_envs,), mdp.FIRST_LAGGED_GOAL_X, device=device)
         self._make_specs()
         self._set_seed(seed)
         self.reset_tensors()
@@ -132,7 +132,7 @@ class CartStemContactEnv(BatchedWarpEnv):
     def _set_seed(self, seed: int | None) -> None:
         """Reseed the env's generator and restart the goal-lag chain, so a seed fixes the whole episode sequence."""
         super()._set_seed(seed)
-        self._lagged_goal_x.fill_(task.FIRST_LAGGED_GOAL_X)
+        self._lagged_goal_x.fill_(mdp.FIRST_LAGGED_GOAL_X)
 
     # -------------------------------------------------------------------------------------------- tensor interface
     def reset_tensors(
@@ -180,7 +180,7 @@ class CartStemContactEnv(BatchedWarpEnv):
             raise ValueError(f"'action' must have shape [{self.num_envs}, 1] (num_envs, cart target), got "
                              f"{list(action.shape)}")
         action = action.to(self.device, torch.float32)
-        command = task.action_to_command(action, self._max_move)
+        command = mdp.action_to_command(action, self._max_move)
         with self._warp.stream():
             self.sim.step(self._warp.to_warp(command, "base_x"))
         self._steps += 1
@@ -198,14 +198,14 @@ class CartStemContactEnv(BatchedWarpEnv):
     # ------------------------------------------------------------------------------------------------- internals
     def _reset_keywords(self, tensordict: TensorDictBase) -> dict[str, Any]:
         """The pinned scene entries of ``PIN_KEYS`` that a reset tensordict carries."""
-        return {"pins": {key: tensordict.get(key) for key in task.PIN_KEYS if key in tensordict.keys()} or None}
+        return {"pins": {key: tensordict.get(key) for key in mdp.PIN_KEYS if key in tensordict.keys()} or None}
 
     def _reset_masked(self, mask: torch.Tensor, pins: dict[str, torch.Tensor] | None) -> None:
         """Sample a scene for every env, apply it where ``mask`` is True; the other envs keep every bit."""
         goal = self._goal_with_pins((pins or {}).get("x_goal"))
         if goal is not None:
             pins = {**(pins or {}), "x_goal": goal}
-        sample = task.sample_reset(self._generator, self.num_envs, mode=self.reset_mode,
+        sample = mdp.sample_reset(self._generator, self.num_envs, mode=self.reset_mode,
                                    lagged_goal_x=self._lagged_goal_x, pins=pins, blocks=self.blocks)
         if pins:
             crossed = mask & ~(sample.x_left < sample.x_right)
@@ -234,20 +234,20 @@ class CartStemContactEnv(BatchedWarpEnv):
         nodes = self._warp.view("nodes").reshape(self.num_envs, -1, 2)
         obstacle_x = self._warp.view("obstacle_x").reshape(self.num_envs, 2)
         tip = nodes[:, -1].clone()
-        observation = task.make_observation(self._warp.view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
+        observation = mdp.make_observation(self._warp.view("base_x").reshape(-1), tip[:, 0], obstacle_x, self._x_goal)
         out = {
             "observation": observation,
             "contact": self._warp.view("contact").reshape(-1).to(torch.int64),
-            "config_rule": task.config_rule(observation, half_diagonal=self.sim.params.obstacle_half_diagonal),
+            "config_rule": mdp.config_rule(observation, half_diagonal=self.sim.params.obstacle_half_diagonal),
             "tip": tip,
-            "success": task.compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
+            "success": mdp.compute_success(tip[:, 0], self._x_goal).unsqueeze(-1),
             "max_move": self._max_move.unsqueeze(-1).clone(),
         }
         nonfinite = nonfinite.unsqueeze(-1)
         if after_step:
             out["terminated"] = out["success"] & ~nonfinite
             out["truncated"] = (self._steps >= self.max_episode_steps).unsqueeze(-1) | nonfinite
-            out["reward"] = task.compute_reward(tip[:, 0], self._x_goal, self._max_move).unsqueeze(-1)
+            out["reward"] = mdp.compute_reward(tip[:, 0], self._x_goal, self._max_move).unsqueeze(-1)
         else:
             out["terminated"] = out["truncated"] = torch.zeros_like(nonfinite)
         out["done"] = out["terminated"] | out["truncated"]
@@ -278,6 +278,6 @@ class CartStemContactEnv(BatchedWarpEnv):
         contacts = None
         if contact in (0, 2):
             side = 1.0 if contact == 0 else -1.0
-            contacts = np.array([[obstacle_x[contact // 2] + side * task.OBSTACLE_HALF_DIAGONAL, task.OBSTACLE_Z]])
+            contacts = np.array([[obstacle_x[contact // 2] + side * mdp.OBSTACLE_HALF_DIAGONAL, mdp.OBSTACLE_Z]])
         return render_frame(nodes, obstacle_x, float(self._x_goal[env_index]), contacts=contacts, width=width,
                             height=height)

@@ -22,8 +22,8 @@ from cgraph_trl.modules.evaluator import EvaluatorRule
 from cgraph_trl.modules.selector import LabelSelector, RuleSelector
 from cgraph_trl.task import AgentOffer, GraphTask, HeldSignExploration, RecipeDefaults
 
+from .mdp import OBSTACLE_HALF_DIAGONAL, config_rule
 from .study_methods import STUDY_METHODS
-from .task import OBSTACLE_HALF_DIAGONAL, config_rule
 
 __all__ = ["METRIC_NAMES", "CartStemContactOptions", "ContactForGoal", "episode_metrics", "make_task"]
 

@@ -22,7 +22,7 @@ import torch
 
 from ..gym_face import GymFace
 from .env import CartStemContactEnv
-from .task import PIN_KEYS, ResetMode
+from .mdp import PIN_KEYS, ResetMode
 
 __all__ = ["CartStemContactGymEnv"]
 

@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .task import OBSTACLE_HALF_DIAGONAL, OBSTACLE_Z
+from .mdp import OBSTACLE_HALF_DIAGONAL, OBSTACLE_Z
 
 __all__ = ["DEFAULT_VIEW", "render_frame"]
 

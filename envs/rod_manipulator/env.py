@@ -2,7 +2,7 @@
 
 The simulator state stays in Warp arrays on the env's device; this class reads them and writes the action targets
 through zero-copy :class:`~cgraph_envs.warp_torch.WarpTorchBridge` views, so a step moves no data between host and
-device. The task (action mapping, reward, success, goal sampling) is :mod:`cgraph_envs.rod_manipulator.task`; the
+device. The MDP (action mapping, reward, success, goal sampling) is :mod:`cgraph_envs.rod_manipulator.mdp`; the
 episode bookkeeping (goal, action counter) is held here as ``[num_envs]`` tensors and updated with masks, never with
 Python loops over environments.
 
@@ -25,7 +25,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 
 from ..torchrl_base import BatchedWarpEnv
 from ..warp_torch import WarpTorchBridge, import_warp, warp_stream
-from .task import (
+from .mdp import (
     ACTION_DIM,
     GOAL_RANGE,
     OBSERVATION_DIM,
@@ -82,7 +82,7 @@ class RodManipulatorEnv(BatchedWarpEnv):
             ``RuntimeError`` naming the environments (reset them to go on).
         capture: Replay each action's substeps as a CUDA graph (``None``: on CUDA devices; never on the CPU).
         distance_term: Whether the reward has the reference's distance term reward_dist / 4 (``False``: the reward
-            is 3 reward_ang alone; :func:`~cgraph_envs.rod_manipulator.task.compute_reward`).
+            is 3 reward_ang alone; :func:`~cgraph_envs.rod_manipulator.mdp.compute_reward`).
         clip_angle_reward: Whether reward_ang is clipped at -1, the untouched bar's value (not the reference's).
         start: "rest" (default, the paper's task): every episode starts from the settled rest state; "grasped": from
             the state the checks' squeeze grasp (``experts.SQUEEZE_GRASP``, 8 actions played once at construction)

@@ -21,9 +21,9 @@ from cgraph_trl.modules.selector import LabelSelector
 from cgraph_trl.task import AgentOffer, GraphTask, RecipeDefaults, UniformExploration
 
 from .experts import EXPERT_HOLD, direction, expert_table
+from .mdp import OBSERVATION_DIM, SUCCESS_TOLERANCE, fingers_lifted
 from .scripted import ReconfigureOnce, make_demonstrator, make_turn_agent
 from .study_methods import STUDY_METHODS
-from .task import OBSERVATION_DIM, SUCCESS_TOLERANCE, fingers_lifted
 
 __all__ = ["METRIC_NAMES", "SINGLE_GRASP_ROTATION", "RodManipulatorOptions", "episode_metrics", "make_task",
            "turning_phases"]

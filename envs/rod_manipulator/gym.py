@@ -22,7 +22,7 @@ import torch
 
 from ..gym_face import GymFace
 from .env import RodManipulatorEnv
-from .task import ACTION_DIM, OBSERVATION_DIM
+from .mdp import ACTION_DIM, OBSERVATION_DIM
 
 __all__ = ["RodManipulatorGymEnv"]
 

@@ -34,7 +34,7 @@ from tensordict.nn import TensorDictModuleBase
 from cgraph_trl.modules.evaluator import EvaluatorRule
 
 from .experts import CENTRED_PITCH, EXPERT_HOLD, SQUEEZE_GRASP, direction, expert_table, squeeze_action
-from .task import OBSERVATION_DIM, XY_SCALE, fingers_lifted
+from .mdp import OBSERVATION_DIM, XY_SCALE, fingers_lifted
 
 __all__ = ["BASE", "GOAL_LEAD", "LEAN", "LIFT", "TIP_MAP", "GraspAndTurn", "ReconfigureOnce", "ScriptedTurn",
            "fit_tip_map", "held_faces", "make_demonstrator", "make_turn_agent", "turn_action", "turn_toward_goal"]
@@ -148,7 +148,7 @@ class ScriptedTurn(TensorDictModuleBase):
 
     Where the fingers stand beside the bar it turns it toward the goal and settles there (past the goal the fingers
     come back to it: an agent that cannot tell how many actions are left must not overshoot small goals). Where both
-    are lifted clear of it (:func:`task.fingers_lifted`: at rest, after a lift) it holds the rest pose, straight
+    are lifted clear of it (:func:`mdp.fingers_lifted`: at rest, after a lift) it holds the rest pose, straight
     fingers at the top: the turn's lowered fingers would land on the bar's top face and press it into the floor. So
     staying in node 0 waits, and the Evaluator must choose the approach option to make contact, and the
     reconfiguration option in a turned grasp, which is what the graph agent then learns.

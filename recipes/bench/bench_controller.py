@@ -17,7 +17,7 @@ import time
 import torch
 import tyro
 from cgraph_envs import CartStemContactEnv
-from cgraph_envs.cart_stem_contact.task import config_rule
+from cgraph_envs.cart_stem_contact.mdp import config_rule
 from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type

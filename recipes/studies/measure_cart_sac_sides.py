@@ -29,7 +29,7 @@ wp.config.quiet = True
 
 import cgraph_envs  # noqa: E402
 from cgraph_envs import CartStemContactEnv  # noqa: E402  (after Warp is made quiet)
-from cgraph_envs.cart_stem_contact.task import config_rule  # noqa: E402
+from cgraph_envs.cart_stem_contact.mdp import config_rule  # noqa: E402
 from torchrl.envs import Compose, InitTracker, TransformedEnv  # noqa: E402
 
 from cgraph_trl.agents import make_sac_agent_kind  # noqa: E402

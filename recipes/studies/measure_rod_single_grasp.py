@@ -76,6 +76,7 @@ from cgraph_envs.rod_manipulator.experts import (  # noqa: E402
     squeeze_action,
 )
 from cgraph_envs.rod_manipulator.graph_task import make_evaluator_rule  # noqa: E402
+from cgraph_envs.rod_manipulator.mdp import XY_SCALE  # noqa: E402
 from cgraph_envs.rod_manipulator.scripted import (  # noqa: E402
     BASE,
     LIFT,
@@ -84,7 +85,6 @@ from cgraph_envs.rod_manipulator.scripted import (  # noqa: E402
     turn_action,
 )
 from cgraph_envs.rod_manipulator.sim import MM, RodManipulatorParams  # noqa: E402
-from cgraph_envs.rod_manipulator.task import XY_SCALE  # noqa: E402
 
 from cgraph_trl.evaluation import rollout  # noqa: E402
 from cgraph_trl.experiments.config import EnvConfig  # noqa: E402

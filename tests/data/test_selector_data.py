@@ -6,7 +6,7 @@ import pytest
 import torch
 from cgraph_envs import CartStemContactEnv
 from cgraph_envs.cart_stem_contact.graph_task import REFERENCE_HOLD_STEPS
-from cgraph_envs.cart_stem_contact.task import config_rule
+from cgraph_envs.cart_stem_contact.mdp import config_rule
 
 from cgraph_trl.data.selector_data import collect_labelled_states, load_selector, save_selector
 from cgraph_trl.graph import ConfigurationGraph

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 from cgraph_envs import CartStemContactEnv
+from cgraph_envs.cart_stem_contact.mdp import compute_reward, config_rule
 from cgraph_envs.cart_stem_contact.render import render_frame
-from cgraph_envs.cart_stem_contact.task import compute_reward, config_rule
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from cgraph_envs.cart_stem_contact.task import (
+from cgraph_envs.cart_stem_contact.mdp import (
     FIRST_LAGGED_GOAL_X,
     OBSTACLE_HALF_DIAGONAL,
     SUCCESS_DISTANCE,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 from cgraph_envs import CartStemContactEnv, RodManipulatorEnv
-from cgraph_envs.cart_stem_contact import task as cart_task
+from cgraph_envs.cart_stem_contact import mdp as cart_mdp
 from cgraph_envs.rod_manipulator.env import PIN_GOAL_KEY
 
 NAN = float("nan")
@@ -42,7 +42,7 @@ def test_cart_a_goal_the_reset_pins_comes_before_the_pinned_one():
 
 def test_cart_goals_outside_the_drawn_range_are_refused_by_name():
     env = CartStemContactEnv(2, seed=0)
-    assert CartStemContactEnv.GOAL_RANGE == cart_task.GOAL_RANGE == (-6.0, 6.0)
+    assert CartStemContactEnv.GOAL_RANGE == cart_mdp.GOAL_RANGE == (-6.0, 6.0)
     with pytest.raises(ValueError, match=r"goals \[7.0\] lie outside \[-6, 6\] cm"):
         env.pin_goals([7.0, 0.0])
     with pytest.raises(ValueError, match="expected 1 or num_envs=2"):
@@ -53,9 +53,9 @@ def test_cart_goals_outside_the_drawn_range_are_refused_by_name():
 
 def test_the_drawn_goals_lie_in_the_stated_range():
     """GOAL_RANGE is the span of sample_reset's goals (10,000 draws)."""
-    sample = cart_task.sample_reset(torch.Generator().manual_seed(0), 10_000, mode="fixed",
+    sample = cart_mdp.sample_reset(torch.Generator().manual_seed(0), 10_000, mode="fixed",
                                     lagged_goal_x=torch.zeros(10_000))
-    low, high = cart_task.GOAL_RANGE
+    low, high = cart_mdp.GOAL_RANGE
     assert low <= float(sample.x_goal.min()) < low + 0.1 and high - 0.1 < float(sample.x_goal.max()) <= high
 
 

@@ -19,8 +19,8 @@ from cgraph_envs.rod_manipulator.graph_task import (
     make_task,
     turning_phases,
 )
+from cgraph_envs.rod_manipulator.mdp import XY_SCALE
 from cgraph_envs.rod_manipulator.scripted import TIP_MAP, ReconfigureOnce, turn_action
-from cgraph_envs.rod_manipulator.task import XY_SCALE
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp

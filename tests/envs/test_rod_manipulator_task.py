@@ -11,7 +11,7 @@ import torch
 import warp as wp
 from cgraph_envs.rod_manipulator import kernels
 from cgraph_envs.rod_manipulator.experts import direction, expert_table
-from cgraph_envs.rod_manipulator.task import (
+from cgraph_envs.rod_manipulator.mdp import (
     action_to_target,
     check_action,
     compute_reward,

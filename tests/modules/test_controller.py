@@ -313,7 +313,7 @@ def test_rejects_bad_configuration_and_bad_selector_output():
 def test_collector_carries_the_option_state_with_a_real_env():
     """With the primer, a torchrl Collector on CartStemContactEnv carries ("next", "option") to the next step."""
     from cgraph_envs import CartStemContactEnv
-    from cgraph_envs.cart_stem_contact.task import config_rule
+    from cgraph_envs.cart_stem_contact.mdp import config_rule
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
     from cgraph_trl.modules.selector import RuleSelector

@@ -6,7 +6,7 @@ import time
 
 import pytest
 import torch
-from cgraph_envs.cart_stem_contact.task import config_rule
+from cgraph_envs.cart_stem_contact.mdp import config_rule
 from torch.nn import functional as F
 
 from cgraph_trl.graph import ConfigurationGraph

@@ -1,4 +1,4 @@
-"""CartStemContact task logic shared by the TorchRL and Gymnasium faces: pure torch, batched over environments.
+"""CartStemContact MDP logic shared by the TorchRL and Gymnasium faces: pure torch, batched over environments.
 
 The simulator knows only the beam and the obstacles. Everything that makes it a task lives here: the SofaGym reset
 distribution (with the project's "fixed" default and the faithful "sofagym2022" mode), the action scaling by

@@ -1,4 +1,4 @@
-"""RodManipulator task logic shared by the TorchRL and Gymnasium faces: pure torch, batched over environments.
+"""RodManipulator MDP logic shared by the TorchRL and Gymnasium faces: pure torch, batched over environments.
 
 The simulator knows the fingers, the bar and their contacts, and measures the markers, the cumulative bar angle and
 the contact-configuration node in Warp kernels. What makes it a task lives here (``docs/envs/rod_manipulator.md``):
