@@ -47,7 +47,7 @@ class AgentKind:
 
     Attributes:
         name: "internal", "evaluator" or "external": the router output that fills the buffers, and the TensorBoard
-            group ``loss/<name>/node_<k>/...``.
+            group ``train/loss/<name>/node_<k>/...``.
         buffers: The per-node replay buffers (``extend(td)`` routed by ``"node"``; ``sample() -> (batch [K, B],
             ready [K])``).
         updater: The stacked SAC updater (``update(batch, ready)`` -> per-agent metrics [K]; ``loss`` owns the
@@ -63,8 +63,8 @@ class AgentKind:
             raise ValueError(f"AgentKind.name must be one of {AGENT_KIND_NAMES}, got {self.name!r}")
 
     def buffer_scalars(self) -> dict[str, int]:
-        """What the kind logs of its buffers: ``buffer/<name>/node_<k>/size``, the transitions stored per node."""
-        return {f"buffer/{self.name}/node_{node}/size": size
+        """What the kind logs of its buffers: ``train/buffer/<name>/node_<k>/size``, the transitions stored per node."""
+        return {f"train/buffer/{self.name}/node_{node}/size": size
                 for node, size in enumerate(self.buffers.lengths().tolist())}
 
 

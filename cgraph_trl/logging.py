@@ -3,13 +3,14 @@
 :class:`TrainingLogger` wraps ``torch.utils.tensorboard.SummaryWriter`` and keeps every scalar it writes in memory
 (``history``), so that the learning-curve PNG, the summary JSON and the checkpoint/resume tests read the same numbers
 TensorBoard shows. The x-axis of every scalar is the number of training env steps. :func:`controller_scalars` turns
-the controller's counters into tags (node occupancy, ``evaluator/choice_<i>_to_<j>``, options); the pictures are in
-:mod:`cgraph_trl.views`.
+the controller's counters into tags (node occupancy, ``node/<i>/evaluator_to_<j>``, options); the pictures are in
+:mod:`cgraph_trl.views`. The tags' first components are :data:`TAG_GROUPS`.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,14 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["TrainingLogger", "controller_scalars", "rolling_mean"]
+__all__ = ["TAG_GROUPS", "TrainingLogger", "controller_scalars", "rolling_mean"]
+
+TAG_GROUPS = ("eval", "node", "option", "qp", "selector", "time", "train")
+"""The first components of the kit's tags, in the order TensorBoard's default pages (Time Series, Scalars) show them
+(alphabetical): ``eval/`` (the evaluations: success, per goal class, returns, the task's quantities), ``node/``
+(occupancy and Evaluator choices per node), ``option/``, then the diagnostics: ``qp/`` (QP fallbacks), ``selector/``
+(agreement with the labels), ``time/`` (wall seconds) and ``train/`` (training episodes, ``train/loss/...``,
+``train/buffer/...``)."""
 
 
 def rolling_mean(values: Sequence[float], window: int) -> list[float]:
@@ -71,36 +79,56 @@ class TrainingLogger:
         for tag, value in values.items():
             self.scalar(tag, value, step)
 
-    def layout(self, *, node_names: Sequence[str], goal_classes: Sequence[str] = (),
-               metrics: Sequence[str] = ()) -> None:
-        """Writes TensorBoard's custom-scalars layout, so that its first screen shows what a user looks at first:
-        success (overall, rolling, by goal class), node occupancy and Evaluator choices, options, then the task's
-        quantities and the losses (the CUSTOM SCALARS tab; every tag stays in SCALARS too).
+    def layout(self, *, node_names: Sequence[str], goal_classes: Sequence[str] = (), metrics: Sequence[str] = (),
+               neighbours: Sequence[Sequence[int]] | None = None, runs: int = 1,
+               label_keys: Sequence[str] = ()) -> None:
+        """Writes TensorBoard's custom-scalars layout (the CUSTOM SCALARS tab; every tag stays on the default pages
+        too): success (overall, rolling, per goal class), node occupancy and Evaluator choices, options, the task's
+        quantities, then the Selector's agreement and the speed. Each chart draws one tag, so that the series of one
+        run are told apart by their titles (a chart's colour stands for the run). Tags: :data:`TAG_GROUPS`.
 
         Keyword Args:
-            node_names: The graph's node names (the ``node/<name>/...`` and ``evaluator/choice_...`` tags).
+            node_names: The graph's node names (the ``node/<name>/...`` and ``option/from_<name>/...`` tags).
             goal_classes: The task's goal classes (``eval/success_by_goal/<class>``).
             metrics: The task's evaluation quantities (``eval/<name>``).
+            neighbours: Per node, the nodes its Evaluator can choose (``node/<i>/evaluator_to_<j>``; itself, "stay",
+                always); None: every node. A node with a neighbour besides itself starts options.
+            runs: Stacked runs (``--stack``): more than one charts each run's ``eval/group_<g>/...`` (after the
+                mean success and return).
+            label_keys: The Selector's agreement tags (``selector/<name>``, the trainer's ``label_keys``).
         """
-        success = ["eval/success_rate", "eval/rolling_success_rate", *(f"eval/success_by_goal/{name}"
-                                                                         for name in goal_classes)]
-        layout = {
-            "1 success": {"success rate (overall, rolling 8, by goal class)": ["Multiline", success],
-                          "return": ["Multiline", ["eval/mean_return", "eval/rolling_mean_return"]]},
-            "2 nodes and Evaluator": {
-                "node occupancy": ["Multiline", [f"node/{name}/occupancy" for name in node_names]],
-                **{f"Evaluator choices in {name}": ["Multiline", [f"evaluator/choice_{name}_to_.*"]]
-                   for name in node_names}},
-            "3 options": {"options started per start node": ["Multiline", ["option/from_.*/started"]],
-                          "option success per start node": ["Multiline", ["option/from_.*/success_rate",
-                                                                          "option/success_rate"]],
-                          "option length": ["Multiline", ["option/length"]]},
-        }
+        names = list(node_names)
+        if neighbours is None:
+            neighbours = [range(len(names))] * len(names)
+        choices = [[i, *(int(j) for j in row if int(j) != i)] for i, row in enumerate(neighbours)]
+        success = _charts(("success rate", "eval/success_rate"), ("mean return", "eval/mean_return"))
+        if runs == 1:
+            success.update(_charts(("rolling success rate", "eval/rolling_success_rate"),
+                                   ("rolling mean return", "eval/rolling_mean_return"),
+                                   *((f"success, goals {name}", f"eval/success_by_goal/{name}")
+                                     for name in goal_classes)))
+        for g in range(runs) if runs > 1 else ():
+            prefix = f"eval/group_{g}"
+            success.update(_charts((f"run {g}: success rate", f"{prefix}/success_rate"),
+                                   (f"run {g}: rolling success rate", f"{prefix}/rolling_success_rate"),
+                                   *((f"run {g}: success, goals {name}", f"{prefix}/success_by_goal/{name}")
+                                     for name in goal_classes),
+                                   (f"run {g}: mean return", f"{prefix}/mean_return")))
+        nodes = _charts(*((f"occupancy of {name}", f"node/{name}/occupancy") for name in names),
+                        *((f"Evaluator in {names[i]}: to {names[j]}", f"node/{names[i]}/evaluator_to_{names[j]}")
+                          for i, row in enumerate(choices) for j in row))
+        starts = [names[i] for i, row in enumerate(choices) if len(row) > 1]
+        options = _charts(("option success (all start nodes)", "option/success_rate"),
+                          ("option length", "option/length"),
+                          *((f"options started from {name}", f"option/from_{name}/started") for name in starts),
+                          *((f"option success from {name}", f"option/from_{name}/success_rate") for name in starts))
+        layout = {"1 success": success, "2 nodes and Evaluator": nodes, "3 options": options}
         if metrics:
-            layout["4 task"] = {name: ["Multiline", [f"eval/{name}"]] for name in metrics}
-        layout["5 training"] = {"critic losses": ["Multiline", ["loss/.*/loss_qvalue"]],
-                                "selector agreement": ["Multiline", ["selector/.*"]],
-                                "env steps per second": ["Multiline", ["time/env_steps_per_s"]]}
+            prefixes = [("", "eval")] if runs == 1 else [(f"run {g}: ", f"eval/group_{g}") for g in range(runs)]
+            layout["4 task"] = _charts(*((f"{title}{name}", f"{prefix}/{name}") for title, prefix in prefixes
+                                         for name in metrics))
+        layout["5 training"] = _charts(*((f"Selector agreement: {name}", f"selector/{name}") for name in label_keys),
+                                       ("env steps per second", "time/env_steps_per_s"))
         self.writer.add_custom_scalars(layout)
 
     def text(self, tag: str, text: str, step: int = 0) -> None:
@@ -133,10 +161,16 @@ class TrainingLogger:
         self.history = {tag: [(int(s), float(v)) for s, v in points] for tag, points in state["history"].items()}
 
 
+def _charts(*charts: tuple[str, str]) -> dict[str, list]:
+    """Custom-scalar charts of one tag each (``(title, tag)``); the tag is matched exactly (TensorBoard reads a
+    chart's tag as a regular expression matched at the tag's start)."""
+    return {title: ["Multiline", [re.escape(tag) + "$"]] for title, tag in charts}
+
+
 def controller_scalars(counters: Mapping[str, torch.Tensor], *, names: Sequence[str] | None = None) -> dict[str, float]:
     """TensorBoard scalars of the controller's counters (:meth:`HierarchicalController.counters`).
 
-    Returns ``node/<k>/occupancy`` (fraction of steps the Selector put in node k), ``evaluator/choice_<i>_to_<j>``
+    Returns ``node/<k>/occupancy`` (fraction of steps the Selector put in node k), ``node/<i>/evaluator_to_<j>``
     (fraction of node i's Evaluator queries choosing node j; j = i is "stay"), ``option/started``,
     ``option/length`` (mean actions per ended option), ``option/success_rate`` (ended in the goal node, among
     options that ended by a node change, a fixed length or an episode end) and, per start node i (whose external
@@ -158,7 +192,7 @@ def controller_scalars(counters: Mapping[str, torch.Tensor], *, names: Sequence[
             continue
         for j in range(num_nodes):
             if choices[i, j] > 0 or i == j:
-                out[f"evaluator/choice_{names[i]}_to_{names[j]}"] = float(choices[i, j] / queries)
+                out[f"node/{names[i]}/evaluator_to_{names[j]}"] = float(choices[i, j] / queries)
     out["option/started"] = float(counters["options_started"].sum())
     for i in range(num_nodes):
         started, ended = float(counters["options_started"][i].sum()), float(counters["options_ended_from"][i])

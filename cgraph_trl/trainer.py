@@ -357,19 +357,19 @@ class GraphTrainer:
             means = dict(zip(metric_names[name], (total / rounds for total in totals), strict=True))
             for node in ready_masks[name].nonzero().flatten().tolist():
                 for metric, value in means.items():
-                    scalars[f"loss/{name}/node_{node}/{metric}"] = value[node]
+                    scalars[f"train/loss/{name}/node_{node}/{metric}"] = value[node]
         self._log(scalars)
 
     def _clone_warmup(self) -> None:
         """``cloning_steps`` of behaviour cloning of the internal actors on what the warm-up stored (logged as
-        ``loss/internal/node_<k>/cloning_first`` and ``cloning_last``)."""
+        ``train/loss/internal/node_<k>/cloning_first`` and ``cloning_last``)."""
         scalars = {}
         for kind in self.agents:
             if kind.name == "internal" and len(kind.buffers):
                 first, last = clone_behaviour(kind, self.config.cloning_steps, lr=kind.updater.actor_optimizer.lr)
                 for node in kind.buffers.ready().nonzero().flatten().tolist():
-                    scalars[f"loss/internal/node_{node}/cloning_first"] = first[node]
-                    scalars[f"loss/internal/node_{node}/cloning_last"] = last[node]
+                    scalars[f"train/loss/internal/node_{node}/cloning_first"] = first[node]
+                    scalars[f"train/loss/internal/node_{node}/cloning_last"] = last[node]
         self.cloned = True
         self._log(scalars)
 

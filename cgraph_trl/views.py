@@ -1,7 +1,7 @@
 """The interpretability views of a configuration-graph run, and episode animations.
 
 Which node the state is in along an evaluation episode (options shaded), which moves the Evaluator chooses (a heat
-map of ``evaluator/choice_<i>_to_<j>``), and an episode's rendered frames as a GIF or MP4 (the frames come from the
+map of ``node/<i>/evaluator_to_<j>``), and an episode's rendered frames as a GIF or MP4 (the frames come from the
 environment's own ``render``).
 """
 

@@ -17,7 +17,7 @@ from cgraph_trl.data.router import TransitionRouter
 from cgraph_trl.errors import CheckpointError, TrainingStopped
 from cgraph_trl.evaluation import steps_to_solve
 from cgraph_trl.graph import ConfigurationGraph
-from cgraph_trl.logging import TrainingLogger
+from cgraph_trl.logging import TAG_GROUPS, TrainingLogger
 from cgraph_trl.modules.controller import HierarchicalController
 from cgraph_trl.modules.qp import QPInternalAgent
 from cgraph_trl.modules.selector import BlockSelector, RuleSelector
@@ -79,7 +79,8 @@ def test_schedule_warmup_updates_and_evaluation(tmp_path):
     assert summary["eval_steps"] == [40, 80] and summary["frames"] == 80
     assert all(-30.0 <= value <= 0.0 for value in summary["eval_mean_return"])
     assert (tmp_path / "checkpoint.pt").exists()
-    assert any(tag.startswith("loss/internal/node_") for tag in history)
+    assert any(tag.startswith("train/loss/internal/node_") for tag in history)
+    assert {tag.split("/")[0] for tag in history} <= set(TAG_GROUPS)  # TensorBoard's order: success first
 
 
 def test_a_warmup_where_the_agents_act_stores_the_evaluators_transitions(tmp_path):
@@ -101,7 +102,7 @@ def test_the_logged_scalars_are_what_each_agent_says_it_logs(tmp_path):
     plain.train()
     assert not any(tag.startswith("qp/") for tag in plain.logger.history)
     internal = next(kind for kind in plain.agents if kind.name == "internal")
-    assert plain.logger.history["buffer/internal/node_1/size"][-1][1] == float(internal.buffers.lengths()[1])
+    assert plain.logger.history["train/buffer/internal/node_1/size"][-1][1] == float(internal.buffers.lengths()[1])
 
     trainer = _graph_trainer(tmp_path / "qp", seed=0, config=config)
     solvers = [QPInternalAgent(), QPInternalAgent()]

@@ -38,8 +38,8 @@ def test_the_tutorial_recipe_trains_and_logs_to_tensorboard(tmp_path, monkeypatc
     assert (run_dir / "checkpoint.pt").is_file()
     history = namespace["logger"].history
     assert sum(value for _, value in history["train/update_rounds"]) == FRAMES // 6  # 1/6 per env step
-    assert any(tag.startswith("loss/evaluator/") for tag in history)
-    assert any(tag.startswith("loss/external/") for tag in history)
+    assert any(tag.startswith("train/loss/evaluator/") for tag in history)
+    assert any(tag.startswith("train/loss/external/") for tag in history)
     events = sorted(run_dir.glob("events.out.tfevents.*"))
     assert events, f"no TensorBoard event file in {run_dir}"
     accumulator = EventAccumulator(str(events[0]), size_guidance={"scalars": 0})

@@ -114,8 +114,10 @@ def make_trainer(task: GraphTask, env: EnvBase, eval_env: EnvBase, controller, r
     logger = TrainingLogger(run_dir, purge_step=state["frames"] + 1 if state else None) if log else None
     if state is None and logger is not None:
         logger.text("config", config_markdown(dataclasses.asdict(config)))
+        neighbours = [index[mask].tolist() for index, mask in zip(controller.neighbour_index.cpu(),
+                                                                   controller.neighbour_mask.cpu(), strict=True)]
         logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
-                      metrics=task.metric_names)
+                      metrics=task.metric_names, neighbours=neighbours, runs=groups, label_keys=tuple(label_keys or ()))
         for tag, value in (scalars or {}).items():
             logger.scalar(tag, value, 0)
     trainer = GraphTrainer(env, eval_env, controller, router, list(kinds), config=schedule, logger=logger,

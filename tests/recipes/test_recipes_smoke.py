@@ -140,7 +140,7 @@ def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
     rounds = {event.step: event.value for event in events.Scalars("train/update_rounds")}
     assert all(value == 0 for step, value in rounds.items() if step < 500), rounds
     assert sum(rounds.values()) == 5 * (600 - 500 + 20), rounds
-    losses = [tag for tag in events.Tags()["scalars"] if tag.startswith("loss/internal/")]
+    losses = [tag for tag in events.Tags()["scalars"] if tag.startswith("train/loss/internal/")]
     assert losses and min(event.step for event in events.Scalars(losses[0])) >= 500, losses
 
 
@@ -314,7 +314,7 @@ def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demons
     assert int(grasping[:60].sum()) >= 4 and not grasping[60:].any()  # its first action, twice in each env
     assert float(tot_ang[:60].max()) > 90.0  # the scripted turn turned the bar
     events = _events(run_dir)
-    (first,), (last,) = (events.Scalars(f"loss/internal/node_0/cloning_{end}") for end in ("first", "last"))
+    (first,), (last,) = (events.Scalars(f"train/loss/internal/node_0/cloning_{end}") for end in ("first", "last"))
     assert first.step == last.step == 60 and last.value < 0.5 * first.value, (first, last)
 
 
