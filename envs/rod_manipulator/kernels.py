@@ -5,11 +5,11 @@ do what the environment adds around it (see ``docs/envs/rod_manipulator.md``):
 
 - :func:`begin_action` and :func:`drive_fingers`: the reference's linear command ramp and the kinematic drivers (base
   height, imposed mid and tip frame orientations), plus the external body forces (finger-weight compensation, test
-  loads), every substep;
+  loads), every substep; :func:`drive_joints` does the same for the MuJoCo engine, through joint coordinates;
 - :func:`measure_markers`: the effector, sensor and bar marker points in millimetres, the sensor-to-bar distances of
   the reward and the orientation error of the imposed frames;
-- :func:`accumulate_finger_contacts` and :func:`label_contact_configuration`: the contact-configuration node from the
-  simulated finger-bar contacts;
+- :func:`accumulate_finger_contacts` (Newton's contacts) or :func:`accumulate_solver_contacts` (MuJoCo's) and
+  :func:`label_contact_configuration`: the contact-configuration node from the simulated finger-bar contacts;
 - :func:`accumulate_bar_angle`: the cumulative in-plane bar rotation (the observation's tot_ang);
 - :func:`check_divergence`, :func:`write_observation` and :func:`copy_world_blocks` (snapshots and partial resets).
 
@@ -36,6 +36,8 @@ __all__ = [
     "check_divergence",
     "copy_world_blocks",
     "drive_fingers",
+    "drive_joints",
+    "accumulate_solver_contacts",
     "label_contact_configuration",
     "mask_to_bool",
     "measure_markers",
@@ -146,6 +148,96 @@ def drive_fingers(
         lift = weight_compensation[local] * body_mass[body] * gravity
         body_f[body] = wp.spatial_vector(wp.vec3(0.0, 0.0, lift), wp.vec3(0.0))
     body_f[first + bar_body] = wp.spatial_vector(bar_force[world], wp.vec3(0.0))
+
+
+Command = wp.types.vector(length=9, dtype=wp.float32)
+"""One world's nine command channels, as a value."""
+
+
+@wp.func
+def commanded_frame(command: Command, frame: int):
+    """The imposed orientation of frame ``frame`` (0 mid 0, 1 tip 0, 2 mid 1, 3 tip 1) under ``command``: the tip's
+    angles are added to the mid's (the reference's additive Euler angles)."""
+    c = 4 * (frame // 2)
+    roll = command[c + 2]
+    pitch = command[c + 3]
+    if frame % 2 == 1:
+        roll = roll + command[c + 0]
+        pitch = pitch + command[c + 1]
+    return frame_rotation(roll, pitch)
+
+
+@wp.func
+def rotation_rate(q0: wp.quat, q1: wp.quat, dt: float):
+    """The constant world angular velocity [rad/s] that turns q0 into q1 in dt (q1 = exp(w dt) q0)."""
+    d = q1 * wp.quat_inverse(q0)
+    if d[3] < 0.0:
+        d = wp.quat(-d[0], -d[1], -d[2], -d[3])
+    v = wp.vec3(d[0], d[1], d[2])
+    s = wp.length(v)
+    rate = v * (2.0 / dt)
+    if s > 1.0e-12:
+        rate = v * (2.0 * wp.atan2(s, d[3]) / (s * dt))
+    return rate
+
+
+@wp.kernel
+def drive_joints(
+    increment: wp.array2d[float],
+    max_angle: float,
+    min_height: float,
+    max_height: float,
+    dt: float,
+    coords_per_world: int,
+    dofs_per_world: int,
+    base_coord: wp.array[int],
+    base_dof: wp.array[int],
+    driver_coord: wp.array[int],
+    driver_dof: wp.array[int],
+    driver_position: wp.array[wp.vec3],
+    bodies_per_world: int,
+    bar_body: int,
+    bar_force: wp.array[wp.vec3],
+    command: wp.array2d[float],
+    joint_q: wp.array[float],
+    joint_qd: wp.array[float],
+    body_f: wp.array[wp.spatial_vector],
+):
+    """One solver step of the drivers of one world, for the MuJoCo engine (kinematic joints).
+
+    The commands advance by the action's increment, clipped as :func:`drive_fingers` does. Each finger's base
+    (a prismatic z joint) and each mid / tip driver (a free joint) is set to the old command's coordinates with
+    the velocity that reaches the new command at the end of the step [m, rad, m/s, rad/s]. ``bar_force`` [N] is
+    written as the bar's external force."""
+    world = wp.tid()
+    old = Command()
+    new = Command()
+    for channel in range(NUM_CHANNELS):
+        old[channel] = command[world, channel]
+        value = old[channel] + increment[world, channel]
+        if channel == NUM_CHANNELS - 1:
+            value = wp.clamp(value, min_height, max_height)
+        else:
+            value = wp.clamp(value, -max_angle, max_angle)
+        new[channel] = value
+        command[world, channel] = value
+    height = NUM_CHANNELS - 1
+    for finger in range(2):
+        joint_q[world * coords_per_world + base_coord[finger]] = old[height] / MM_PER_M
+        joint_qd[world * dofs_per_world + base_dof[finger]] = (new[height] - old[height]) / (MM_PER_M * dt)
+    for frame in range(driver_coord.shape[0]):
+        q0 = commanded_frame(old, frame)
+        rate = rotation_rate(q0, commanded_frame(new, frame), dt)
+        coord = world * coords_per_world + driver_coord[frame]
+        dof = world * dofs_per_world + driver_dof[frame]
+        position = driver_position[frame]
+        for k in range(3):
+            joint_q[coord + k] = position[k]
+            joint_qd[dof + k] = 0.0
+            joint_qd[dof + 3 + k] = rate[k]
+        for k in range(4):
+            joint_q[coord + 3 + k] = q0[k]
+    body_f[world * bodies_per_world + bar_body] = wp.spatial_vector(bar_force[world], wp.vec3(0.0))
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -311,6 +403,48 @@ def accumulate_finger_contacts(
         surface = p1 - normal * (contact_margin1[i] - shape_margin)
     world = shape_world[shape0]
     wp.atomic_add(point_sum, world, finger, surface * MM_PER_M)
+    wp.atomic_add(point_count, world, finger, 1)
+
+
+@wp.kernel
+def accumulate_solver_contacts(
+    contact_count: wp.array[wp.int32],
+    contact_geom: wp.array[wp.vec2i],
+    contact_dist: wp.array[float],
+    contact_pos: wp.array[wp.vec3],
+    contact_world: wp.array[wp.int32],
+    geom_shape: wp.array2d[wp.int32],
+    shape_role: wp.array[wp.int32],
+    active_gap: float,
+    point_sum: wp.array2d[wp.vec3],
+    point_count: wp.array2d[wp.int32],
+):
+    """Adds every active finger-bar contact of MuJoCo's contact list to its world's per-finger sums: one thread per
+    contact slot; active when the collision surfaces are at most ``active_gap`` apart [m]; the point added is the
+    contact's midpoint [mm]. ``geom_shape`` maps (world, MuJoCo geom) to the Newton shape (-1: none)."""
+    i = wp.tid()
+    if i >= contact_count[0]:
+        return
+    if contact_dist[i] > active_gap:
+        return
+    world = contact_world[i]
+    geoms = contact_geom[i]
+    role0 = int(-1)
+    role1 = int(-1)
+    shape0 = geom_shape[world, geoms[0]]
+    shape1 = geom_shape[world, geoms[1]]
+    if shape0 >= 0:
+        role0 = shape_role[shape0]
+    if shape1 >= 0:
+        role1 = shape_role[shape1]
+    finger = int(-1)
+    if role0 == 2 and (role1 == 0 or role1 == 1):
+        finger = role1
+    if role1 == 2 and (role0 == 0 or role0 == 1):
+        finger = role0
+    if finger < 0:
+        return
+    wp.atomic_add(point_sum, world, finger, contact_pos[i] * MM_PER_M)
     wp.atomic_add(point_count, world, finger, 1)
 
 

@@ -29,6 +29,7 @@ wp.init()
 __all__ = [
     "CAPSULES",
     "EFFECTOR_Z",
+    "ENGINE_SOLVER_DEFAULTS",
     "FINGER_X",
     "MID_FRAME_Z",
     "MID_ZONE",
@@ -89,6 +90,10 @@ def _integral(function, top: float, bottom: float, samples: int = 2001) -> float
 
 
 _SIGNED = ("bar_start_z", "floor_z")
+ENGINE_SOLVER_DEFAULTS: dict[str, dict[str, int]] = {"vbd": {"substeps": 10, "iterations": 5},
+                                                     "mujoco": {"substeps": 50, "iterations": 100}}
+"""Each engine's ``substeps`` (time step 0.1 s / substeps) and ``iterations``, as
+:meth:`RodManipulatorParams.for_engine` sets them."""
 _MAY_BE_ZERO = ("contact_damping", "rayleigh_stiffness", "tip_load_stiffness", "contact_gap", "friction",
                 "poissons_ratio")
 
@@ -133,7 +138,10 @@ class RodManipulatorParams:
         action_time: Simulated time of one action [s] (the task's control period).
         substeps: Substeps per action: the time step :attr:`dt` is ``action_time / substeps``, so doubling
             ``substeps`` halves the step and leaves the motion's timing unchanged.
-        iterations: VBD iterations per substep (the solver's accuracy).
+        iterations: The solver's accuracy: VBD iterations per substep, or MuJoCo's iteration cap per step.
+        engine: "vbd" (Newton's SolverVBD, the default) or "mujoco" (Newton's SolverMuJoCo on MuJoCo Warp:
+            ``docs/envs/rod_manipulator.md#engines``); :meth:`for_engine` gives each engine's solver defaults.
+        tolerance: MuJoCo's solver tolerance (unused by VBD).
         settle_time: Simulated time run once at construction to let the bar settle [s]; resets restore that state.
         contact_tolerance: Gap below which a finger-bar contact counts for the contact label [mm].
         max_distance: A world whose bodies leave |x| <= max_distance [mm] is flagged as diverged.
@@ -170,6 +178,8 @@ class RodManipulatorParams:
     action_time: float = 0.1
     substeps: int = 10
     iterations: int = 5
+    engine: str = "vbd"
+    tolerance: float = 1.0e-8
     settle_time: float = 0.3
     contact_tolerance: float = 0.5
     max_distance: float = 1000.0
@@ -198,6 +208,16 @@ class RodManipulatorParams:
             raise ValueError(f"RodManipulatorParams.bar_size must be three positive lengths, got {self.bar_size!r}")
         if not 0.0 <= self.poissons_ratio < 0.5:
             raise ValueError(f"RodManipulatorParams.poissons_ratio must lie in [0, 0.5), got {self.poissons_ratio}")
+        if self.engine not in ENGINE_SOLVER_DEFAULTS:
+            raise ValueError(f"RodManipulatorParams.engine must be one of {sorted(ENGINE_SOLVER_DEFAULTS)}, got "
+                             f"{self.engine!r}")
+
+    @classmethod
+    def for_engine(cls, engine: str, **changes) -> RodManipulatorParams:
+        """Parameters for ``engine`` with its solver defaults (:data:`ENGINE_SOLVER_DEFAULTS`), then ``changes``."""
+        if engine not in ENGINE_SOLVER_DEFAULTS:
+            raise ValueError(f"engine must be one of {sorted(ENGINE_SOLVER_DEFAULTS)}, got {engine!r}")
+        return cls(**{"engine": engine, **ENGINE_SOLVER_DEFAULTS[engine], **changes})
 
     @property
     def dt(self) -> float:
@@ -370,6 +390,17 @@ class RodManipulatorSim:
         >>> round(float(sim.bar_markers.numpy()[0, 1, 2]), 1)
         -142.5
     """
+
+    _shape_inflation = 0.0
+    """How far [m] the collision capsules extend past the fingers' radius (the renderer draws the radius)."""
+
+    def __new__(cls, num_envs: int, *, device: str = "cpu", params: RodManipulatorParams | None = None,
+                capture: bool | None = None):
+        if cls is RodManipulatorSim and isinstance(params, RodManipulatorParams) and params.engine == "mujoco":
+            from .mujoco_sim import MujocoRodManipulatorSim
+
+            cls = MujocoRodManipulatorSim
+        return super().__new__(cls)
 
     def __init__(self, num_envs: int, *, device: str = "cpu", params: RodManipulatorParams | None = None,
                  capture: bool | None = None) -> None:
@@ -583,8 +614,16 @@ class RodManipulatorSim:
                 roles[[start + s for s in self._finger_shapes_local[finger]]] = finger
             roles[start + self._bar_shape_local] = 2
         self._shape_role = wp.array(roles, dtype=wp.int32)
+        # (name, array, per-world block): everything a world's future depends on, for snapshots and resets
+        self._slots: list[tuple[str, wp.array, int]] = self._solver_slots()
+        for name in ("command", "target", "increment", "effectors", "sensors", "bar_markers", "sensor_distance",
+                     "bar_angle", "_bar_normal", "contact", "contact_centroid", "frame_error", "diverged", "bar_force"):
+            array = getattr(self, name)
+            self._slots.append((name, array, array.size // n))
 
-        model = self.model
+    def _solver_slots(self) -> list[tuple[str, wp.array, int]]:
+        """(name, array, per-world block) of Newton's state and the solver's per-world histories."""
+        n, model = self.num_envs, self.model
         blocks = {"body": model.body_count, "joint": model.joint_count,
                   "constraint": self.solver.joint_penalty_k.shape[0],
                   "dof": model.joint_dof_count}
@@ -599,20 +638,16 @@ class RodManipulatorSim:
             "joint_drive_lambda": "dof", "joint_limit_lambda": "dof", "joint_angle_prev": "dof",
             "joint_drive_limit_support": "dof",
         }
-        # (name, array, per-world block): everything a world's future depends on, for snapshots and resets
-        self._slots: list[tuple[str, wp.array, int]] = []
+        slots = []
         for label, state in (("state", self.state), ("scratch", self._scratch)):
             for name in ("body_q", "body_qd"):
-                self._slots.append((f"{label}.{name}", getattr(state, name), blocks["body"] // n))
+                slots.append((f"{label}.{name}", getattr(state, name), blocks["body"] // n))
         for name, kind in solver_arrays.items():
             array = getattr(self.solver, name)
             if array.shape[0] != blocks[kind]:
                 raise RuntimeError(f"SolverVBD.{name} has {array.shape[0]} entries, expected {blocks[kind]}")
-            self._slots.append((f"solver.{name}", array, blocks[kind] // n))
-        for name in ("command", "target", "increment", "effectors", "sensors", "bar_markers", "sensor_distance",
-                     "bar_angle", "_bar_normal", "contact", "contact_centroid", "frame_error", "diverged", "bar_force"):
-            array = getattr(self, name)
-            self._slots.append((name, array, array.size // n))
+            slots.append((f"solver.{name}", array, blocks[kind] // n))
+        return slots
 
     def _settle(self) -> None:
         """Let the bar drop onto the floor with the fingers at rest, then keep that state for every reset.
@@ -624,13 +659,17 @@ class RodManipulatorSim:
                   outputs=[self._bar_normal, self.bar_angle])
         self.bar_angle.zero_()
         self._initial = SimState(arrays={name: wp.clone(array) for name, array, _ in self._slots})
+        self._global_slots = self._contact_slots()
+
+    def _contact_slots(self) -> list[tuple[str, wp.array]]:
+        """Starts the contacts cold and returns the global contact state that :meth:`save_state` copies whole."""
         self.pipeline.reset_contact_matching()
         # Newton's contact buffer, its frame-to-frame matching and the solver's warm-start copies: global arrays
         # (contacts are not laid out per world), saved whole by save_state for an exact resume.
         matcher = self.pipeline._contact_matcher
-        self._global_slots = [(f"contacts.{k}", v) for k, v in vars(self.contacts).items() if isinstance(v, wp.array)]
-        self._global_slots += [(f"matcher.{k}", v) for k, v in vars(matcher).items() if isinstance(v, wp.array)]
-        self._global_slots += [(f"solver.{k}", getattr(self.solver, k)) for k in (
+        slots = [(f"contacts.{k}", v) for k, v in vars(self.contacts).items() if isinstance(v, wp.array)]
+        slots += [(f"matcher.{k}", v) for k, v in vars(matcher).items() if isinstance(v, wp.array)]
+        return slots + [(f"solver.{k}", getattr(self.solver, k)) for k in (
             "_prev_contact_lambda", "_prev_contact_penalty_k", "_prev_contact_normal", "_prev_contact_frame")]
 
     # -- public API ---------------------------------------------------------------------------------------------------
@@ -701,6 +740,10 @@ class RodManipulatorSim:
             saved = self._saved_array(state, name, live)
             wp.launch(kernels.copy_world_blocks, dim=(self.num_envs, block),
                       inputs=[saved.flatten(), live.flatten(), mask, block], device=self.device)
+        self._cold_contacts(mask)
+
+    def _cold_contacts(self, mask: wp.array) -> None:
+        """The masked worlds' contacts start cold (no warm-started multipliers)."""
         wp.launch(kernels.mask_to_bool, dim=self.num_envs, inputs=[mask], outputs=[self._reset_worlds],
                   device=self.device)
         self.pipeline.reset_contact_matching(self._reset_worlds)
@@ -812,7 +855,8 @@ class RodManipulatorSim:
             axes = np.array([wp.quat_rotate(wp.quat(*t[3:]), wp.vec3(0.0, 0.0, 1.0)) for t in transforms])
             self._geometry = SceneGeometry(
                 capsule_body=self.model.shape_body.numpy()[shapes].astype(int), capsule_centre=transforms[:, :3] / MM,
-                capsule_axis=axes, capsule_half_height=scales[:, 1] / MM, capsule_radius=scales[:, 0] / MM,
+                capsule_axis=axes, capsule_half_height=scales[:, 1] / MM,
+                capsule_radius=(scales[:, 0] - self._shape_inflation) / MM,
                 capsule_finger=np.repeat([0, 1], [len(shapes) for shapes in self._finger_shapes_local]),
                 base_body=self.layout.base_body, bar_body=self.layout.bar_body,
                 bar_half_extents=tuple(0.5 * v for v in self.params.bar_size), floor_z=self.params.floor_z)
@@ -889,13 +933,7 @@ class RodManipulatorSim:
             self._sensor_body, self._sensor_offset, layout.bar_body, 0.5 * p.bar_size[0] * MM, self._frame_body,
             self._frame_driver, self._rest_rotation],
             outputs=[self.effectors, self.sensors, self.bar_markers, self.sensor_distance, self.frame_error])
-        contacts = self.contacts
-        wp.launch(kernels.accumulate_finger_contacts, dim=contacts.rigid_contact_max, inputs=[
-            contacts.rigid_contact_count, contacts.rigid_contact_shape0, contacts.rigid_contact_shape1,
-            contacts.rigid_contact_point0, contacts.rigid_contact_point1, contacts.rigid_contact_normal,
-            contacts.rigid_contact_margin0, contacts.rigid_contact_margin1, self.model.shape_body,
-            self.model.shape_world, self._shape_role, 0.5 * p.contact_distance * MM, p.contact_tolerance * MM,
-            self.state.body_q], outputs=[self._contact_sum, self._contact_count])
+        self._accumulate_contacts()
         wp.launch(kernels.label_contact_configuration, dim=self.num_envs,
                   inputs=[self._contact_sum, self._contact_count, self.bar_markers, 6.0, 16.0, 11.0],
                   outputs=[self.contact_centroid, self.contact])
@@ -905,6 +943,16 @@ class RodManipulatorSim:
         wp.launch(kernels.check_divergence, dim=self.num_envs, inputs=[
             self.state.body_q, self.state.body_qd, layout.bodies_per_world, p.max_distance * MM, p.max_speed * MM,
             layout.bar_body, lowest_bar * MM], outputs=[self.diverged])
+
+    def _accumulate_contacts(self) -> None:
+        """Adds the active finger-bar contacts of the last substep to the per-finger sums of the contact label."""
+        p, contacts = self.params, self.contacts
+        wp.launch(kernels.accumulate_finger_contacts, dim=contacts.rigid_contact_max, inputs=[
+            contacts.rigid_contact_count, contacts.rigid_contact_shape0, contacts.rigid_contact_shape1,
+            contacts.rigid_contact_point0, contacts.rigid_contact_point1, contacts.rigid_contact_normal,
+            contacts.rigid_contact_margin0, contacts.rigid_contact_margin1, self.model.shape_body,
+            self.model.shape_world, self._shape_role, 0.5 * p.contact_distance * MM, p.contact_tolerance * MM,
+            self.state.body_q], outputs=[self._contact_sum, self._contact_count])
 
     def _check_array(self, name: str, array: object, dtype: type, shape: tuple[int, ...]) -> None:
         if not isinstance(array, wp.array):
