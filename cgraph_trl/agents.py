@@ -98,8 +98,8 @@ class EvaluatorSettings:
     """Which Evaluator policy the ``"evaluator"`` kind builds (docs/method.md#decision-10-categorical-evaluator).
 
     Attributes:
-        policy: "reference" (p = softmax(tanh z), SAC; the paper's) or "categorical" (the slot sampled from the softmax
-            of the attention logits, discrete SAC).
+        policy: "reference" (the authors' code's Evaluator: p = softmax(tanh z), SAC; the paper's) or "categorical" (the
+            slot sampled from the softmax of the attention logits, discrete SAC).
         entropy_fraction: Categorical only: node i's target entropy as a fraction of log |N_i|, in [0, 1).
         backup_entropy: Categorical only: keep the temperature term in the critic target (soft values). Off by
             default: a node whose "stay" self-loop collects alpha H every step, beside neighbours of degree 1 that
@@ -137,7 +137,7 @@ class SACSettings:
         depth: Hidden layers.
         actor_lr: Adam learning rate of the actors.
         critic_lr: Adam learning rate of the critics.
-        alpha_lr: Adam learning rate of the temperatures (reference: 3e-4 for the Evaluators, 1e-4 otherwise).
+        alpha_lr: Adam learning rate of the temperatures (the authors' code: 3e-4 for the Evaluators, 1e-4 otherwise).
         gamma: Discount.
         tau: Polyak coefficient of the target critics.
         capacity: Replay capacity per node [transitions].
@@ -171,14 +171,14 @@ def make_sac_agent_kind(name: AgentKindName, graph: ConfigurationGraph, *, obs_d
     ``"internal"``: a ``NodeSACPolicy`` over K stacked tanh-Gaussian actors, bootstrapped across nodes (when the
     graph has edges, docs/method.md#neighbour-bootstrapping);
     ``"external"``: a ``GoalConditionedSACPolicy`` on [s | goal code], plain SAC (docs/method.md#her-relabelling);
-    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes: the reference's
+    ``"evaluator"``: an ``EvaluatorPolicy`` over the stacked Evaluators, bootstrapped across nodes: the authors' code's
     p = softmax(tanh z) with SAC, or categorical choices with discrete SAC (``evaluator``).
 
     Keyword Args:
         obs_dim: Observation width (read it from the env, :func:`cgraph_trl.task.env_sizes`).
         action_dim: Action width (idem).
         settings: Network, optimiser and buffer sizes.
-        evaluator: For ``"evaluator"``: which Evaluator policy (default: the reference's).
+        evaluator: For ``"evaluator"``: which Evaluator policy (default: the authors' code's).
         device: Where everything is built.
 
     Returns:

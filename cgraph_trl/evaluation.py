@@ -120,35 +120,35 @@ def evaluate_controller(controller: HierarchicalController, env: EnvBase, *, see
 
 
 class EvaluationRecord:
-    """The evaluations of G stacked runs (one per group): scores per evaluation and group, and steps to solve.
+    """The evaluations of G stacked runs: scores per evaluation and run, and steps to solve.
 
     Args:
-        groups: Runs stacked in the trainer (their evaluation episodes are contiguous blocks of the batch).
+        stack: Runs stacked in the trainer (their evaluation episodes are contiguous blocks of the batch).
 
     Keyword Args:
         window: Rolling window [evaluations].
         threshold: Rolling success rate that counts as solved.
     """
 
-    def __init__(self, groups: int, *, window: int, threshold: float) -> None:
-        self.groups, self.window, self.threshold = groups, window, threshold
+    def __init__(self, stack: int, *, window: int, threshold: float) -> None:
+        self.stack, self.window, self.threshold = stack, window, threshold
         self.steps: list[int] = []
         self.returns: list[list[float]] = []  # [evaluation][group]
         self.success: list[list[float]] = []
-        self.solved_at: list[int | None] = [None] * groups
+        self.solved_at: list[int | None] = [None] * stack
 
     def add(self, frames: int, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Records one evaluation at ``frames`` training env steps; returns its TensorBoard scalars (per group
         ``eval/...`` or ``eval/group_<g>/...``)."""
-        per_group = {name: episodes[key].float().view(self.groups, -1).mean(1).tolist()
+        per_group = {name: episodes[key].float().view(self.stack, -1).mean(1).tolist()
                      for name, key in (("mean_return", "episode_return"), ("success_rate", "success"),
                                        ("mean_length", "length"))}
         self.steps.append(frames)
         self.returns.append(per_group["mean_return"])
         self.success.append(per_group["success_rate"])
         scalars: dict[str, float] = {}
-        for group in range(self.groups):
-            prefix = "eval" if self.groups == 1 else f"eval/group_{group}"
+        for group in range(self.stack):
+            prefix = "eval" if self.stack == 1 else f"eval/group_{group}"
             scalars.update({f"{prefix}/{name}": values[group] for name, values in per_group.items()})
             success, returns = self.curve(self.success, group), self.curve(self.returns, group)
             rolling_success = rolling_mean(success[-self.window:], self.window)[-1]
@@ -160,7 +160,7 @@ class EvaluationRecord:
                                                        threshold=self.threshold)
             if self.solved_at[group] is not None:
                 scalars[f"{prefix}/steps_to_solve"] = self.solved_at[group]
-        if self.groups > 1:
+        if self.stack > 1:
             scalars.update({f"eval/{name}": float(np.mean(values)) for name, values in per_group.items()})
         return scalars
 
@@ -201,9 +201,9 @@ class EvaluationRecord:
         Raises:
             ValueError: The record holds another number of runs.
         """
-        if len(state["solved_at"]) != self.groups:
+        if len(state["solved_at"]) != self.stack:
             raise ValueError(f"the checkpoint holds {len(state['solved_at'])} runs, this trainer has "
-                             f"groups={self.groups}")
+                             f"stack={self.stack}")
         self.steps = list(state["steps"])
         self.returns = [list(row) for row in state["returns"]]
         self.success = [list(row) for row in state["success"]]

@@ -16,15 +16,15 @@ __all__ = ["GOAL_CODE_MODES", "ConfigurationGraph"]
 
 GOAL_CODE_MODES = ("paper", "one_hot")
 """How a goal node is encoded for goal-conditioned (external) agents: "paper" uses the goal's identifier h_g
-(detached), "one_hot" the one-hot of the goal's local slot in the start node's neighbourhood (the reference code)."""
+(detached), "one_hot" the one-hot of the goal's local slot in the start node's neighbourhood (the authors' code)."""
 
 
 class ConfigurationGraph(nn.Module):
     """A directed graph of configuration spaces with one learned identifier per node.
 
     Node i's neighbourhood N_i always contains i. Its local order (the "slots") puts i first, then the other neighbours
-    in the order given, as the reference's breadth-first search does: node 1 of ``[[0, 1], [0, 1, 2], [1, 2]]`` has the
-    order ``[1, 0, 2]``. A node list that omits the node itself is accepted and the node is added in slot 0.
+    in the order given, as the authors' code's breadth-first search does: node 1 of ``[[0, 1], [0, 1, 2], [1, 2]]`` has
+    the order ``[1, 0, 2]``. A node list that omits the node itself is accepted and the node is added in slot 0.
 
     Buffers (move with ``.to(device)``):
         neighbour_index: Global node of each local slot, int64, shape [num_nodes, max_degree]; padding repeats slot 0
@@ -127,28 +127,28 @@ class ConfigurationGraph(nn.Module):
             raise ValueError("goal_code: some goals are not neighbours of their start node.")
         return nn.functional.one_hot(slot, self.max_degree).to(self.identifiers.dtype)
 
-    def repeated(self, copies: int) -> ConfigurationGraph:
-        """``copies`` disjoint copies of this graph in one, for independent runs stacked in one batch (see
-        :class:`~cgraph_trl.modules.selector.BlockSelector`): copy c holds nodes [c L, (c + 1) L), named
-        ``run_<c>/<name>``, with this graph's goal-code mode and a copy of its identifiers (a Selector trained on this
-        graph keeps its meaning in every copy). One copy is this graph itself.
+    def repeated(self, stack: int) -> ConfigurationGraph:
+        """This graph once per run of a stack (``stack`` stacked runs: independent runs in one batch, see
+        :class:`~cgraph_trl.modules.selector.BlockSelector`), disjoint in one graph: run c holds nodes [c L, (c + 1) L),
+        named ``run_<c>/<name>``, with this graph's goal-code mode and a copy of its identifiers (a Selector trained on
+        this graph keeps its meaning in every run). A stack of one is this graph itself.
 
         Example:
             >>> ConfigurationGraph([[0, 1], [1, 0]], identifier_dim=2).repeated(2).neighbour_index.tolist()
             [[0, 1], [1, 0], [2, 3], [3, 2]]
         """
-        if isinstance(copies, bool) or not isinstance(copies, Integral) or copies < 1:
-            raise ValueError(f"copies must be a positive integer, got {copies!r}.")
-        if copies == 1:
+        if isinstance(stack, bool) or not isinstance(stack, Integral) or stack < 1:
+            raise ValueError(f"stack must be a positive integer, got {stack!r}.")
+        if stack == 1:
             return self
         size = self.num_nodes
         union = ConfigurationGraph(
-            [[copy * size + other for other in self.neighbours_of(node)] for copy in range(copies)
+            [[run * size + other for other in self.neighbours_of(node)] for run in range(stack)
              for node in range(size)], identifier_dim=self.identifier_dim,
-            names=[f"run_{copy}/{name}" for copy in range(copies) for name in self.names],
+            names=[f"run_{run}/{name}" for run in range(stack) for name in self.names],
             goal_code_mode=self.goal_code_mode).to(self.identifiers.device)
         with torch.no_grad():
-            union.identifiers.copy_(self.identifiers.repeat(copies, 1))
+            union.identifiers.copy_(self.identifiers.repeat(stack, 1))
         return union
 
     def extra_repr(self) -> str:

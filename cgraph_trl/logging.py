@@ -31,7 +31,7 @@ TAG_GROUPS = ("eval", "node", "option", "qp", "selector", "time", "train")
 def rolling_mean(values: Sequence[float], window: int) -> list[float]:
     """Mean of each full window of ``window`` consecutive values, NaN before the first full window.
 
-    This is pandas' ``rolling(window).mean()`` (default ``min_periods = window``), as the reference plots use
+    This is pandas' ``rolling(window).mean()`` (default ``min_periods = window``), as the authors' plots use
     (docs/method.md#evaluation-protocol): a curve point needs ``window`` evaluations.
     """
     if window < 1:

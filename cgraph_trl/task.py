@@ -52,7 +52,7 @@ class EnvFactory(Protocol):
     optional env behaviours: outputs that the chosen agents read (:attr:`AgentOffer.env_features`, e.g.
     ``"linearisation"``) and ``"reset_nonfinite"`` (a diverged environment is reset and flagged inside the step
     instead of raising, for long data-collection runs); ``blocks`` splits the batch into that many equal blocks that
-    draw the same episodes, block 0 those of an env of ``num_envs / blocks`` with the same seed (stacked runs evaluate
+    draw the same episodes, block 0 those of an env of ``num_envs / blocks`` with the same seed (a stack's runs evaluate
     on one set of fixed episodes); ``options`` are the fields of the task's :attr:`GraphTask.env_options` dataclass.
     An env raises ValueError for a feature it does not offer or a ``blocks`` that does not divide ``num_envs``.
     """

@@ -8,8 +8,8 @@ One training iteration (docs/method.md#control-loop, #schedule-and-hyperparamete
 2. the Selector labels every s_{t+1} (``("next", "node")``), and the :class:`~cgraph_trl.data.router.TransitionRouter`
    turns each step, in time order, into internal, Evaluator and external transitions, which extend each agent kind's
    per-node replay buffers;
-3. update rounds, at an update-to-data ratio (default 1/6 gradient step per env step per agent, the reference's 5 per
-   agent per 30-step episode): each round is one stacked SAC step of every learned agent kind, in the order given
+3. update rounds, at an update-to-data ratio (default 1/6 gradient step per env step per agent, the authors' code's 5
+   per agent per 30-step episode): each round is one stacked SAC step of every learned agent kind, in the order given
    (external, internal, Evaluator), with the buffers' ready masks;
 4. every ``eval_interval`` training env steps, one batch of fixed evaluation episodes (:mod:`cgraph_trl.evaluation`);
 5. periodic checkpoints (:mod:`cgraph_trl.checkpoint`) that hold everything a resumed run needs to continue the same
@@ -72,15 +72,16 @@ class TrainerConfig:
     """Schedule of a graph-controller run (every count in training env steps unless noted).
 
     Attributes:
-        total_frames: Training env steps of the whole run (the reference's N_EPOCH: 250k).
+        total_frames: Training env steps of the whole run (the authors' code's N_EPOCH: 250k).
         steps_per_batch: Collector steps per environment per batch (T); a batch holds num_envs * T env steps.
-        warmup_frames: Env steps of uniform actions and random Evaluator at the start (reference: 500); Evaluator
-            transitions are stored only after it, unless the agents act in it (the controller's ``warmup_agents``).
-            Rounded up to whole batches.
+        warmup_frames: Env steps of uniform actions and random Evaluator at the start (the authors' code: 500);
+            Evaluator transitions are stored only after it, unless the agents act in it (the controller's
+            ``warmup_agents``). Rounded up to whole batches.
         learning_starts: No gradient step before this many env steps (0: only the buffers' ready masks gate updates,
-            as the reference; the SB3 baseline uses 500).
-        updates_per_frame: Gradient steps per env step per agent (reference: 5 per 30-step episode = 1/6; SB3: 5).
-        eval_interval: Env steps between evaluations (reference: 600).
+            as the authors' code; the SB3 baseline uses 500).
+        updates_per_frame: Gradient steps per env step per agent (the authors' code: 5 per 30-step episode = 1/6;
+            SB3: 5).
+        eval_interval: Env steps between evaluations (the authors' code: 600).
         eval_seed: Seed of the evaluation env before every evaluation (the same episodes each time).
         solve_threshold: Rolling success rate that counts as solved (docs/method.md#decision-6-evaluation: 0.9).
         solve_window: Rolling window [evaluations] (docs/method.md#decision-6-evaluation: 8).
@@ -171,10 +172,11 @@ class GraphTrainer:
             (``eval/group_<g>/<name>`` per stacked run, its nodes made run-local).
         trace_keys: Env entries the evaluation trace also records for ``episode_metrics`` (the task's
             ``trace_keys``, e.g. a simulated contact label).
-        groups: Independent runs stacked in this one (e.g. seeds): the training env holds ``groups`` contiguous
-            blocks of N / groups environments and the evaluation env blocks of E / groups episodes, one block per run,
-            and the graph is the runs' disjoint union (a Selector that keeps each block in its run's nodes, see
-            :class:`~cgraph_trl.modules.selector.BlockSelector`), so one stacked update steps every run's agents.
+        stack: Independent runs stacked in this one (stacked runs, e.g. seeds; a recipe's ``--stack``): the training
+            env holds ``stack`` contiguous blocks of N / stack environments and the evaluation env blocks of E / stack
+            episodes, one block per run, and the graph is the runs' disjoint union (a Selector that keeps each block
+            in its run's nodes, see :class:`~cgraph_trl.modules.selector.BlockSelector`), so one stacked update steps
+            every run's agents.
             Every count of ``config`` (frames, intervals, updates per frame) is per run; evaluation scores and steps
             to solve are per run (logged as ``eval/group_<g>/...``), and the trainer stops once every run has.
         capture_updates: Replay each agent kind's update as a captured CUDA graph (:class:`CudaGraphUpdater`,
@@ -206,7 +208,7 @@ class GraphTrainer:
         goal_classes: Callable[[torch.Tensor], Mapping[str, torch.Tensor]] | None = None,
         episode_metrics: Callable[[Mapping[str, torch.Tensor]], Mapping[str, float]] | None = None,
         trace_keys: Sequence[str] = (),
-        groups: int = 1,
+        stack: int = 1,
         capture_updates: bool | None = None,
     ) -> None:
         names = [kind.name for kind in agents]
@@ -214,11 +216,11 @@ class GraphTrainer:
             raise ValueError(f"each agent kind may appear once, got {names}")
         if env.batch_size.numel() != router.num_envs or len(env.batch_size) != 1:
             raise ValueError(f"env batch size {list(env.batch_size)} does not match the router's {router.num_envs}")
-        if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
-            raise ValueError(f"groups must be a positive integer, got {groups!r}")
+        if isinstance(stack, bool) or not isinstance(stack, int) or stack < 1:
+            raise ValueError(f"stack must be a positive integer, got {stack!r}")
         for what, size in (("training env", env.batch_size.numel()), ("evaluation env", eval_env.batch_size.numel())):
-            if size % groups:
-                raise ValueError(f"the {what} holds {size} environments, not a multiple of groups={groups}")
+            if size % stack:
+                raise ValueError(f"the {what} holds {size} environments, not a multiple of stack={stack}")
         device = torch.device(env.device)
         if capture_updates is None:
             capture_updates = device.type == "cuda"
@@ -240,7 +242,7 @@ class GraphTrainer:
         self.episode_metrics = episode_metrics
         self.trace_keys = tuple(trace_keys)
         self.num_envs = int(env.batch_size[0])
-        self.groups = groups
+        self.stack = stack
         self.capture_updates = capture_updates
         self._captured: dict[str, Any] = {}
         self.eval_steps = int(getattr(eval_env, "max_episode_steps", config.steps_per_batch))
@@ -254,7 +256,7 @@ class GraphTrainer:
         self.update_credit = 0.0
         self.next_eval = config.eval_interval
         self.next_checkpoint = config.checkpoint_interval or None
-        self.evaluations = EvaluationRecord(groups, window=config.solve_window, threshold=config.solve_threshold)
+        self.evaluations = EvaluationRecord(stack, window=config.solve_window, threshold=config.solve_threshold)
         self.episode_return = torch.zeros(self.num_envs, device=env.device)
         self.last_eval: dict[str, torch.Tensor] = {}
         self.evaluator_choices = torch.zeros(controller.num_nodes, controller.num_nodes, dtype=torch.long)
@@ -386,7 +388,7 @@ class GraphTrainer:
 
     def _train_batch(self, batch: TensorDictBase) -> None:
         start = time.perf_counter()
-        frames = batch.numel() // self.groups
+        frames = batch.numel() // self.stack
         steps = self._label_next(batch)
         store_evaluator = not self.controller.random_phase or self.controller.warmup_agents
         self.frames += frames
@@ -436,10 +438,10 @@ class GraphTrainer:
         self.evaluate()
         self.next_eval = (self.frames // self.config.eval_interval + 1) * self.config.eval_interval
         scalars = self.evaluations.add(self.frames, self.last_eval)
-        if self.groups == 1:
+        if self.stack == 1:
             scalars.update(self._task_scalars(self.last_eval))
         else:
-            for group, episodes in enumerate(self.group_episodes(self.last_eval)):
+            for group, episodes in enumerate(self.run_episodes(self.last_eval)):
                 scalars.update({f"eval/group_{group}/{name.removeprefix('eval/')}": value
                                 for name, value in self._task_scalars(episodes).items()})
         self._log(scalars)
@@ -447,15 +449,15 @@ class GraphTrainer:
         if self.logger is not None:  # a run stopped by a time limit or a signal keeps every evaluation
             self.logger.flush()
 
-    def group_episodes(self, episodes: Mapping[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
-        """Each stacked run's block of an evaluation trace, its nodes made run-local (in [0, L)), as one run's trace
+    def run_episodes(self, episodes: Mapping[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
+        """Each run's block of a stack's evaluation trace, its nodes made run-local (in [0, L)), as one run's trace
         reads to the task's goal classes and quantities (empty blocks for an empty trace)."""
         if not episodes:
-            return [{} for _ in range(self.groups)]
-        size = self.controller.num_nodes // self.groups
-        parts = {key: value.chunk(self.groups) for key, value in episodes.items()}
+            return [{} for _ in range(self.stack)]
+        size = self.controller.num_nodes // self.stack
+        parts = {key: value.chunk(self.stack) for key, value in episodes.items()}
         return [{**{key: chunks[group] for key, chunks in parts.items()}, "node": parts["node"][group] - group * size}
-                for group in range(self.groups)]
+                for group in range(self.stack)]
 
     def _task_scalars(self, episodes: Mapping[str, torch.Tensor]) -> dict[str, float]:
         """Success by goal class and the task's own quantities of one evaluation (empty classes are left out)."""
@@ -542,16 +544,16 @@ class GraphTrainer:
             self.last_eval["node"][0, :length], in_option=self.last_eval["in_option"][0, :length],
             positions=positions, names=names, positions_label=self.positions_label), self.frames)
 
-    def summary(self, group: int | None = None) -> dict[str, Any]:
+    def summary(self, run: int | None = None) -> dict[str, Any]:
         """Run summary: steps (per run), evaluations, final and best scores, steps to solve (None if unsolved).
 
-        With several groups, ``group=None`` gives the per-group summaries under ``"groups"``; an int gives that
-        group's summary, shaped as a one-run trainer's.
+        With stacked runs, ``run=None`` gives one summary per run of the stack under ``"groups"`` (the key the
+        summary files keep); an int gives that run's summary, shaped as a one-run trainer's.
         """
-        if group is None and self.groups > 1:
+        if run is None and self.stack > 1:
             return {"frames": self.frames, "evaluations": len(self.evaluations.steps),
-                    "groups": [self.summary(g) for g in range(self.groups)]}
-        return {"frames": self.frames, **self.evaluations.summary(group or 0)}
+                    "groups": [self.summary(g) for g in range(self.stack)]}
+        return {"frames": self.frames, **self.evaluations.summary(run or 0)}
 
     # ------------------------------------------------------------------ checkpoints
     def _cuda_rng_state(self) -> torch.Tensor | None:

@@ -87,7 +87,7 @@ def main(config: Config) -> dict:
     schedule = make_schedule(config.collector, config.logger, config.optim)
     trainer, logger = make_trainer(
         task, env, eval_env, controller, router, agent.kinds.values(), schedule=schedule, run_dir=run_dir,
-        config=config, state=state, groups=runs, label_keys=task.label_keys,
+        config=config, state=state, stack=runs, label_keys=task.label_keys,
         scalars={"selector/test_accuracy": report["selector_test_accuracy"]} if "selector_test_accuracy" in report
         else None)
 
@@ -98,10 +98,10 @@ def main(config: Config) -> dict:
                "selector": config.selector, "internal": config.internal, "external": config.external, "stack": runs,
                **report, **summary}
     if runs > 1:  # one learning curve and summary per run, in run_<g>/
-        blocks = trainer.group_episodes(trainer.last_eval)
+        blocks = trainer.run_episodes(trainer.last_eval)
         for run_summary, episodes in zip(summary["groups"], blocks, strict=True):
             run_summary["final_eval_success_by_goal"] = task.success_by_class(episodes)
-        write_outputs(run_dir, summary, schedule, group_summaries=summary["groups"])
+        write_outputs(run_dir, summary, schedule, run_summaries=summary["groups"])
         solved = [run_summary["steps_to_solve"] for run_summary in summary["groups"]]
         print(f"{sum(step is not None for step in solved)} of {runs} runs solved (steps to solve {solved}); trained "
               f"{summary['frames']:,} env steps per run in {wall_clock / 60:.1f} min (this process)")

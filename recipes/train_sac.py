@@ -2,7 +2,7 @@
 
 The one node's Evaluator always stays, so its internal SAC agent acts at every step. Presets
 (docs/method.md#decision-5-sac-baselines): ``same-settings`` uses the internal agents' settings of the graph method
-(batch 128, 1/6 gradient step per env step); ``sb3`` reproduces the reference's stable-baselines3 run (batch 200, 5
+(batch 128, 1/6 gradient step per env step); ``sb3`` reproduces the authors' code's stable-baselines3 run (batch 200, 5
 gradient steps per env step, learning from step 500; docs/method.md#sac-baseline); ``sb3-defaults`` is
 Stable-Baselines3's own defaults (batch 256, 1 gradient step per env step, learning from step 100, lr 3e-4,
 256x256 networks). Explicit ``--buffer.batch-size`` / ``--optim.updates-per-frame`` / ``--optim.learning-starts``
@@ -81,14 +81,14 @@ class Config(TrainingRunConfig):
     task: str = "cart_stem_contact"
     """the task (cgraph_envs.TASKS: cart_stem_contact, rod_manipulator; or 'package.module:make_task')"""
     seed: int = 0
-    """run seed (torch, numpy, python; the training env uses 10 * seed as the reference)"""
+    """run seed (torch, numpy, python; the training env uses 10 * seed as the authors' code)"""
     stack: int = 1
     """independent runs trained together in this process (stacked networks, a batch of num_envs envs per run)"""
     preset: Literal["same-settings", "sb3", "sb3-defaults"] = "same-settings"
-    """settings of the fields left unset: the graph method's internal agents, the reference's SB3 run, or
+    """settings of the fields left unset: the graph method's internal agents, the authors' code's SB3 run, or
     Stable-Baselines3's own defaults"""
     timeouts_terminal: bool = False
-    """treat time-outs as terminal states (the reference's SB3 run did; off: a time-out is not terminal)"""
+    """treat time-outs as terminal states (the authors' code's SB3 run did; off: a time-out is not terminal)"""
     buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
@@ -129,7 +129,7 @@ def main(config: Config) -> dict:
     settings = sac_settings(config.network, config.optim, config.buffer, observation_scale=task.observation_scale)
     kind, policy = make_sac_agent_kind("internal", graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                                        settings=settings, device=device)
-    selector = BlockSelector(RuleSelector(single_node, in_keys=["observation"], num_nodes=1), groups=runs)
+    selector = BlockSelector(RuleSelector(single_node, in_keys=["observation"], num_nodes=1), stack=runs)
     controller = HierarchicalController(graph, selector, None, [policy] * runs, [None] * runs,
                                         action_spec=env.action_spec,
                                         **make_warmup(task, config.collector.warmup, env))
@@ -141,14 +141,14 @@ def main(config: Config) -> dict:
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)
     schedule = make_schedule(config.collector, config.logger, config.optim)
     trainer, logger = make_trainer(task, env, eval_env, controller, router, [kind], schedule=schedule, run_dir=run_dir,
-                                   config=config, state=state, groups=runs)
+                                   config=config, state=state, stack=runs)
 
     # ---------------------------------------------------------------- training loop
     summary, _ = train_with_progress(trainer, desc=f"{RECIPE} {task.name}", progress=config.logger.progress)
     logger.close()
     summary = {"recipe": RECIPE, "task": task.name, "run_dir": str(run_dir), "seed": config.seed,
                "preset": config.preset, "stack": runs, **summary}
-    write_outputs(run_dir, summary, schedule, group_summaries=summary["groups"] if runs > 1 else ())
+    write_outputs(run_dir, summary, schedule, run_summaries=summary["groups"] if runs > 1 else ())
     return summary
 
 

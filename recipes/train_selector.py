@@ -1,6 +1,6 @@
 """Train a task's attention Selector on labelled states (docs/method.md#selector-training).
 
-States come from the task's exploration policy (CartStemContact: the reference data script's, per 30-step episode a
+States come from the task's exploration policy (CartStemContact: the authors' data script's, per 30-step episode a
 random +-1 action held for 9 actions, then uniform actions), run on many environments at once; each pre-action
 state is labelled with one of the task's label entries (default: the task's ``selector_label_key``, CartStemContact's
 geometric rule). Exact duplicate states are dropped (so no state is in two splits), the classes are balanced and cut
@@ -57,7 +57,7 @@ class Config:
     seed: int = 0
     """seed of the network initialisation, the env, the exploration policy and the splits"""
     num_states: int = 500_000
-    """labelled states to collect over all environments (reference: 500,000 env steps)"""
+    """labelled states to collect over all environments (the authors' code: 500,000 env steps)"""
     num_envs: int = 4096
     """environments simulated together during collection (N)"""
     label: str | None = None
@@ -72,9 +72,10 @@ class Config:
     val_size: int = 50_000
     """validation states (class-balanced) that choose the kept weights"""
     batch_size: int = 1024
-    """minibatch size (reference: 64; a large batch gives the same accuracy in far fewer optimiser steps on CPU)"""
+    """minibatch size (the authors' code: 64; a large batch gives the same accuracy in far fewer optimiser steps on
+    CPU)"""
     lr: float = 1e-3
-    """Adam learning rate (reference: 1e-4; raised with the batch size)"""
+    """Adam learning rate (the authors' code: 1e-4; raised with the batch size)"""
     epochs: int = 40
     """training epochs (the best-validation epoch's weights are kept)"""
     num_cells: int = 256

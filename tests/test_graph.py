@@ -95,8 +95,8 @@ def test_goal_code_one_hot_mode_uses_local_slot():
 
 @pytest.mark.parametrize("mode", ["paper", "one_hot"])
 def test_repeated_graph_is_a_disjoint_union_with_the_same_codes(mode):
-    """Stacked runs: copy c of the Rod graph holds nodes [5c, 5c + 5) with the same neighbourhoods shifted, names
-    prefixed by the run, no edge between copies, and every copy's goal codes equal to the original's."""
+    """Stacked runs: run c of a stack of the Rod graph holds nodes [5c, 5c + 5) with the same neighbourhoods shifted,
+    names prefixed by the run, no edge between runs, and every run's goal codes equal to the original's."""
     graph = ConfigurationGraph(ROD, identifier_dim=3, names=list("abcde"), goal_code_mode=mode)
     union = graph.repeated(3)
     assert union.num_nodes == 15 and union.max_degree == graph.max_degree and union.goal_code_mode == mode
@@ -110,5 +110,5 @@ def test_repeated_graph_is_a_disjoint_union_with_the_same_codes(mode):
     assert bool(((union.edges // 5)[:, 0] == (union.edges // 5)[:, 1]).all())  # no edge leaves its copy
     assert union.edges.shape[0] == 3 * graph.edges.shape[0]
     assert graph.repeated(1) is graph
-    with pytest.raises(ValueError, match="copies"):
+    with pytest.raises(ValueError, match="stack"):
         graph.repeated(0)

@@ -242,11 +242,11 @@ def _stacked_sac_trainer(tmp_path, *, runs: int, config: TrainerConfig, device: 
     one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long, device=obs.device),
                             in_keys=["observation"], num_nodes=1)
     env = CartStemContactEnv(2 * runs, seed=1, device=device)
-    controller = HierarchicalController(graph, BlockSelector(one_node, groups=runs), None, [policy] * runs,
+    controller = HierarchicalController(graph, BlockSelector(one_node, stack=runs), None, [policy] * runs,
                                         [None] * runs, action_spec=env.action_spec).to(device)
     return GraphTrainer(env, CartStemContactEnv(3 * runs, seed=2, device=device), controller,
                         TransitionRouter(graph, 2 * runs, obs_dim=8, action_dim=1, device=device), [kind],
-                        config=config, logger=TrainingLogger(tmp_path / "events"), groups=runs,
+                        config=config, logger=TrainingLogger(tmp_path / "events"), stack=runs,
                         capture_updates=capture_updates, checkpoint_path=tmp_path / "checkpoint.pt")
 
 
@@ -280,15 +280,15 @@ def test_groups_must_divide_the_env_batches(tmp_path):
     one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.long, device=obs.device),
                             in_keys=["observation"], num_nodes=1)
     env = CartStemContactEnv(5, seed=1)
-    controller = HierarchicalController(graph, BlockSelector(one_node, groups=2), None, [policy] * 2, [None] * 2,
+    controller = HierarchicalController(graph, BlockSelector(one_node, stack=2), None, [policy] * 2, [None] * 2,
                                         action_spec=env.action_spec)
-    with pytest.raises(ValueError, match="training env holds 5 environments, not a multiple of groups=2"):
+    with pytest.raises(ValueError, match="training env holds 5 environments, not a multiple of stack=2"):
         GraphTrainer(env, CartStemContactEnv(4, seed=2), controller, TransitionRouter(graph, 5, obs_dim=8,
-                     action_dim=1), [kind], config=TrainerConfig(total_frames=20), groups=2)
+                     action_dim=1), [kind], config=TrainerConfig(total_frames=20), stack=2)
     with pytest.raises(ValueError, match="capture_updates needs a CUDA env"):
         GraphTrainer(CartStemContactEnv(4, seed=1), CartStemContactEnv(4, seed=2), controller,
                      TransitionRouter(graph, 4, obs_dim=8, action_dim=1), [kind], config=TrainerConfig(total_frames=20),
-                     groups=2, capture_updates=True)
+                     stack=2, capture_updates=True)
 
 
 @pytest.mark.parametrize("content", [b"garbage\n", b"", "not a dict"])

@@ -1,9 +1,9 @@
 """Per-node replay buffers, sampled together as one stacked batch [num_nodes, batch_size] for the stacked losses.
 
-One torchrl ``ReplayBuffer`` per node (one FIFO of ``capacity`` transitions each, as the reference's per-agent deques of
-1e6), each with its own ``torch.Generator`` so that a checkpoint restores the sampling stream exactly.
+One torchrl ``ReplayBuffer`` per node (one FIFO of ``capacity`` transitions each, as the authors' code's per-agent
+deques of 1e6), each with its own ``torch.Generator`` so that a checkpoint restores the sampling stream exactly.
 
-Sampling is uniform *with* replacement within a batch (torchrl's ``RandomSampler``); the reference draws without
+Sampling is uniform *with* replacement within a batch (torchrl's ``RandomSampler``); the authors' code draws without
 replacement (``random.sample``). With buffers much larger than a batch (an agent is only updated once its buffer holds
 more than ``batch_size`` transitions) the two differ only by the rare duplicate, and sampling with replacement keeps
 every node's batch the same size, so the node batches stack.
@@ -83,7 +83,8 @@ class NodeReplayBuffers:
         return torch.tensor([len(buffer) for buffer in self.buffers], dtype=torch.long)
 
     def ready(self) -> torch.Tensor:
-        """Nodes holding more than ``batch_size`` transitions (the reference's update condition), bool [num_nodes]."""
+        """Nodes holding more than ``batch_size`` transitions (the authors' code's update condition), bool
+        [num_nodes]."""
         return self.lengths() > self.batch_size
 
     def extend(self, transitions: TensorDictBase) -> None:

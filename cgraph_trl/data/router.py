@@ -6,13 +6,13 @@ per environment, the states of the running option and of the current segment (ev
 the last node change) in tensors of shape [N, max_episode_steps, ...], and returns three flat batches of transitions,
 one per agent kind, each of variable length and built with masks and boolean indexing (no loop over environments):
 
-* internal: one transition per environment and step, owned by the Selector node i of s_t (reference step 10: random,
-  internal, option and external steps alike);
+* internal: one transition per environment and step, owned by the Selector node i of s_t (the authors' code's step 10:
+  random, internal, option and external steps alike);
 * Evaluator: a one-step transition where no option runs (with the boundary penalty where the node changed), and, when
   an option ends, one transition for every state s_k the option visited, from s_k to the option's last state
-  (reference steps 7, 8, 12);
+  (the authors' code's steps 7, 8, 12);
 * external: when the node changes from i to j in N_i, the HER-like relabelling of the segment for every candidate goal
-  g in N_i \\ {i} (reference step 11, docs/method.md#her-relabelling).
+  g in N_i \\ {i} (the authors' code's step 11, docs/method.md#her-relabelling).
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ from tensordict import TensorDict, TensorDictBase
 __all__ = ["COUNTER_NAMES", "OPTION_DISCOUNT_MODES", "PENALTY_MODES", "RoutedTransitions", "TransitionRouter"]
 
 PENALTY_MODES = ("replace", "add", "none")
-"""How the boundary penalty enters a one-step Evaluator transition whose node changed: "replace" (the reference code),
+"""How the boundary penalty enters a one-step Evaluator transition whose node changed: "replace" (the authors' code),
 "add" (reward + penalty) or "none"."""
 
 OPTION_DISCOUNT_MODES = ("none", "smdp")
-"""How option returns are summed: "none" (the reference: undiscounted sum, bootstrap with gamma^1) or "smdp"
+"""How option returns are summed: "none" (the authors' code: undiscounted sum, bootstrap with gamma^1) or "smdp"
 (sum_{t'} gamma^(t'-k) r_t', bootstrap with gamma^(T-k))."""
 
 COUNTER_NAMES = (
@@ -52,7 +52,7 @@ class RoutedTransitions(NamedTuple):
     Each holds ``observation``, ``action``, ``reward`` [M, 1], ``("next", "observation")``, ``("next", "done")``
     [M, 1] (bool; success only, time-outs are not terminal), ``node`` [M] (the owner: whose buffer it goes to) and
     ``("next", "node")`` [M]. ``evaluator`` also holds ``discount_exponent`` [M, 1] (the n of gamma^n in the bootstrap:
-    1 in the reference mode, T - k for an SMDP option transition) and its ``action`` is the Evaluator's p
+    1 in the authors' code's mode, T - k for an SMDP option transition) and its ``action`` is the Evaluator's p
     [M, max_degree]. ``external`` also holds ``goal`` [M] (the relabelled goal node) and its observations carry the
     goal code appended: [M, obs_dim + code_dim]. ``internal`` shares memory with the step it was read from (the
     buffers copy on extend).
@@ -83,7 +83,7 @@ class TransitionRouter:
     * ``("next", "observation")``, ``("next", "node")`` [N] (node j of s_{t+1}), ``("next", "reward")`` [N, 1],
       ``("next", "terminated")`` [N, 1] (success) and ``("next", "done")`` [N, 1] (episode end, time-outs included);
     * ``store_evaluator`` [N] or [N, 1] bool: whether Evaluator transitions may be stored at this step (False during
-      the reference's 500-step warm-up, reference step 8).
+      the authors' code's 500-step warm-up, the authors' code's step 8).
 
     An option's transitions (one per step k, return R_k, p_opt its first step's p) are emitted when it ends; the
     per-env records are cleared at an episode end, a node change and an option end. Which transition goes where and
@@ -99,18 +99,18 @@ class TransitionRouter:
         obs_dim: Observation width.
         action_dim: Action width of the low-level agents.
         max_episode_steps: Longest episode [actions]; sizes the per-env records.
-        penalty: Boundary penalty of a one-step Evaluator transition whose node changed (reference: -1).
+        penalty: Boundary penalty of a one-step Evaluator transition whose node changed (the authors' code: -1).
         penalty_mode: One of :data:`PENALTY_MODES`.
         option_discount: One of :data:`OPTION_DISCOUNT_MODES`.
         gamma: Discount used by the "smdp" option sums.
-        her_rewards: (R_step, R_succ, R_fail) of the external relabelling (reference config: -1, 20, -2).
-        flush_segment_at_episode_end: The reference's ``-ft``: at an episode end without a node change, the segment
+        her_rewards: (R_step, R_succ, R_fail) of the external relabelling (the authors' config: -1, 20, -2).
+        flush_segment_at_episode_end: The authors' code's ``-ft``: at an episode end without a node change, the segment
             is still stored for every candidate goal, every step with R_step and no terminal flag.
         option_lengths: The controller's fixed option length per start node (``HierarchicalController.option_lengths``;
             0: none). A fixed-length option is committed: it is not closed at a node change but when it reaches its
             goal node, when the episode ends, or when the controller stops it at its length.
-        timeouts_terminal: Treat every episode end as terminal, time-outs included (the reference's SB3 baseline did;
-            docs/method.md#sac-baseline). Off by default: a time-out is not a terminal state.
+        timeouts_terminal: Treat every episode end as terminal, time-outs included (the authors' code's SB3 baseline
+            did; docs/method.md#sac-baseline). Off by default: a time-out is not a terminal state.
         device: Device of the records and of the returned transitions.
 
     Example:

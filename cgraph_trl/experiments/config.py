@@ -103,7 +103,7 @@ class OptimConfig:
     tau: float = SACSettings.tau
     """Polyak coefficient of the target critics"""
     updates_per_frame: float | None = None
-    """gradient steps per env step per agent, the update ratio (None: the recipe's default, 1/6 = the reference's 5
+    """gradient steps per env step per agent, the update ratio (None: the recipe's default, 1/6 = the authors' code's 5
     per 30-step episode; the SAC recipe's preset)"""
     learning_starts: int | None = None
     """no gradient step before this many env steps (None: the recipe's default, 0; the SAC recipe's preset)"""
@@ -123,9 +123,9 @@ class NetworkConfig:
     scale_observation: bool = True
     """multiply the observation by the task's fixed observation_scale at the SAC networks' and Evaluators' input
     (RodManipulator: tot_ang and the goal, in degrees, by 1/180; docs/method.md#decision-7-observation-scale);
-    false: raw inputs, as the reference"""
+    false: raw inputs, as the authors' code"""
     critic_layer_norm: bool = False
-    """layer normalisation in every SAC and Evaluator critic's hidden layers (not the reference's), which bounds the
+    """layer normalisation in every SAC and Evaluator critic's hidden layers (not the authors' code's), which bounds the
     values a critic can reach (docs/method.md#decision-14-critic-layer-normalisation)"""
 
 
@@ -155,10 +155,10 @@ class EvaluatorConfig:
     (checked by :func:`evaluator_settings`)."""
 
     policy: Literal["reference", "categorical"] = EvaluatorSettings.policy
-    """'reference' (p = softmax(tanh z), SAC, as the paper) or 'categorical' (the slot sampled from the softmax of
-    the attention logits, discrete SAC; docs/method.md#decision-10-categorical-evaluator)"""
+    """'reference' (the authors' code's Evaluator: p = softmax(tanh z), SAC, as the paper) or 'categorical' (the slot
+    sampled from the softmax of the attention logits, discrete SAC; docs/method.md#decision-10-categorical-evaluator)"""
     alpha_lr: float = 3e-4
-    """Adam learning rate of the Evaluators' temperatures (reference: 3e-4)"""
+    """Adam learning rate of the Evaluators' temperatures (the authors' code: 3e-4)"""
     critic_lr: float | None = None
     """Adam learning rate of the Evaluators' critics (None: --optim.lr)"""
     entropy_fraction: float = EvaluatorSettings.entropy_fraction

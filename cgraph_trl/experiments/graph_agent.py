@@ -56,7 +56,7 @@ class GraphRunConfig(TrainingRunConfig):
     task: str = "cart_stem_contact"
     """the task (cgraph_envs.TASKS: cart_stem_contact, rod_manipulator; or 'package.module:make_task')"""
     seed: int = 0
-    """run seed (torch, numpy, python; the training env uses 10 * seed as the reference)"""
+    """run seed (torch, numpy, python; the training env uses 10 * seed as the authors' code)"""
     selector: str | None = None
     """Selector: one the task offers (cart_stem_contact: rule, contact; rod_manipulator: contact) or 'learned'
     (None: the task's default)"""
@@ -78,7 +78,7 @@ class GraphRunConfig(TrainingRunConfig):
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
     """external relabelling rewards (step, success, failure)"""
     option_discount: Literal["none", "smdp"] = "none"
-    """Evaluator option transitions: 'none' (the reference's: the option's rewards summed, bootstrap gamma^1) or
+    """Evaluator option transitions: 'none' (the authors' code's: the option's rewards summed, bootstrap gamma^1) or
     'smdp' (discounted within the option, bootstrap gamma^T for T actions; docs/method.md#transition-routing)"""
     stack: int = 1
     """independent runs trained together in this process (seeds: one stacked update steps every run's agents): the
@@ -179,7 +179,7 @@ def build_graph_agent(config: GraphRunConfig, task: GraphTask, env: EnvBase) -> 
     selector = make_selector(config, task, run_graph, env, sizes.obs_dim, report)
     graph = run_graph.repeated(runs)  # stacked runs: run g owns nodes [g L, (g + 1) L)
     if runs > 1:
-        selector = BlockSelector(selector, groups=runs)
+        selector = BlockSelector(selector, stack=runs)
     settings = sac_settings(config.network, config.optim, config.buffer, observation_scale=task.observation_scale)
     learned = [name for name in ("external", "internal") if getattr(config, name) == "sac"] + ["evaluator"]
     kinds, policies = {}, {}

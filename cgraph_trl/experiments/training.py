@@ -59,7 +59,7 @@ def check_choices(task: GraphTask, *, selector: str | None = None, internal: str
 def make_env(task: GraphTask, env: EnvConfig, num_envs: int, *, seed: int,
              features: frozenset[str] | tuple[str, ...] = frozenset(), blocks: int = 1) -> EnvBase:
     """One batched env of the task with the recipe's device and the task's options, and the env features the chosen
-    agents read. Recipes make the training env with seed 10 x run seed (the reference's) and the evaluation env with
+    agents read. Recipes make the training env with seed 10 x run seed (the authors' code's) and the evaluation env with
     seed 0 (the trainer reseeds it before every evaluation) and one block per stacked run, so that every run plays
     the same fixed episodes (those of an unstacked run).
 
@@ -101,7 +101,7 @@ def make_warmup(task: GraphTask, warmup: str, env: EnvBase, *, rule_share: float
 
 
 def make_trainer(task: GraphTask, env: EnvBase, eval_env: EnvBase, controller, router, kinds: Sequence, *,
-                 schedule: TrainerConfig, run_dir: Path, config: Any, state: Mapping[str, Any] | None, groups: int,
+                 schedule: TrainerConfig, run_dir: Path, config: Any, state: Mapping[str, Any] | None, stack: int,
                  label_keys: Mapping[str, str] | None = None, log: bool = True,
                  scalars: Mapping[str, float] | None = None) -> tuple[GraphTrainer, TrainingLogger | None]:
     """The recipe's trainer and its TensorBoard logger on ``run_dir``, with the task's evaluation readouts.
@@ -117,30 +117,30 @@ def make_trainer(task: GraphTask, env: EnvBase, eval_env: EnvBase, controller, r
         neighbours = [index[mask].tolist() for index, mask in zip(controller.neighbour_index.cpu(),
                                                                    controller.neighbour_mask.cpu(), strict=True)]
         logger.layout(node_names=controller.node_names, goal_classes=task.goal_class_names(eval_env),
-                      metrics=task.metric_names, neighbours=neighbours, runs=groups, label_keys=tuple(label_keys or ()))
+                      metrics=task.metric_names, neighbours=neighbours, runs=stack, label_keys=tuple(label_keys or ()))
         for tag, value in (scalars or {}).items():
             logger.scalar(tag, value, 0)
     trainer = GraphTrainer(env, eval_env, controller, router, list(kinds), config=schedule, logger=logger,
                            checkpoint_path=run_dir / "checkpoint.pt", eval_positions=task.episode_positions,
                            positions_label=task.positions_label, label_keys=label_keys,
                            goal_classes=task.goal_classes, episode_metrics=task.episode_metrics,
-                           trace_keys=task.trace_keys, groups=groups)
+                           trace_keys=task.trace_keys, stack=stack)
     if state is not None:
         trainer.load_state_dict(state)
     return trainer, logger
 
 
 def write_outputs(run_dir: Path, summary: dict[str, Any], schedule: TrainerConfig, *,
-                  group_summaries: Sequence[dict[str, Any]] = ()) -> None:
+                  run_summaries: Sequence[dict[str, Any]] = ()) -> None:
     """Writes the run's learning curves and ``summary.json`` and prints the summary. With stacked runs
-    (``group_summaries``: one summary per run), each run's curves and summary go to ``run_<g>/`` and the
-    stacked ``summary`` to ``summary.json``."""
+    (``run_summaries``: one summary per run of the stack), each run's curves and summary go to ``run_<g>/`` and the
+    stack's ``summary`` to ``summary.json``."""
     curve = {"window": schedule.solve_window, "threshold": schedule.solve_threshold}
-    if not group_summaries:
+    if not run_summaries:
         write_run_outputs(run_dir, summary, **curve)
     else:
-        for group, run_summary in enumerate(group_summaries):
-            write_run_outputs(run_dir / f"run_{group}", run_summary, **curve)
+        for run, run_summary in enumerate(run_summaries):
+            write_run_outputs(run_dir / f"run_{run}", run_summary, **curve)
         write_summary(run_dir / "summary.json", summary)
     print(json.dumps(summary, indent=2))
 

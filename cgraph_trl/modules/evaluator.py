@@ -3,9 +3,9 @@
 Node i's network maps s to queries in R^d; with the keys H_i [max_degree, d] of its neighbours, a query Q gives one
 logit per slot, Q H_i^T / sqrt(d). Two policies are built on these logits:
 
-* :class:`StackedEvaluatorActor`, the reference's: queries (Q_mu, Q_sigma) give mu = Q_mu H_i^T / sqrt(d) and
-  log sigma = clamp(Q_sigma H_i^T, -20, 2) (unscaled, as in the reference). The sample u = tanh(z), z ~ N(mu, sigma^2),
-  becomes p = softmax(u) over the real slots; the choice is argmax p (the deterministic p is softmax(mu)). Its
+* :class:`StackedEvaluatorActor`, the authors' code's: queries (Q_mu, Q_sigma) give mu = Q_mu H_i^T / sqrt(d) and
+  log sigma = clamp(Q_sigma H_i^T, -20, 2) (unscaled, as in the authors' code). The sample u = tanh(z), z ~ N(mu,
+  sigma^2), becomes p = softmax(u) over the real slots; the choice is argmax p (the deterministic p is softmax(mu)). Its
   log-density is that of u, unbounded as u saturates.
 * :class:`StackedCategoricalEvaluatorActor`: one query gives logits l; the slot is sampled from softmax(l) and the
   action is its one-hot vector (discrete SAC: entropy and critic on the choice itself, the entropy bounded by
@@ -48,7 +48,7 @@ __all__ = [
 
 EVALUATOR_KEY_MODES = ("identifiers", "fixed_random")
 """Evaluator keys: "identifiers" attends over the graph's identifiers h_j (detached; the paper), "fixed_random" over
-fixed N(0, I) vectors drawn at construction (the reference code's artefact), saved in the state dict."""
+fixed N(0, I) vectors drawn at construction (the authors' code's artefact), saved in the state dict."""
 
 
 class _NeighbourAttention(nn.Module):
@@ -155,7 +155,7 @@ class StackedEvaluatorActor(_NeighbourAttention):
         return probs, log_prob
 
     def default_target_entropy(self) -> torch.Tensor:
-        """The reference's target entropy -|N_i| per node, shape [K]."""
+        """The authors' code's target entropy -|N_i| per node, shape [K]."""
         return -self.graph.degree.to(torch.get_default_dtype())
 
 
@@ -295,8 +295,9 @@ class StackedCategoricalEvaluatorCritic(nn.Module):
 class EvaluatorPolicy(StackedNodePolicy):
     """Collection module of the Evaluator: each environment's node chooses a slot of its neighbourhood.
 
-    ``ExplorationType.RANDOM`` samples the actor's action; every other type takes its deterministic one (the reference
-    Evaluator's softmax(mu), the categorical one's most probable slot): either way the choice is argmax mu.
+    ``ExplorationType.RANDOM`` samples the actor's action; every other type takes its deterministic one (the
+    ``reference`` Evaluator's softmax(mu), the categorical one's most probable slot): either way the choice is argmax
+    mu.
 
     Args:
         actor: A StackedEvaluatorActor or StackedCategoricalEvaluatorActor.

@@ -2,8 +2,8 @@
 (docs/method.md#rodmanipulator-experiment).
 
 An expert option plays, from its start node and a direction fixed when it starts, waypoints A_1 .. A_W, each held
-``hold`` actions (RodManipulator's reference experts: A1 A1 A2 A2 A3 A3 A4 A4, so T = 8). The table and the direction
-rule are the environment's (its task description offers the agent); the controller runs the option for its
+``hold`` actions (RodManipulator's experts in the authors' code: A1 A1 A2 A2 A3 A3 A4 A4, so T = 8). The table and the
+direction rule are the environment's (its task description offers the agent); the controller runs the option for its
 ``option_length`` actions, across the nodes it passes, or until it reaches its goal node.
 """
 
@@ -26,9 +26,9 @@ class ExpertTrajectoryAgent(TensorDictModuleBase):
     Reads ``observation``, ``("option", "start_node")`` and ``("option", "steps")`` [N] (actions already taken in the
     option, 0 on its first), and ``("option", "direction")`` [N] when present. The direction is computed by
     ``direction_fn`` on the option's first step (``steps == 0``) and taken from ``("option", "direction")`` on the
-    later ones, so it stays fixed for the whole option as in the reference's training loop (``update_dir`` once at
+    later ones, so it stays fixed for the whole option as in the authors' code's training loop (``update_dir`` once at
     option start). It is written to ``("option", "direction")`` and ``("next", "option", "direction")`` for the
-    collector to carry; where the key is not carried, the direction is recomputed at every step (the reference's
+    collector to carry; where the key is not carried, the direction is recomputed at every step (the authors' code's
     evaluation behaviour). Steps past the last waypoint keep the last waypoint.
 
     Args:

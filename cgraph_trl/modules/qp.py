@@ -1,7 +1,7 @@
 """ProxSuite QP internal agents: one box-constrained least-squares move per environment and action
 (docs/method.md#qp-internal-agent).
 
-The reference's QP twin minimises, in its current contact configuration, the effector error plus a small actuation
+The authors' code's QP twin minimises, in its current contact configuration, the effector error plus a small actuation
 energy under the actuator's displacement and speed bounds (SoftRobots.Inverse, epsilon 1e-3). Here the simulator
 provides the linearisation instead of a twin scene: y(u) = y0 + S u, with S the sensitivity of the effector to the
 actuator with the active contacts kept, and each action solves
@@ -33,7 +33,7 @@ class QPInternalAgent(nn.Module):
     ([N] bool, the latest call).
 
     Keyword Args:
-        eps: Weight of the regularising energy 0.5 eps ||u||^2 (the reference solver's epsilon, 1e-3).
+        eps: Weight of the regularising energy 0.5 eps ||u||^2 (the authors' solver's epsilon, 1e-3).
         eps_abs: ProxSuite's absolute stopping tolerance, on the primal and dual residuals and on the duality gap
             (why the gap: docs/method.md#qp-internal-agent).
         max_iter: ProxSuite's iteration cap per QP (a QP that reaches it falls back).

@@ -51,7 +51,7 @@ def tanh_gaussian_sample(
     """Draw u = tanh(z), z ~ N(mu, exp(log_std)^2) reparameterised, with the log-density of u.
 
     log pi(u) = sum_dims [log N(z; mu, sigma) - log(1 - tanh(z)^2)], the Jacobian term in the stable form
-    2 (log 2 - z - softplus(-2 z)) (as the reference and ``torch.distributions.TanhTransform``).
+    2 (log 2 - z - softplus(-2 z)) (as the authors' code and ``torch.distributions.TanhTransform``).
 
     Args:
         mu: Gaussian means, shape [*B, A].
@@ -138,7 +138,7 @@ class StackedTanhGaussianActor(nn.Module):
 class StackedTwinQ(nn.Module):
     """K pairs of independent critics Q_{m,k}(s, a), m in {0, 1}, as one StackedMLP of 2K stacks.
 
-    Two outputs of one network would share hidden layers; the reference trains two separate networks, so the critics
+    Two outputs of one network would share hidden layers; the authors' code trains two separate networks, so the critics
     are 2K stacks (stack m K + k is critic m of agent k) and stay independent.
 
     Args:

@@ -131,32 +131,32 @@ class RuleSelector(TensorDictModuleBase):
 
 
 class BlockSelector(TensorDictModuleBase):
-    """Selector of independent runs stacked in one batch (e.g. seeds): run g owns nodes [g L, (g + 1) L).
+    """Selector of stacked runs (independent runs in one batch, e.g. seeds): run g owns nodes [g L, (g + 1) L).
 
-    The batch's leading dimension holds ``groups`` contiguous blocks of environments, one per run (a flattened
+    The batch's leading dimension holds ``stack`` contiguous blocks of environments, one per run (a flattened
     [N, T] batch too, being environment-major); ``inner`` labels each state with its run-local node in [0, L), and
     this module offsets it to ``block * L + local``, so that the graph is the runs' disjoint union and every run keeps
-    to its own agents. See ``GraphTrainer(groups=...)``.
+    to its own agents. See ``GraphTrainer(stack=...)``.
 
     Args:
         inner: The run's own Selector (writes ``node`` [*B] in [0, L)); reads and writes the same keys as this one.
-        groups: Number of runs.
+        stack: Number of stacked runs.
 
     Example:
         >>> from tensordict import TensorDict
         >>> one_node = RuleSelector(lambda obs: torch.zeros(obs.shape[:-1]), in_keys=["observation"], num_nodes=1)
-        >>> BlockSelector(one_node, groups=2)(TensorDict({"observation": torch.zeros(4, 8)}, [4]))["node"].tolist()
+        >>> BlockSelector(one_node, stack=2)(TensorDict({"observation": torch.zeros(4, 8)}, [4]))["node"].tolist()
         [0, 0, 1, 1]
     """
 
-    def __init__(self, inner: TensorDictModuleBase, *, groups: int) -> None:
+    def __init__(self, inner: TensorDictModuleBase, *, stack: int) -> None:
         super().__init__()
-        if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
-            raise ValueError(f"groups must be a positive integer, got {groups!r}")
+        if isinstance(stack, bool) or not isinstance(stack, int) or stack < 1:
+            raise ValueError(f"stack must be a positive integer, got {stack!r}")
         self.inner = inner
-        self.groups = groups
-        self.nodes_per_group = int(inner.num_nodes)
-        self.num_nodes = groups * self.nodes_per_group
+        self.stack = stack
+        self.nodes_per_run = int(inner.num_nodes)
+        self.num_nodes = stack * self.nodes_per_run
         self.node_key, self.probs_key = inner.node_key, inner.probs_key
         self.in_keys = list(inner.in_keys)
         self.out_keys = [self.node_key, self.probs_key]
@@ -164,16 +164,16 @@ class BlockSelector(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the run-offset node and the probabilities over all runs' nodes (zero outside the own run's)."""
         size = tensordict.batch_size[0]
-        if size % self.groups:
-            raise ValueError(f"BlockSelector: a batch of {size} environments does not split into {self.groups} runs")
+        if size % self.stack:
+            raise ValueError(f"BlockSelector: a batch of {size} environments does not split into {self.stack} runs")
         self.inner(tensordict)
         local, local_probs = tensordict.get(self.node_key), tensordict.get(self.probs_key)
-        block = torch.arange(size, device=local.device) * self.groups // size
+        block = torch.arange(size, device=local.device) * self.stack // size
         block = block.view((size,) + (1,) * (local.dim() - 1)).expand_as(local)
-        probs = local_probs.new_zeros(*local.shape, self.groups, self.nodes_per_group)
-        probs.scatter_(-2, block[..., None, None].expand(*local.shape, 1, self.nodes_per_group),
+        probs = local_probs.new_zeros(*local.shape, self.stack, self.nodes_per_run)
+        probs.scatter_(-2, block[..., None, None].expand(*local.shape, 1, self.nodes_per_run),
                        local_probs.unsqueeze(-2))
-        tensordict.set(self.node_key, block * self.nodes_per_group + local)
+        tensordict.set(self.node_key, block * self.nodes_per_run + local)
         tensordict.set(self.probs_key, probs.flatten(-2))
         return tensordict
 

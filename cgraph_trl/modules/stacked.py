@@ -27,7 +27,7 @@ class StackedMLP(nn.Module):
         in_features: Input width.
         out_features: Output width.
         num_cells: Hidden width h.
-        depth: Number of hidden layers (3 in the reference: Linear-ReLU x 3, then the output Linear).
+        depth: Number of hidden layers (3 in the authors' code: Linear-ReLU x 3, then the output Linear).
         activation: Hidden activation class, instantiated once.
         input_scale: Fixed multipliers of the first ``len(input_scale)`` input entries (the rest are kept), applied
             before the first layer; not trained and not in the state dict (docs/method.md#decision-7-observation-scale).

@@ -1,4 +1,4 @@
-"""SAC for K stacked agents of one kind, with the reference's neighbour bootstrapping.
+"""SAC for K stacked agents of one kind, with the authors' code's neighbour bootstrapping.
 
 One loss serves the internal agents (continuous actions), the external agents (observation [s | goal code], no
 bootstrapping) and the Evaluators (action p on the padded simplex): the actors share one interface
@@ -32,12 +32,12 @@ __all__ = [
 ]
 
 TARGET_TWINS = ("min", "mean")
-"""How the twin target critics combine in the bootstrap. "min": clipped double Q (SAC's, the reference's), a
+"""How the twin target critics combine in the bootstrap. "min": clipped double Q (SAC's, the authors' code's), a
 pessimism of |Qbar_1 - Qbar_2| / 2 per bootstrap that compounds along the discounted horizon, so it is largest where
 the twins disagree most; "mean": their average, without that term (docs/method.md#decision-11-twin-mean-target)."""
 
 CRITIC_LOSSES = ("mse", "huber")
-"""How the critics fit their target y. "mse": (Q - y)^2 (SAC's, the reference's); "huber": 2 Huber_delta(Q - y), the
+"""How the critics fit their target y. "mse": (Q - y)^2 (SAC's, the authors' code's); "huber": 2 Huber_delta(Q - y), the
 same below ``huber_delta`` and 2 delta |Q - y| - delta^2 above it, so a sample's pull on the critic is bounded: a
 few huge errors (heavy-tailed rewards, a target that has run away) cannot dominate the fit (DQN's error clipping;
 docs/method.md#decision-13-huber-critic-loss)."""
@@ -68,8 +68,8 @@ class StackedSACLoss(nn.Module):
         neighbour_bootstrap: Bootstrap from the next node's agent (internal agents, Evaluators).
         bootstrap: One of :data:`BOOTSTRAP_PATHS` ("auto": sparse on the CPU, dense on CUDA); used only with
             ``neighbour_bootstrap``; both give the same targets. Never "sparse" under CUDA-graph capture.
-        alpha_init: Initial temperature (log alpha starts at log alpha_init; reference 1).
-        backup_entropy: Keep the temperature term in the critic target (soft values, SAC's and the reference's);
+        alpha_init: Initial temperature (log alpha starts at log alpha_init; the authors' code: 1).
+        backup_entropy: Keep the temperature term in the critic target (soft values, SAC's and the authors' code's);
             False drops it (y = r + gamma (1 - done) min_m Qbar): the critics learn the policy's plain values and the
             entropy only regularises the actor (docs/method.md#decision-10-categorical-evaluator).
         target_twins: One of :data:`TARGET_TWINS`: how the twin target critics combine in the bootstrap (written
@@ -312,7 +312,7 @@ class StackedSACLoss(nn.Module):
         """All per-agent losses at the current parameters (torchrl's SACLoss convention), as a TensorDict [K].
 
         Entries: loss_qvalue, loss_actor, loss_alpha, alpha, entropy. Sum the losses for one joint backward; the
-        :class:`StackedSACUpdater` instead steps the critics first, as the reference does.
+        :class:`StackedSACUpdater` instead steps the critics first, as the authors' code does.
         """
         loss_qvalue = self.qvalue_loss(batch, ready)
         loss_actor, loss_alpha, entropy = self.actor_losses(batch, ready)
@@ -491,10 +491,10 @@ class StackedAdam:
 
 
 class StackedSACUpdater:
-    """One SAC gradient step of all K agents of a StackedSACLoss, with the reference's order and optimisers.
+    """One SAC gradient step of all K agents of a StackedSACLoss, with the authors' code's order and optimisers.
 
     Each :meth:`update`: (1) one Adam step of the critics on the critic loss; (2) one Adam step of the actors and of
-    the temperatures on the actor and temperature losses (with the freshly updated critics, as the reference does);
+    the temperatures on the actor and temperature losses (with the freshly updated critics, as the authors' code does);
     (3) Polyak update of the target critics. The optimisers are :class:`StackedAdam`: each agent has its own step
     count, and agents with ``ready`` False are left bitwise unchanged (parameters, moments, target critics), exactly
     as K separate agents of which only the ready ones are updated.
@@ -503,7 +503,8 @@ class StackedSACUpdater:
         loss: The stacked loss (owns actor, critic, target critic and log alpha).
         actor_lr: Adam learning rate of the actors.
         critic_lr: Adam learning rate of the critics.
-        alpha_lr: Adam learning rate of log alpha (reference: 1e-4 internal and external agents, 3e-4 Evaluators).
+        alpha_lr: Adam learning rate of log alpha (the authors' code: 1e-4 internal and external agents, 3e-4
+            Evaluators).
         tau: Polyak coefficient of the target critics.
     """
 

@@ -1,8 +1,9 @@
 """Supervised training of the attention Selector on labelled states.
 
-Fixes two reference bugs (docs/method.md#decision-2-known-bugs-are-fixed): the cross-entropy is taken on the logits
-(the reference applied it to softmax outputs, a double softmax), and the data is shuffled once and cut into disjoint
-train / validation / test splits (the reference reshuffled train and validation independently, so they overlapped).
+Fixes two bugs of the authors' code (docs/method.md#decision-2-known-bugs-are-fixed): the cross-entropy is taken on the
+logits (the authors' code applied it to softmax outputs, a double softmax), and the data is shuffled once and cut into
+disjoint train / validation / test splits (the authors' code reshuffled train and validation independently, so they
+overlapped).
 """
 
 from __future__ import annotations
@@ -101,12 +102,12 @@ def train_selector(
         selector: The attention Selector to train in place.
         observations: States, float [M, obs_dim].
         labels: Node labels, int64 [M] in [0, num_nodes).
-        batch_size: Minibatch size (reference 64).
-        lr: Adam learning rate (reference 1e-4).
+        batch_size: Minibatch size (the authors' code: 64).
+        lr: Adam learning rate (the authors' code: 1e-4).
         max_epochs: Upper bound on epochs.
         val_fraction: Fraction of the kept rows used for validation.
         test_fraction: Fraction of the kept rows held out for the final test.
-        balance: Keep the same number of rows of every class (the smallest class's count), as the reference.
+        balance: Keep the same number of rows of every class (the smallest class's count), as the authors' code.
         seed: Seed of the split and minibatch order (a private generator; the global RNG is untouched).
         target_accuracy: Stop early once validation accuracy reaches it.
         progress: Show a progress bar over epochs.

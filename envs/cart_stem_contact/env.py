@@ -55,7 +55,7 @@ class CartStemContactEnv(BatchedWarpEnv):
     Keyword Args:
         device: Torch device of the tensors and of the Warp simulator ("cpu", "cuda:0").
         reset_mode: "fixed" (default: start clamped to [x_left + 3, x_right - 3], no goal lag) or "sofagym2022"
-            (the reference's sign-flip clamp and goal-lag bug, docs/envs/cart_stem_contact.md#reset-distribution).
+            (the authors' code's sign-flip clamp and goal-lag bug, docs/envs/cart_stem_contact.md#reset-distribution).
         max_episode_steps: Actions per episode before ``truncated``.
         linearisation: Also output ``tip_sensitivity`` after every reset and step (for the QP internal agent).
         params: Simulator parameters (``CartStemContactParams``); the defaults are the paper's V2 scene.

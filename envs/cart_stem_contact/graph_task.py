@@ -3,7 +3,7 @@
 Three nodes, one per contact configuration: touching the left obstacle, no contact, touching the right one, with
 neighbourhoods [[0, 1], [0, 1, 2], [1, 2]] (the paper's graph). The Selectors are the paper's geometric rule on the
 observation and the simulated contact label; the learned Selector is trained on the rule's labels of states visited
-by the reference data script's policy (a +-1 action held for 9 actions, then uniform). The task offers the ProxSuite
+by the authors' data script's policy (a +-1 action held for 9 actions, then uniform). The task offers the ProxSuite
 QP internal agent, which reads the simulator's linearisation, an Evaluator rule for the warm-up, and evaluation
 quantities that say where failures come from. See docs/envs/cart_stem_contact.md.
 """
@@ -32,7 +32,7 @@ NODE_NAMES = ("left", "free", "right")
 FREE_NODE = NODE_NAMES.index("free")
 GOAL_CLASS_NAMES = ("behind_left", "behind_right", "free")
 REFERENCE_HOLD_STEPS = 9
-"""Actions of the held +-1 phase of the reference data script's exploration policy (drawn at step 0)."""
+"""Actions of the held +-1 phase of the authors' data script's exploration policy (drawn at step 0)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +40,7 @@ class CartStemContactOptions:
     """Environment options of the CartStemContact task (``--env.options key=value``)."""
 
     reset_mode: Literal["fixed", "sofagym2022"] = "fixed"
-    """reset distribution: the fixed clamp, or the reference's sign-flip clamp with goal lag
+    """reset distribution: the fixed clamp, or the authors' code's sign-flip clamp with goal lag
     (docs/envs/cart_stem_contact.md#reset-distribution)"""
 
 

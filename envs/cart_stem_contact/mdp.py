@@ -157,7 +157,7 @@ def sample_reset(
         num_envs: Number of environments drawn.
 
     Keyword Args:
-        mode: "fixed" (the evident intent, default of the envs) or "sofagym2022" (the reference quirks).
+        mode: "fixed" (the evident intent, default of the envs) or "sofagym2022" (the authors' code's quirks).
         lagged_goal_x: Goal drawn at each environment's previous reset [cm], shape [num_envs]; used only in
             "sofagym2022" mode.
         pins: Optional ``{name: tensor [num_envs] or scalar}`` for names in :data:`PIN_KEYS` [cm]; NaN = sample.

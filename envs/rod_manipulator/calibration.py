@@ -1,4 +1,4 @@
-"""Tet-FEM reference for the bending stiffness of the RodManipulator finger.
+"""Tet-FEM ground truth for the bending stiffness of the RodManipulator finger.
 
 It solves the finger's solid of revolution as a small-strain linear-elastic continuum, under load cases a Newton rod
 can reproduce exactly, so that the rod's stiffness is calibrated against a number rather than a formula (why, and the
@@ -19,7 +19,7 @@ nodes; the layers shrink to ``refined_layer_height`` at the strain singularities
 surface (``ring_grading``).
 
 FEM (:func:`stiffness_matrix`): isotropic linear elasticity on 4-node or 10-node isoparametric tetrahedra, the
-4-point Gauss rule, COO assembly into scipy.sparse (the reference uses 10-node tetrahedra). Dirichlet and rigid-group
+4-point Gauss rule, COO assembly into scipy.sparse (the ground truth uses 10-node tetrahedra). Dirichlet and rigid-group
 conditions are eliminated through a sparse reduction matrix T (u = T q); T^T K T is factorised once per constraint
 set by SuperLU.
 
@@ -619,7 +619,7 @@ def tip_traction_compliance(
 
 @dataclasses.dataclass(frozen=True)
 class LoadCase:
-    """One reference experiment on the finger.
+    """One FEM ground-truth experiment on the finger.
 
     Attributes:
         description: What is held, what is loaded and what is measured.
@@ -800,7 +800,7 @@ solving the production FEM in every test run."""
 
 @functools.cache
 def reference_tip_compliance(case: str = "clamped_tip_force") -> float:
-    """Reference compliance [mm/N] of a :data:`LOAD_CASES` case at the production resolution (computed once)."""
+    """FEM ground-truth compliance [mm/N] of a :data:`LOAD_CASES` case at the production resolution (computed once)."""
     return case_compliance(case, PRODUCTION)
 
 

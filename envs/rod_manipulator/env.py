@@ -72,7 +72,7 @@ class RodManipulatorEnv(BatchedWarpEnv):
     Keyword Args:
         device: Torch device of the tensors and of the simulator ("cpu", "cuda:0").
         max_episode_steps: Actions per episode before ``truncated``.
-        params: Simulator parameters (``RodManipulatorParams``); the defaults are the reference scene.
+        params: Simulator parameters (``RodManipulatorParams``); the defaults are the authors' scene.
         seed: Seed of the env's own generator; ``None`` draws one from the OS.
         blocks: The batch is this many equal blocks of environments that draw the same goals at every reset; block
             0 draws what an env of ``num_envs / blocks`` draws with the same seed.
@@ -81,9 +81,9 @@ class RodManipulatorEnv(BatchedWarpEnv):
             outputs (this draws goals every step, so its random stream differs from "raise"); "raise": the step raises
             ``RuntimeError`` naming the environments (reset them to go on).
         capture: Replay each action's substeps as a CUDA graph (``None``: on CUDA devices; never on the CPU).
-        distance_term: Whether the reward has the reference's distance term reward_dist / 4 (``False``: the reward
+        distance_term: Whether the reward has the authors' code's distance term reward_dist / 4 (``False``: the reward
             is 3 reward_ang alone; :func:`~cgraph_envs.rod_manipulator.mdp.compute_reward`).
-        clip_angle_reward: Whether reward_ang is clipped at -1, the untouched bar's value (not the reference's).
+        clip_angle_reward: Whether reward_ang is clipped at -1, the untouched bar's value (not the authors' code's).
         start: "rest" (default, the paper's task): every episode starts from the settled rest state; "grasped": from
             the state the checks' squeeze grasp (``experts.SQUEEZE_GRASP``, 8 actions played once at construction)
             leaves, both fingers pressing the bar's side faces, tot_ang counted from there (not the paper's task).

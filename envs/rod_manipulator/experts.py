@@ -1,4 +1,4 @@
-"""The reference's expert trajectories of RodManipulator: the waypoint table and the direction rule.
+"""The authors' code's expert trajectories of RodManipulator: the waypoint table and the direction rule.
 
 An expert option plays, from the contact-configuration node it starts in and a direction fixed when it starts
 (+1 when tot_ang <= goal, else -1), four waypoint actions A1..A4, each held two actions (A1 A1 A2 A2 A3 A3 A4 A4): lift
@@ -20,7 +20,7 @@ __all__ = ["CENTRED_PITCH", "EXPERT_HOLD", "SQUEEZE_GRASP", "SQUEEZE_TURN", "dir
            "squeeze_action"]
 
 EXPERT_HOLD = 2
-"""Actions each waypoint is held (the reference's A1 A1 A2 A2 A3 A3 A4 A4)."""
+"""Actions each waypoint is held (the authors' code's A1 A1 A2 A2 A3 A3 A4 A4)."""
 
 # (a2, a3, a8) of A1..A4: finger 0's mid roll and pitch and the base height; finger 1's mid frame mirrors finger 0's
 # (a6 = -a2, a7 = -a3) and the tip entries stay 0. First index: direction +1, then -1.
@@ -35,7 +35,7 @@ _ROWS = {
 
 
 def direction(observation: torch.Tensor) -> torch.Tensor:
-    """The reference's ``dir`` as an index: 0 (+1) if tot_ang <= goal, 1 (-1) if tot_ang > goal.
+    """The authors' code's ``dir`` as an index: 0 (+1) if tot_ang <= goal, 1 (-1) if tot_ang > goal.
 
     Args:
         observation: RodManipulator observations [N, 23]; tot_ang [deg] at index 21, the goal [deg] at 22.
@@ -62,7 +62,7 @@ def expert_table(num_nodes: int = 5) -> torch.Tensor:
 
 
 def squeeze_action(mid_roll: float, base: float, pitch: float = 0.0, lean: float = 0.0) -> list[float]:
-    """A symmetric two-finger action (not from the reference: the scripted grasp of the checks).
+    """A symmetric two-finger action (not from the authors' code: the scripted grasp of the checks).
 
     Finger 0's mid frame rolls by ``mid_roll`` (toward +y) and its tip frame rolls back past vertical by ``lean``
     (its lower end toward the bar); finger 1 mirrors it (toward -y); ``pitch`` swings finger 0's mid frame toward -x

@@ -2,8 +2,8 @@
 
 Five nodes, one per contact configuration of the two fingers on the bar (docs/envs/rod_manipulator.md,
 "Contact-configuration nodes"): 0 no useful contact, 1 and 2 finger 0 on the +n side (cross / no cross), 3 and 4
-finger 0 on the -n side, with the reference's directed graph [[0, 4], [1, 4], [2], [3, 2], [4]]. The Selector is the
-simulated contact label (a collision test, not learned); the external agents offered are the reference's expert
+finger 0 on the -n side, with the authors' code's directed graph [[0, 4], [1, 4], [2], [3, 2], [4]]. The Selector is the
+simulated contact label (a collision test, not learned); the external agents offered are the authors' code's expert
 trajectories, played from the node and the direction (toward the goal) at their start.
 """
 
@@ -47,12 +47,12 @@ class RodManipulatorOptions:
     """Environment options of the RodManipulator task (``--env.options key=value``)."""
 
     reference_floor_grouping: bool = False
-    """the reference's collision groups: the floor does not collide with finger 1
+    """the authors' code's collision groups: the floor does not collide with finger 1
     (docs/envs/rod_manipulator.md#collision-groups)"""
     distance_term: bool = True
-    """the reward's distance term reward_dist / 4 (the reference's reward has it; false: 3 reward_ang alone)"""
+    """the reward's distance term reward_dist / 4 (the authors' code's reward has it; false: 3 reward_ang alone)"""
     clip_angle_reward: bool = False
-    """reward_ang clipped at -1, the untouched bar's value (not the reference's: turning the bar the wrong way then
+    """reward_ang clipped at -1, the untouched bar's value (not the authors' code's: turning the bar the wrong way then
     costs no more than not touching it)"""
     start: Literal["rest", "grasped"] = "rest"
     """where episodes start: "rest" (the paper's task) or "grasped", the fingers already holding the bar after the
@@ -94,14 +94,14 @@ docs/envs/rod_manipulator.md, "The turn as internal agent, and a hand-set Evalua
 
 def make_evaluator_rule(env, *, release: float = RULE_RELEASE) -> ReconfigureOnce:
     """The hand-set Evaluator rule (approach from node 0, one reconfiguration past ``release`` toward goals beyond
-    one grasp), for the warm-up's Evaluator demonstrations (``--collector.warmup rule``) and as the reference a
+    one grasp), for the warm-up's Evaluator demonstrations (``--collector.warmup rule``) and as the baseline a
     learned Evaluator is measured against."""
     graph = ConfigurationGraph(NEIGHBOURS, identifier_dim=1)
     return ReconfigureOnce(graph.neighbour_index, graph.neighbour_mask, release).to(env.device)
 
 
 def make_expert_agent(env) -> ExpertTrajectoryAgent:
-    """The reference's expert trajectories (four waypoints, each held two actions), on the env's device."""
+    """The authors' code's expert trajectories (four waypoints, each held two actions), on the env's device."""
     return ExpertTrajectoryAgent(expert_table(len(NEIGHBOURS)), hold=EXPERT_HOLD,
                                  direction_fn=direction).to(env.device)
 
@@ -215,7 +215,7 @@ def make_task() -> GraphTask:
         internal_agents={"turn": AgentOffer(make=make_turn_agent, description="the demonstrator's scripted turn "
                                             "(the fingers led round the bar toward the goal), stateless")},
         external_agents={"expert": AgentOffer(make=make_expert_agent,
-                                              description="the reference's expert reconfiguration trajectories")},
+                                              description="the authors' code's expert reconfiguration trajectories")},
         demonstrator=AgentOffer(make=make_demonstrator, description="scripted squeeze grasp and turn, with one "
                                 "reconfiguration by the expert option toward goals beyond one grasp"),
         evaluator_rule=AgentOffer(make=make_evaluator_rule, description="approach from no contact, one "

@@ -3,7 +3,7 @@
 The simulator knows the fingers, the bar and their contacts, and measures the markers, the cumulative bar angle and
 the contact-configuration node in Warp kernels. What makes it a task lives here (``docs/envs/rod_manipulator.md``):
 the action mapping (additive Euler angles of the imposed frames, the shared base height, +1 = down), the reward
-(3 reward_ang + reward_dist / 4), the success test on the rounded angle and the reference's goal sampling. Every
+(3 reward_ang + reward_dist / 4), the success test on the rounded angle and the authors' code's goal sampling. Every
 function takes and returns tensors with a leading ``[num_envs]`` dimension and never leaves the device.
 
 Example:
@@ -86,10 +86,10 @@ def check_action(action: torch.Tensor, num_envs: int, *, key: str = "action") ->
 
 
 def action_to_target(action: torch.Tensor, *, num_envs: int) -> torch.Tensor:
-    """Targets of the simulator's commands: the reference's mapping of actions clipped to [-1, 1].
+    """Targets of the simulator's commands: the authors' code's mapping of actions clipped to [-1, 1].
 
     Entries 0-7 give frame angles 45 a [deg] (finger f: tip roll, tip pitch, mid roll, mid pitch; the simulator adds
-    each tip angle to its mid angle, the reference's additive Euler angles); entry 8 gives the base height
+    each tip angle to its mid angle, the authors' code's additive Euler angles); entry 8 gives the base height
     -20 a - 20 [mm].
 
     Args:
@@ -107,7 +107,7 @@ def action_to_target(action: torch.Tensor, *, num_envs: int) -> torch.Tensor:
 
 def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance: torch.Tensor, *,
                    distance_term: bool = True, clip_angle_reward: bool = False) -> torch.Tensor:
-    """The reference's reward 3 reward_ang + reward_dist / 4 (``distance_term=False``: 3 reward_ang alone).
+    """The authors' code's reward 3 reward_ang + reward_dist / 4 (``distance_term=False``: 3 reward_ang alone).
 
     reward_ang = -|goal - tot_ang| / |goal|; reward_dist = sum over the fingers of min(0, (30 - d_f) / 30), d_f the
     smallest distance from finger f's sensors to the bar axis.
@@ -118,9 +118,9 @@ def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance:
         sensor_distance: d_f [mm], shape [num_envs, 2].
 
     Keyword Args:
-        distance_term: Whether reward_dist is added (the reference's reward has it; without it nothing rewards
+        distance_term: Whether reward_dist is added (the authors' code's reward has it; without it nothing rewards
             approaching the bar before it turns).
-        clip_angle_reward: Whether reward_ang is clipped at -1, its value for an untouched bar (not the reference's:
+        clip_angle_reward: Whether reward_ang is clipped at -1, its value for an untouched bar (not the authors' code's:
             with it, turning the bar the wrong way or past twice the goal costs no more than not touching it).
 
     Returns:
@@ -136,7 +136,7 @@ def compute_reward(bar_angle: torch.Tensor, goal: torch.Tensor, sensor_distance:
 
 
 def compute_success(bar_angle: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """|goal - round(tot_ang, 1)| < 5 (bool, same shape): the reference's termination test."""
+    """|goal - round(tot_ang, 1)| < 5 (bool, same shape): the authors' code's termination test."""
     rounded = torch.round(bar_angle * 10.0) / 10.0
     return (goal - rounded).abs() < SUCCESS_TOLERANCE
 

@@ -32,7 +32,7 @@ _GOAL = np.array([44.0, 160.0, 44.0])
 _CONTACT = np.array([214.0, 39.0, 40.0])
 _LIGHT = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
 _FLOOR_HALF_WIDTH = 100.0
-"""The reference's floor is a 200 x 200 mm plate."""
+"""The authors' code's floor is a 200 x 200 mm plate."""
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
-"""A scripted RodManipulator controller: squeeze grasp, turn, and one reconfiguration by the reference's expert option.
+"""A scripted RodManipulator controller: squeeze grasp, turn, and one reconfiguration by the authors' code's expert
+option.
 
-Not the reference's: the scripted internal agents of the simulator's checks (docs/envs/rod_manipulator.md,
+Not the authors' code's: the scripted internal agents of the simulator's checks (docs/envs/rod_manipulator.md,
 "Limitations"), kept as one batched module so that the measurement recipe
 (``recipes/studies/measure_rod_single_grasp.py``) and the learners' demonstration warm-up
 (``--collector.warmup demonstrator``) play the same script.
@@ -11,7 +12,7 @@ Per environment the script runs four phases:
 1. the turn: each action commands both fingers' lower ends to the points of a circle of radius ``radius`` about the
    observed bar centre, at the bar angle plus ``lead`` (at most ``GOAL_LEAD`` past the goal, so that the bar stops
    there), finger 1 opposite finger 0, the bases at -30 mm;
-2. once tot_ang passes ``release`` and the goal lies beyond ``regrasp_above``: the reconfiguration, the reference's
+2. once tot_ang passes ``release`` and the goal lies beyond ``regrasp_above``: the reconfiguration, the authors' code's
    expert option of the node held, toward the goal (``regrasp_by="expert"``), or ``LIFT`` then the squeeze grasp
    again from the air (``"squeeze"``);
 3. the turn again, the bar angle less 180 degrees (the fingers hold the other faces).
@@ -183,7 +184,7 @@ class ScriptedTurn(TensorDictModuleBase):
 
 
 class ReconfigureOnce(EvaluatorRule):
-    """A rule in the Evaluator's place, the hand-set reference for a learned one: from node 0 take the approach
+    """A rule in the Evaluator's place, the hand-set baseline for a learned one: from node 0 take the approach
     option; from a node whose edge reconfigures (1 and 3) take it where the goal lies beyond ``regrasp_above`` and
     tot_ang is between ``release`` and ``regrasp_above`` (so a second grasp that reads node 3 again past it keeps
     turning); elsewhere stay.
@@ -223,7 +224,7 @@ class GraspAndTurn(TensorDictModuleBase):
         release: tot_ang [deg] past which the first grasp lets go, float or [N].
 
     Keyword Args:
-        regrasp_by: ``"expert"`` (the reference's expert option of the node held) or ``"squeeze"``.
+        regrasp_by: ``"expert"`` (the authors' code's expert option of the node held) or ``"squeeze"``.
         regrasp_above: The script reconfigures only toward goals above this [deg] (0: always, once past release).
         near_goal_lead: ``(below, lead)``: toward goals below ``below`` [deg] the turn leads the bar by at most
             ``lead`` [deg] past the goal instead of ``GOAL_LEAD``; None: ``GOAL_LEAD`` for every goal.

@@ -154,7 +154,7 @@ def newton_compliances(params: RodManipulatorParams | None = None, *, iterations
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Print the FEM reference, the unscaled and the calibrated rod (closed form, and with ``--newton`` measured in
+    """Print the FEM ground truth, the unscaled and the calibrated rod (closed form, and with ``--newton`` measured in
     the simulator), and the fitted scales."""
     import argparse
 

@@ -1,6 +1,6 @@
 """Benchmark: what stacking seeds in one process buys for the SAC baseline's updates (``--stack`` of the SAC recipe).
 
-A stacked run of G seeds does one stacked SAC update for all G agents (``GraphTrainer(groups=G)``), where G separate
+A stacked run of G seeds does one stacked SAC update for all G agents (``GraphTrainer(stack=G)``), where G separate
 processes would do G updates. This measures seed-updates per second (G gradient steps of one agent each per stacked
 update) for G = 1, 2, 5, 10 at the SB3 preset's sizes (2x128 networks, batch 200, no neighbour bootstrap, the
 baseline's graph having no edges), eager and, on CUDA, as a captured CUDA graph; the ratio is to G = 1 of the same

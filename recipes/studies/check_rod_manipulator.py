@@ -44,7 +44,7 @@ class CheckConfig:
     """Which checks to run."""
 
     calibration: bool = False
-    """also solve the tet-FEM reference (about a minute) and measure the finger against it"""
+    """also solve the tet-FEM ground truth (about a minute) and measure the finger against it"""
     stress_worlds: int = 0
     """worlds of the random-action stress run (0: none)"""
     stress_steps: int = 90

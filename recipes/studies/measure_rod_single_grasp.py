@@ -19,14 +19,14 @@ out of the grip, not following it). The result is the largest over the grid; the
 
 With ``--regrasp``, the same script also measures what one reconfiguration adds within one 30-action episode of the
 task's goal ``--regrasp-goal`` (280 degrees, the paper's figure): grasp, turn until tot_ang passes a release angle,
-reconfigure (``--regrasp-by expert``: the reference's expert option of the node held, toward the goal, which lifts
+reconfigure (``--regrasp-by expert``: the authors' code's expert option of the node held, toward the goal, which lifts
 the fingers, swaps their sides and lowers them onto the other faces; ``squeeze``: lift in the closed pose, then the
 squeeze grasp again from the air), turn on with the bar angle less 180 degrees (the fingers hold the other faces),
 leading the bar at most ``GOAL_LEAD`` past the goal, until the env reports success or the episode ends. One world per
 (lead, radius, release angle); ``--gif`` replays one world's episode alone and renders it. Per world the JSON gives
 where it was solved and what the reconfiguration did to the bar: the largest bar turn in one action with no finger
 touching it, and how far its centre moved (a bar at rest on the floor does neither; a flung one does both). These are
-scripted internal agents around the reference's expert option: they say the goal is reachable on this simulator with
+scripted internal agents around the authors' code's expert option: they say the goal is reachable on this simulator with
 one reconfiguration, not that a learned agent finds it.
 
 Run:
@@ -128,7 +128,7 @@ class Config:
     release_angles: tuple[float, ...] = (110.0, 130.0, 150.0, 170.0)
     """tot_ang [deg] past which the first grasp lets go"""
     regrasp_by: Literal["expert", "squeeze"] = "expert"
-    """how the regrasp episodes reconfigure: the reference's expert option of the node held at the release (toward
+    """how the regrasp episodes reconfigure: the authors' code's expert option of the node held at the release (toward
     the goal), or LIFT then the squeeze grasp again from the air"""
     gif: Path | None = None
     """with --regrasp: GIF of world --gif-world's episode (rendered by env.render)"""
@@ -388,7 +388,7 @@ RELEASES = {
     "expert option": None,
 }
 """Ways of letting go of the bar, each followed by two actions of the open pose lifted to 0 mm. ``"expert option"``:
-the reference's expert trajectory of the node the bar is held in, toward a larger angle (eight actions)."""
+the authors' code's expert trajectory of the node the bar is held in, toward a larger angle (eight actions)."""
 
 
 def measure_release(config: Config) -> dict:

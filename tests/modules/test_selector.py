@@ -53,7 +53,7 @@ def test_block_selector_offsets_each_block_into_its_runs_nodes():
     """Two runs of a three-node rule: envs 0-1 keep nodes 0-2, envs 2-3 get 3-5; a flattened [N, T] batch is
     labelled by its environment's block; probabilities are one-hot over all six nodes."""
     rule = RuleSelector(_left_of(-2.0), in_keys=["observation"], num_nodes=3)
-    selector = BlockSelector(rule, groups=2)
+    selector = BlockSelector(rule, stack=2)
     obs = torch.tensor([[-4.0, -4.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0],   # node 0
                         [0.0, 0.0, -5.0, 5.0, 2.0, 1.0, 2.0, 0.0]])   # node 1
     td = selector(TensorDict({"observation": obs.repeat(2, 1)}, [4]))

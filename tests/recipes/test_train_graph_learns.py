@@ -47,7 +47,7 @@ def test_the_readme_configuration_learns_to_reach_the_goals(tmp_path, single_thr
     def evaluated_first(trainer, **kwargs):
         trainer.evaluate()  # the training RNG streams are untouched (tests/test_trainer.py)
         untrained.extend(float(episodes["success"].float().mean())
-                         for episodes in trainer.group_episodes(trainer.last_eval))
+                         for episodes in trainer.run_episodes(trainer.last_eval))
         return original(trainer, **kwargs)
 
     recipe.train_with_progress = evaluated_first
