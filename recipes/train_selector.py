@@ -97,8 +97,8 @@ class Config:
 def first_occurrences(observation: torch.Tensor) -> torch.Tensor:
     """Rows of the first occurrence of each distinct observation row (exact float equality), ascending, int64.
 
-    The dynamics revisit a few states exactly (a cart back at the same clamped position with the beam settled the
-    same way, ~0.07 % of the rows of a 500k run); keeping one copy guarantees that no state is in two splits.
+    The dynamics revisit a few states exactly (docs/method.md#selector-training); keeping one copy guarantees that no
+    state is in two splits.
     """
     _, inverse = torch.unique(observation, dim=0, return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), len(observation), dtype=torch.int64)

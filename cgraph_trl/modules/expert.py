@@ -23,13 +23,11 @@ _DIRECTION_KEY = ("option", "direction")
 class ExpertTrajectoryAgent(TensorDictModuleBase):
     """Plays ``table[start_node, direction, steps // hold]``, batched over environments.
 
-    Reads ``observation``, ``("option", "start_node")`` and ``("option", "steps")`` [N] (actions already taken in the
-    option, 0 on its first), and ``("option", "direction")`` [N] when present. The direction is computed by
-    ``direction_fn`` on the option's first step (``steps == 0``) and taken from ``("option", "direction")`` on the
-    later ones, so it stays fixed for the whole option as in the authors' code's training loop (``update_dir`` once at
-    option start). It is written to ``("option", "direction")`` and ``("next", "option", "direction")`` for the
-    collector to carry; where the key is not carried, the direction is recomputed at every step (the authors' code's
-    evaluation behaviour). Steps past the last waypoint keep the last waypoint.
+    Reads ``observation``, ``("option", "start_node")``, ``("option", "steps")`` [N] (actions already taken in the
+    option, 0 on its first) and ``("option", "direction")`` [N] when present. The direction is ``direction_fn``'s on
+    the option's first step and the carried one after it (fixed for the whole option; recomputed at every step where
+    the key is not carried); it is written to ``("option", "direction")`` and ``("next", "option", "direction")``.
+    Steps past the last waypoint keep the last waypoint. Why: docs/method.md#rodmanipulator-experiment.
 
     Args:
         table: Waypoint actions, shape [num_nodes, num_directions, num_waypoints, action_dim].

@@ -25,12 +25,10 @@ __all__ = ["QPInternalAgent"]
 class QPInternalAgent(nn.Module):
     """Batched box-constrained least-squares moves solved with ProxSuite (one dense QP per environment).
 
-    A problem that cannot be solved falls back to the *zero move* projected onto the box (``clamp(0, lower, upper)``;
-    plain 0 where the bounds are unusable): "hold the actuators". This happens for non-finite inputs, an empty box
-    (lower > upper) or a solver status other than solved (or a non-finite / out-of-box result); such problems never
-    reach the solver or are discarded after it, and each one is counted in :attr:`fallbacks` (cumulative, int64
-    scalar buffer; logged as ``qp/fallbacks`` through :meth:`logged_scalars`) and flagged in :attr:`last_fallback`
-    ([N] bool, the latest call).
+    A problem that cannot be solved (non-finite input, empty box, solver failure, a result outside the box) gets the
+    zero move projected onto the box, ``clamp(0, lower, upper)`` (0 where the bounds are unusable), is counted in
+    :attr:`fallbacks` (cumulative int64 buffer, logged as ``qp/fallbacks``) and flagged in :attr:`last_fallback`
+    ([N] bool, the latest call). The QP and its tolerances: docs/method.md#qp-internal-agent.
 
     Keyword Args:
         eps: Weight of the regularising energy 0.5 eps ||u||^2 (the authors' solver's epsilon, 1e-3).

@@ -331,14 +331,10 @@ class StackedSACLoss(nn.Module):
 class StackedCategoricalSACLoss(StackedSACLoss):
     """Discrete SAC (Christodoulou 2019) for the categorical Evaluators, with the same neighbour bootstrapping.
 
-    The choice distribution is known, so the loss takes expectations where :class:`StackedSACLoss` draws samples:
-    V_j(s') = sum_a pi_j(a|s') (min_m Qbar_{m,j}(s', a) - alpha_i log pi_j(a|s')) in the critic target, and the actor
-    loss sum_a pi_i(a|s) (alpha_i log pi_i(a|s) - min_m Q_{m,i}(s, a)), whose gradient reaches the actor through pi
-    alone. The entropy -sum_a pi log pi is bounded by log |N_i|; with ``backup_entropy=False`` (the kit's default for
-    these Evaluators, ``EvaluatorSettings``) the target has no temperature term at all
-    (docs/method.md#decision-10-categorical-evaluator). The critic loss is the parent's, on Q at the stored choice.
-    Arguments are :class:`StackedSACLoss`'s, with a ``StackedCategoricalEvaluatorActor`` and a
-    ``StackedCategoricalEvaluatorCritic``.
+    The loss takes expectations over the known choice distribution where :class:`StackedSACLoss` draws samples, in
+    the critic target and in the actor loss; the critic loss is the parent's, on Q at the stored choice (the formulas
+    and why: docs/method.md#decision-10-categorical-evaluator). Arguments are :class:`StackedSACLoss`'s, with a
+    ``StackedCategoricalEvaluatorActor`` and a ``StackedCategoricalEvaluatorCritic``.
 
     Example:
         >>> from cgraph_trl.graph import ConfigurationGraph
