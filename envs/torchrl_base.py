@@ -3,8 +3,8 @@
 Both environments are ``batch_size=[num_envs]`` TorchRL envs over one batched simulator whose state stays in Warp
 arrays, with a CPU reset generator (one seed, one set of episodes on every device), episode bookkeeping held as
 ``[num_envs]`` tensors, masked resets that leave the other environments bitwise untouched, and checkpoints of the
-episodes in progress plus the generator. This base holds that part once; a subclass adds its simulator, its task and
-its outputs.
+episodes in progress plus the generator. This base holds that part once; a subclass adds its simulator, its MDP
+(``mdp.py``) and its outputs.
 
 A subclass:
 
