@@ -213,6 +213,33 @@ class RodManipulatorParams:
                              f"{self.engine!r}")
 
     @classmethod
+    def from_setting(cls, text: str) -> RodManipulatorParams:
+        """A solver setting as the studies and benches write it: ``"[ENGINE:]SxI[@TOLERANCE]"`` (S substeps, I
+        iterations; engine "vbd" when omitted), e.g. ``"10x5"``, ``"mujoco:50x100"``, ``"mujoco:100x400@1e-10"``.
+
+        Raises:
+            ValueError: naming the setting that does not parse or whose values are invalid.
+        """
+        engine, _, rest = text.rpartition(":")
+        rest, _, tolerance = rest.partition("@")
+        try:
+            substeps, iterations = (int(part) for part in rest.lower().split("x"))
+            solver = {"substeps": substeps, "iterations": iterations}
+            if tolerance:
+                solver["tolerance"] = float(tolerance)
+        except ValueError:
+            raise ValueError(f"a solver setting is [ENGINE:]SUBSTEPSxITERATIONS[@TOLERANCE], e.g. 20x40 or "
+                             f"mujoco:50x100@1e-8; got {text!r}") from None
+        return cls.for_engine(engine or "vbd", **solver)
+
+    @property
+    def setting(self) -> str:
+        """This solver setting in :meth:`from_setting`'s form."""
+        if self.engine == "vbd":
+            return f"{self.substeps}x{self.iterations}"
+        return f"{self.engine}:{self.substeps}x{self.iterations}@{self.tolerance:g}"
+
+    @classmethod
     def for_engine(cls, engine: str, **changes) -> RodManipulatorParams:
         """Parameters for ``engine`` with its solver defaults (:data:`ENGINE_SOLVER_DEFAULTS`), then ``changes``."""
         if engine not in ENGINE_SOLVER_DEFAULTS:

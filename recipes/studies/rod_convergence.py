@@ -77,7 +77,8 @@ SEQUENCES: dict[str, list[list[float]]] = {
 @dataclass
 class Config:
     settings: list[str] = field(default_factory=lambda: ["10x5", "20x20", "40x80"])
-    """solver settings as SUBSTEPSxITERATIONS (the time step is 0.1 s / SUBSTEPS)"""
+    """solver settings as [ENGINE:]SUBSTEPSxITERATIONS[@TOLERANCE] (the time step is 0.1 s / SUBSTEPS; engine vbd
+    or mujoco: ``RodManipulatorParams.from_setting``)"""
     reference: str | None = None
     """setting the others are compared with (default: the last of --settings)"""
     jitter: float = 1e-6
@@ -99,17 +100,6 @@ class Config:
     """device of the simulator"""
     output: Path | None = None
     """JSON file for the per-setting, per-sequence results"""
-
-
-def parse_setting(text: str) -> tuple[int, int]:
-    """``"SxI"`` as (substeps, iterations), or a ValueError naming the bad setting."""
-    try:
-        substeps, iterations = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"a setting is SUBSTEPSxITERATIONS, e.g. 20x40; got {text!r}") from None
-    if substeps < 1 or iterations < 1:
-        raise ValueError(f"substeps and iterations must be positive, got {text!r}")
-    return substeps, iterations
 
 
 def batched_actions(names: list[str], hold: int, worlds: int, jitter: float) -> torch.Tensor:
@@ -140,8 +130,7 @@ def penetrations(sim) -> np.ndarray:
 
 def run_setting(setting: str, config: Config) -> dict[str, object]:
     """Plays every sequence under one setting; per sequence the final state, spread, divergence and penetration."""
-    substeps, iterations = parse_setting(setting)
-    params = RodManipulatorParams(substeps=substeps, iterations=iterations)
+    params = RodManipulatorParams.from_setting(setting)
     actions = batched_actions(config.sequences, config.hold, config.jitter_worlds, config.jitter)
     env = RodManipulatorEnv(actions.shape[1], device=config.device, params=params, seed=0,
                             max_episode_steps=actions.shape[0] + 1)
@@ -158,7 +147,8 @@ def run_setting(setting: str, config: Config) -> dict[str, object]:
     centres = env.sim.bar_markers.numpy()[:, 1]
     angles = torch.stack(angles).numpy()
     worlds = config.jitter_worlds
-    result: dict[str, object] = {"substeps": substeps, "iterations": iterations, "seconds": seconds,
+    result: dict[str, object] = {"engine": params.engine, "substeps": params.substeps,
+                                 "iterations": params.iterations, "tolerance": params.tolerance, "seconds": seconds,
                                  "env_steps_per_second": actions.shape[0] * actions.shape[1] / seconds}
     for k, name in enumerate(config.sequences):
         block = slice(k * worlds, (k + 1) * worlds)
@@ -179,12 +169,10 @@ def gentle_presses(setting: str, config: Config) -> dict[str, object]:
     """Five actions of a gentle press from a reset, in 16 worlds: both mid frames rolled by +-0.2 and pitched by
     +-0.1 (every sign combination, tips following), the bases lowered to -30 mm onto the bar. Diverged worlds and
     the deepest finger-bar penetration [mm] over the five actions."""
-    substeps, iterations = parse_setting(setting)
     signs = torch.tensor(list(itertools.product((1.0, -1.0), repeat=4)))
     actions = torch.zeros(len(signs), 9)
     actions[:, [2, 6]], actions[:, [3, 7]], actions[:, 8] = 0.2 * signs[:, :2], 0.1 * signs[:, 2:], 0.5
-    env = RodManipulatorEnv(len(signs), device=config.device, seed=0,
-                            params=RodManipulatorParams(substeps=substeps, iterations=iterations))
+    env = RodManipulatorEnv(len(signs), device=config.device, seed=0, params=RodManipulatorParams.from_setting(setting))
     diverged = torch.zeros(len(signs), dtype=torch.bool)
     deepest = np.zeros(len(signs))
     for _ in range(5):
@@ -196,10 +184,8 @@ def gentle_presses(setting: str, config: Config) -> dict[str, object]:
 def random_actions(setting: str, config: Config) -> dict[str, object]:
     """``random_steps`` uniform random actions (seed 0) in ``random_worlds`` worlds from a reset: the worlds that
     diverged and the deepest penetration [mm] of each pair kind over the run."""
-    substeps, iterations = parse_setting(setting)
     n = config.random_worlds
-    env = RodManipulatorEnv(n, device=config.device, seed=0,
-                            params=RodManipulatorParams(substeps=substeps, iterations=iterations))
+    env = RodManipulatorEnv(n, device=config.device, seed=0, params=RodManipulatorParams.from_setting(setting))
     generator = torch.Generator().manual_seed(0)
     diverged = torch.zeros(n, dtype=torch.bool)
     deepest: dict[str, float] = {}
@@ -225,7 +211,7 @@ def run_probe(name: str, probe, config: Config) -> dict[str, object]:
 
 def main(config: Config) -> dict[str, object]:
     for setting in config.settings:
-        parse_setting(setting)
+        RodManipulatorParams.from_setting(setting)
     if config.presses:
         return run_probe("presses", gentle_presses, config)
     if config.random_worlds > 0:

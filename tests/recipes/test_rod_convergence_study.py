@@ -4,16 +4,26 @@ from __future__ import annotations
 
 import pytest
 import torch
+from cgraph_envs.rod_manipulator.sim import RodManipulatorParams
 from recipe_loader import load_recipe
 
 study = load_recipe("studies/rod_convergence.py", "rod_convergence")
 
 
 def test_settings_parse_and_bad_ones_are_named():
-    assert study.parse_setting("20x40") == (20, 40)
-    for bad in ("20", "0x5", "fine", "10x-1"):
-        with pytest.raises(ValueError, match="SUBSTEPSxITERATIONS|positive"):
-            study.parse_setting(bad)
+    """The study's settings are ``RodManipulatorParams.from_setting``'s: VBD by default, an engine prefix, a
+    tolerance suffix; each printed back as it was read."""
+    fine = RodManipulatorParams.from_setting("20x40")
+    assert (fine.engine, fine.substeps, fine.iterations) == ("vbd", 20, 40)
+    mujoco = RodManipulatorParams.from_setting("mujoco:100x400@1e-10")
+    assert (mujoco.engine, mujoco.substeps, mujoco.iterations, mujoco.tolerance) == ("mujoco", 100, 400, 1e-10)
+    for text in ("20x40", "mujoco:100x400@1e-10"):
+        assert RodManipulatorParams.from_setting(text).setting == text
+    for bad, message in (("20", "SUBSTEPSxITERATIONS"), ("fine", "SUBSTEPSxITERATIONS"),
+                         ("mujoco:50x100@tight", "SUBSTEPSxITERATIONS"), ("0x5", "substeps must be a positive"),
+                         ("10x-1", "iterations must be a positive"), ("physx:10x5", "engine must be one of")):
+        with pytest.raises(ValueError, match=message):
+            RodManipulatorParams.from_setting(bad)
 
 
 def test_every_world_plays_its_sequence_with_bounded_jitter():
