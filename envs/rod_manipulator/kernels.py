@@ -353,6 +353,17 @@ def accumulate_bar_angle(
 # ---------------------------------------------------------------------------------------------------------------------
 
 
+@wp.func
+def finger_touching_bar(role0: int, role1: int):
+    """The finger (0, 1) of a finger-bar pair of shape roles (0, 1 fingers, 2 the bar), else -1."""
+    finger = int(-1)
+    if role0 == 2 and (role1 == 0 or role1 == 1):
+        finger = role1
+    if role1 == 2 and (role0 == 0 or role0 == 1):
+        finger = role0
+    return finger
+
+
 @wp.kernel
 def accumulate_finger_contacts(
     contact_count: wp.array[wp.int32],
@@ -385,11 +396,7 @@ def accumulate_finger_contacts(
     shape1 = contact_shape1[i]
     role0 = shape_role[shape0]
     role1 = shape_role[shape1]
-    finger = int(-1)
-    if role0 == 2 and (role1 == 0 or role1 == 1):
-        finger = role1
-    if role1 == 2 and (role0 == 0 or role0 == 1):
-        finger = role0
+    finger = finger_touching_bar(role0, role1)
     if finger < 0:
         return
     p0 = wp.transform_point(body_q[shape_body[shape0]], contact_point0[i])
@@ -437,11 +444,7 @@ def accumulate_solver_contacts(
         role0 = shape_role[shape0]
     if shape1 >= 0:
         role1 = shape_role[shape1]
-    finger = int(-1)
-    if role0 == 2 and (role1 == 0 or role1 == 1):
-        finger = role1
-    if role1 == 2 and (role0 == 0 or role0 == 1):
-        finger = role0
+    finger = finger_touching_bar(role0, role1)
     if finger < 0:
         return
     wp.atomic_add(point_sum, world, finger, contact_pos[i] * MM_PER_M)

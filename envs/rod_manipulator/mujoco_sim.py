@@ -18,7 +18,7 @@ import numpy as np
 import warp as wp
 
 from . import kernels
-from .sim import FINGER_X, MID_FRAME_Z, MM, TIP_FRAME_Z, RodManipulatorSim, _Layout
+from .sim import FINGER_X, MID_FRAME_Z, MM, TIP_FRAME_Z, RodManipulatorSim, _Layout, add_finger_segments
 
 __all__ = ["ARMATURE_TIME", "CONTACT_SOLREF", "MujocoRodManipulatorSim"]
 
@@ -71,19 +71,9 @@ class MujocoRodManipulatorSim(RodManipulatorSim):
         gravcomp = {"mujoco:gravcomp": 0.0 if p.finger_weight else 1.0}
         finger_bodies, finger_shapes, base, drivers, base_joints, driver_joints = [], [], [], [], [], []
         for finger, x_mm in enumerate(FINGER_X):
-            group = -(finger + 1)  # negative: no contact inside a finger, contact with everything else
-            bodies, shapes = [], []
-            for k, segment in enumerate(p.segment_bodies()):
-                body = world.add_link(
-                    xform=wp.transform(wp.vec3(x_mm * MM, 0.0, segment.centre * MM), rest), mass=segment.mass,
-                    inertia=wp.mat33(*np.diag(segment.inertia).flatten()), lock_inertia=True, is_kinematic=k == 0,
-                    label=f"finger{finger}_segment{k}", custom_attributes=None if k == 0 else gravcomp)
-                for offset, capsule_radius, half_height in segment.capsules:
-                    world.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0, 0.0, offset), wp.quat_identity()),
-                                            radius=capsule_radius + inflate, half_height=half_height,
-                                            cfg=shape_config(group))
-                    shapes.append(world.shape_count - 1)
-                bodies.append(body)
+            # a negative group: no contact inside a finger, contact with everything else
+            bodies, shapes = add_finger_segments(world, p, finger, shape_config(-(finger + 1)), inflate=inflate,
+                                                 custom_attributes=gravcomp)
             joints = [world.add_joint_prismatic(
                 -1, bodies[0], parent_xform=wp.transform(wp.vec3(x_mm * MM, 0.0, 0.5 * sum(segments[0]) * MM),
                                                          wp.quat_identity()),

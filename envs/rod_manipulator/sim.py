@@ -343,6 +343,27 @@ class RodManipulatorParams:
         return joints
 
 
+def add_finger_segments(builder, params: RodManipulatorParams, finger: int, shape_config, *, inflate: float = 0.0,
+                        custom_attributes: dict | None = None) -> tuple[list[int], list[int]]:
+    """Adds finger ``finger``'s chain of segment bodies (the first kinematic: the base) with their capsules, each
+    ``inflate`` [m] thicker, to a Newton ``ModelBuilder``; ``custom_attributes`` go to every body but the base.
+    Returns (bodies, shapes), local to the builder."""
+    rest = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)  # body +z along the finger, downward
+    x_mm = FINGER_X[finger]
+    bodies, shapes = [], []
+    for k, segment in enumerate(params.segment_bodies()):
+        body = builder.add_link(
+            xform=wp.transform(wp.vec3(x_mm * MM, 0.0, segment.centre * MM), rest), mass=segment.mass,
+            inertia=wp.mat33(*np.diag(segment.inertia).flatten()), lock_inertia=True, is_kinematic=k == 0,
+            label=f"finger{finger}_segment{k}", custom_attributes=None if k == 0 else custom_attributes)
+        for offset, capsule_radius, half_height in segment.capsules:
+            builder.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0, 0.0, offset), wp.quat_identity()),
+                                      radius=capsule_radius + inflate, half_height=half_height, cfg=shape_config)
+            shapes.append(builder.shape_count - 1)
+        bodies.append(body)
+    return bodies, shapes
+
+
 @dataclass(frozen=True)
 class SegmentBody:
     """One rigid body of a finger chain, as :meth:`RodManipulatorParams.segment_bodies` gives it.
@@ -476,18 +497,7 @@ class RodManipulatorSim:
         stiffness = p.joint_stiffness()
         finger_bodies, finger_shapes, base, mid_drv, tip_drv, anchors = [], [], [], [], [], []
         for finger, x_mm in enumerate(FINGER_X):
-            group = -(finger + 1)  # negative: no contact inside a finger, contact with everything else
-            bodies, shapes = [], []
-            for k, segment in enumerate(p.segment_bodies()):
-                body = world.add_link(
-                    xform=wp.transform(wp.vec3(x_mm * MM, 0.0, segment.centre * MM), rest), mass=segment.mass,
-                    inertia=wp.mat33(*np.diag(segment.inertia).flatten()), lock_inertia=True, is_kinematic=k == 0,
-                    label=f"finger{finger}_segment{k}")
-                for offset, capsule_radius, half_height in segment.capsules:
-                    world.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0, 0.0, offset), wp.quat_identity()),
-                                            radius=capsule_radius, half_height=half_height, cfg=shape_config(group))
-                    shapes.append(world.shape_count - 1)
-                bodies.append(body)
+            bodies, shapes = add_finger_segments(world, p, finger, shape_config(-(finger + 1)))
             for j, joint in enumerate(stiffness):
                 upper, lower = segments[j], segments[j + 1]
                 upper_centre, lower_centre = 0.5 * sum(upper), 0.5 * sum(lower)
