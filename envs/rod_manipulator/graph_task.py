@@ -61,23 +61,27 @@ class RodManipulatorOptions:
     """solver substeps per action, the time step being 0.1 s / substeps (None: ``RodManipulatorParams``' default;
     docs/envs/rod_manipulator.md#convergence gives the settings that converge and their cost)"""
     iterations: int | None = None
-    """VBD iterations per substep (None: ``RodManipulatorParams``' default)"""
+    """the solver's accuracy: VBD iterations per substep or MuJoCo's iteration cap (None: the engine's default)"""
+    engine: Literal["vbd", "mujoco"] = "vbd"
+    """the simulator's engine: Newton's VBD or MuJoCo Warp (docs/envs/rod_manipulator.md#engines)"""
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
              features: frozenset[str] = frozenset(), blocks: int = 1, reference_floor_grouping: bool = False,
              distance_term: bool = True, clip_angle_reward: bool = False,
-             start: Literal["rest", "grasped"] = "rest", substeps: int | None = None, iterations: int | None = None):
+             start: Literal["rest", "grasped"] = "rest", substeps: int | None = None, iterations: int | None = None,
+             engine: Literal["vbd", "mujoco"] = "vbd"):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
-    a diverged world inside the step. ``substeps`` / ``iterations``: the solver's, None keeping the default."""
+    a diverged world inside the step. ``engine``, ``substeps`` / ``iterations``: the solver's, None keeping the
+    engine's default."""
     from .env import RodManipulatorEnv
     from .sim import RodManipulatorParams
 
     unknown = set(features) - {"reset_nonfinite"}
     if unknown:
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
-    solver = {name: value for name, value in (("substeps", substeps), ("iterations", iterations)) if value is not None}
-    params = RodManipulatorParams(finger1_floor_contact=not reference_floor_grouping, **solver)
+    params = RodManipulatorParams.for_engine(engine, finger1_floor_contact=not reference_floor_grouping,
+                                             substeps=substeps, iterations=iterations)
     return RodManipulatorEnv(num_envs, device=device, seed=seed, blocks=blocks, params=params, on_diverged="reset",
                              distance_term=distance_term, clip_angle_reward=clip_angle_reward, start=start)
 

@@ -241,10 +241,12 @@ class RodManipulatorParams:
 
     @classmethod
     def for_engine(cls, engine: str, **changes) -> RodManipulatorParams:
-        """Parameters for ``engine`` with its solver defaults (:data:`ENGINE_SOLVER_DEFAULTS`), then ``changes``."""
+        """Parameters for ``engine`` with its solver defaults (:data:`ENGINE_SOLVER_DEFAULTS`), then the ``changes``
+        that are not None (a None keeps the default)."""
         if engine not in ENGINE_SOLVER_DEFAULTS:
             raise ValueError(f"engine must be one of {sorted(ENGINE_SOLVER_DEFAULTS)}, got {engine!r}")
-        return cls(**{"engine": engine, **ENGINE_SOLVER_DEFAULTS[engine], **changes})
+        given = {name: value for name, value in changes.items() if value is not None}
+        return cls(**{"engine": engine, **ENGINE_SOLVER_DEFAULTS[engine], **given})
 
     @property
     def dt(self) -> float:

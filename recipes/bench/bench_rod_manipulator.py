@@ -1,17 +1,19 @@
 """Env-steps/s of RodManipulator against the number of worlds: raw simulator and TorchRL env, with a profile split.
 
-One env-step is one action: 10 VBD substeps of 0.01 s of both fingers, the bar and their contacts (Newton 1.8,
-``SolverVBD``), the drivers and the measurements. "simulator" times ``RodManipulatorSim.step`` on fixed random
+One env-step is one action: the engine's substeps of both fingers, the bar and their contacts (Newton 1.8: by
+default 10 ``SolverVBD`` substeps of 0.01 s; ``--engine mujoco``: 50 MuJoCo Warp steps of 2 ms), the drivers and the
+measurements. "simulator" times ``RodManipulatorSim.step`` on fixed random
 targets (replayed as a CUDA graph on a GPU unless ``--no-capture``); "TorchRL env" times
 ``RodManipulatorEnv.step_and_maybe_reset`` with random actions, as a collector drives it (goal, reward, partial
 resets, the NaN check included). On the CPU the rates are also given per CPU second of this process, which stays
 meaningful on a shared machine. A separate, synchronised pass splits one env step into Newton's solver, Newton's
-collision detection, our kernels (drivers, measurements) and the torch glue around them.
+collision detection (within the solver for MuJoCo), our kernels (drivers, measurements) and the torch glue.
 
 Run:
     python recipes/bench/bench_rod_manipulator.py                                        # CPU, 1 16 64 256 worlds
     taskset -c 0 env OMP_NUM_THREADS=1 python recipes/bench/bench_rod_manipulator.py --worlds 64
     python recipes/bench/bench_rod_manipulator.py --device cuda:0 --worlds 64 1024 4096 16384
+    python recipes/bench/bench_rod_manipulator.py --device cuda:0 --engine mujoco --worlds 64 1024 4096 16384
     python recipes/bench/bench_rod_manipulator.py --worlds 2 --steps 2 --warmup 1 --profile-steps 1   # smoke test
 
 Prints a markdown table and writes ``bench.json`` (config, machine, results) to
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 import tyro
@@ -49,15 +52,17 @@ class BenchConfig(SimulatorBenchConfig):
     """Actions of the synchronised profile pass per size (0: no profile)."""
     capture: bool = True
     """Replay each action as a CUDA graph on a GPU (ignored on the CPU)."""
-    substeps: int = 10
-    """Solver substeps per action (``RodManipulatorParams.substeps``: the time step is 0.1 s / substeps)."""
-    iterations: int = 5
-    """VBD iterations per substep (``RodManipulatorParams.iterations``)."""
+    engine: Literal["vbd", "mujoco"] = "vbd"
+    """The simulator's engine (``RodManipulatorParams.engine``)."""
+    substeps: int | None = None
+    """Solver substeps per action (the time step is 0.1 s / substeps; None: the engine's default)."""
+    iterations: int | None = None
+    """The solver's accuracy: VBD iterations per substep, MuJoCo's iteration cap (None: the engine's default)."""
 
 
 def bench_size(config: BenchConfig, num_worlds: int) -> dict[str, float]:
     """Env-steps/s of the simulator and of the TorchRL env at ``num_worlds`` worlds, and the profile split."""
-    params = RodManipulatorParams(substeps=config.substeps, iterations=config.iterations)
+    params = RodManipulatorParams.for_engine(config.engine, substeps=config.substeps, iterations=config.iterations)
     env = RodManipulatorEnv(num_worlds, device=config.device, seed=config.seed, capture=config.capture, params=params)
     device = env.device
     generator = torch.Generator(device=device).manual_seed(config.seed)

@@ -147,20 +147,24 @@ class Config:
     substeps: int | None = None
     """the solver's substeps per action (None: the simulator's default; docs/envs/rod_manipulator.md#convergence)"""
     iterations: int | None = None
-    """the solver's iterations per substep (None: the simulator's default)"""
+    """the solver's accuracy (None: the engine's default)"""
+    engine: Literal["vbd", "mujoco"] = "vbd"
+    """the simulator's engine (docs/envs/rod_manipulator.md#engines)"""
 
     def solver(self) -> dict[str, int]:
-        """The solver settings given, as ``RodManipulatorParams`` keywords (and the task's env options)."""
+        """The solver settings given, as ``RodManipulatorParams.for_engine`` keywords (and the task's env options)."""
         return {name: value for name, value in (("substeps", self.substeps), ("iterations", self.iterations))
                 if value is not None}
 
     def env(self, num_envs: int, **kwargs) -> RodManipulatorEnv:
         """A ``RodManipulatorEnv`` of ``num_envs`` worlds with these solver settings (seed 0)."""
-        return RodManipulatorEnv(num_envs, seed=0, params=RodManipulatorParams(**self.solver()), **kwargs)
+        params = RodManipulatorParams.for_engine(self.engine, **self.solver())
+        return RodManipulatorEnv(num_envs, seed=0, params=params, **kwargs)
 
     def env_config(self) -> EnvConfig:
         """The recipes' env config with these solver settings as task options."""
-        return EnvConfig(options=tuple(f"{name}={value}" for name, value in self.solver().items()))
+        options = {**self.solver(), "engine": self.engine}
+        return EnvConfig(options=tuple(f"{name}={value}" for name, value in options.items()))
 
 
 def measure(config: Config) -> dict:

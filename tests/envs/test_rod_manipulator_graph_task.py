@@ -85,3 +85,16 @@ def test_the_solver_settings_are_env_options():
     assert (params.substeps, params.iterations, params.dt) == (20, 5, pytest.approx(0.005))
     with pytest.raises(ValueError, match="'substeps' must be a int"):
         parse_env_options(task, ["substeps=fine"])
+
+
+def test_the_engine_is_an_env_option_with_its_own_solver_defaults():
+    """``--env.options engine=mujoco`` builds the MuJoCo engine at its defaults (50 substeps, 100 iterations);
+    an unknown engine is named."""
+    task = make_task()
+    options = parse_env_options(task, ["engine=mujoco"])
+    env = task.make_env(1, seed=0, **options)
+    params = env.sim.params
+    assert (type(env.sim).__name__, params.engine, params.substeps, params.iterations) == (
+        "MujocoRodManipulatorSim", "mujoco", 50, 100)
+    with pytest.raises(ValueError, match="engine"):
+        parse_env_options(task, ["engine=physx"])
