@@ -9,6 +9,7 @@ import pytest
 import torch
 from cgraph_envs import RodManipulatorEnv
 from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, SQUEEZE_TURN
+from cgraph_envs.rod_manipulator.sim import RodManipulatorParams
 from recipe_loader import load_recipe
 from torchrl.envs.utils import check_env_specs
 
@@ -120,3 +121,34 @@ def test_a_seed_draws_the_same_goals_on_cpu_and_cuda():
     goals = [torch.stack([env.reset_tensors()["goal"].cpu() for _ in range(3)])
              for env in (RodManipulatorEnv(50, device=device, seed=1_000_003) for device in ("cpu", DEVICE))]
     assert torch.equal(goals[0], goals[1])
+
+
+MUJOCO = RodManipulatorParams.for_engine("mujoco")
+
+
+def _angles_and_centres(device: str, capture: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The MuJoCo engine's bar angle [deg] and centre [mm] after each action of the grasp and turn, one world."""
+    env = RodManipulatorEnv(1, device=device, seed=0, params=MUJOCO, capture=capture)
+    env.reset_tensors(goal=torch.tensor([90.0], device=device))
+    angles, centres = [], []
+    for out in _play(env, SQUEEZE_GRASP + SQUEEZE_TURN):
+        angles.append(out["bar_angle"].item())
+        centres.append(env.sim.bar_markers.numpy()[0, 1].copy())
+    return np.array(angles), np.array(centres)
+
+
+def test_mujoco_cpu_and_cuda_agree_at_every_step_of_the_grasp_and_turn():
+    """The converged engine gives the CPU's scripted episode on CUDA: after every action the bar angle within 1 degree
+    and its centre within 1 mm (the issue's goal), the CUDA graph replay and the launched kernels within 0.01 degree,
+    and the turn at its converged -41.2 degrees."""
+    cpu_angles, cpu_centres = _angles_and_centres("cpu")
+    cuda_angles, cuda_centres = _angles_and_centres(DEVICE)
+    launched_angles, _ = _angles_and_centres(DEVICE, capture=False)
+    assert np.abs(cuda_angles - cpu_angles).max() < 1.0
+    assert np.abs(cuda_centres - cpu_centres).max() < 1.0
+    assert np.abs(launched_angles - cuda_angles).max() < 0.01
+    assert cuda_angles[-1] == pytest.approx(-41.2, abs=0.5)
+
+
+def test_mujoco_specs_pass_torchrl_check_on_cuda():
+    check_env_specs(RodManipulatorEnv(2, device=DEVICE, seed=0, params=MUJOCO))
