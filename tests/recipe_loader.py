@@ -6,8 +6,10 @@ Test files import it as ``from recipe_loader import load_recipe``: pytest's defa
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -26,3 +28,33 @@ def load_recipe(script: str, module_name: str | None = None) -> ModuleType:
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
+
+
+@contextlib.contextmanager
+def command_line(*argv: str) -> Iterator[None]:
+    """``sys.argv`` is ``argv`` inside the block (the recipe's command line, its script name first), then restored."""
+    saved = sys.argv
+    sys.argv = list(argv)
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def run_recipe_cli(script: str, *args: str, recipe: ModuleType | None = None) -> int:
+    """``python recipes/<script> <args>`` in this process: the recipe's own command line (``run_cli`` for a training
+    recipe, its ``main()`` for a runner with subcommands), the same parse, errors and exit status as a new
+    interpreter without its start (seconds of imports). Returns the exit status (0: ``main`` returned). ``recipe``:
+    the module to run (default: the script loaded afresh)."""
+    from cgraph_trl.experiments.config import run_cli
+
+    recipe = recipe or load_recipe(script)
+    with command_line(Path(script).name, *args):
+        try:
+            if hasattr(recipe, "Config"):
+                run_cli(recipe.main, recipe.Config)
+            else:
+                recipe.main()
+        except SystemExit as exit_info:
+            return exit_info.code if isinstance(exit_info.code, int) else 1
+    return 0

@@ -1,4 +1,6 @@
-"""Smoke tests of the training recipes: each runs in a subprocess with a tiny budget (CleanRL style)."""
+"""Smoke tests of the training recipes with a tiny budget (CleanRL style): each recipe's command line once in a
+subprocess (a real interpreter: its exit status, stdout and stderr), the other runs through the same command line
+in this process (no interpreter start and imports per run)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from recipe_loader import load_recipe
+from recipe_loader import load_recipe, run_recipe_cli
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 TINY = [
@@ -52,24 +54,25 @@ def _only_run_dir(root: Path, recipe: str) -> Path:
 
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("script", ["train_graph.py", "train_sac.py"])
-def test_help_lists_the_config_groups(script):
-    """--help works and documents the nested, kebab-case groups."""
-    result = _run(script, "--help")
-    assert result.returncode == 0, result.stderr
+def test_help_lists_the_config_groups(script, capsys):
+    """--help works (exit 0) and documents the nested, kebab-case groups (the recipe's command line, in this
+    process; a real interpreter runs each recipe below)."""
+    assert run_recipe_cli(script, "--help") == 0
+    out = capsys.readouterr().out
     for flag in ("--collector.total-frames", "--buffer.batch-size", "--optim.lr", "--network.num-cells",
                  "--logger.root", "--resume"):
-        assert flag in result.stdout, flag
+        assert flag in out, flag
 
 
 @pytest.mark.slow
 def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monkeypatch, capsys):
     """A 100-step QP graph run (categorical Evaluators, semi-MDP option discount) writes config, events, checkpoint,
     curve and summary; resuming it at its cap trains nothing and rewrites the same summary; --extend-to 160 adds the
-    evaluation at 160 to the same curve; a lower cap is refused; inspect_critics.py reads its checkpoint. (A run
-    resumed mid-run against the uninterrupted one: tests/recipes/test_train_graph_resume.py and the SIGINT test
-    below.)"""
+    evaluation at 160 to the same curve; a lower cap is refused; inspect_critics.py reads its checkpoint. The run is
+    the recipe's command line in a real interpreter; the rest goes through the same command lines in this process.
+    (A run resumed mid-run against the uninterrupted one: tests/recipes/test_train_graph_resume.py and the SIGINT
+    test below.)"""
     result = _run("train_graph.py", *TINY, "--internal", "qp", "--evaluator.policy", "categorical", "--option-discount",
                   "smdp", "--buffer.batch-size", "8", "--logger.root", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
@@ -100,9 +103,8 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monke
         _cli_in_process(monkeypatch, "train_graph.py", "--resume", str(run_dir), "--extend-to", "100")
     assert lowered.value.code == 2 and "would lower the run's cap of 160" in capsys.readouterr().err
 
-    inspected = _run("studies/inspect_critics.py", str(run_dir), "--last", "30", "--output",
-                     str(tmp_path / "critics.json"))
-    assert inspected.returncode == 0, inspected.stderr[-3000:]
+    assert run_recipe_cli("studies/inspect_critics.py", str(run_dir), "--last", "30", "--output",
+                          str(tmp_path / "critics.json")) == 0
     report = json.loads((tmp_path / "critics.json").read_text())
     buffers = torch.load(run_dir / "checkpoint.pt", weights_only=False)["agents"]["evaluator"]["buffers"]["nodes"]
     stored = {name: node["data"] for name, node in zip(("left", "free", "right"), buffers, strict=True)
@@ -116,19 +118,19 @@ def test_graph_recipe_with_qp_writes_the_run_outputs_and_resumes(tmp_path, monke
         assert sum(figures["share_of_transitions"].values()) == pytest.approx(1.0)
         assert figures["residual_rms"] >= abs(figures["residual_mean"])
         assert set(figures["q_by_goal_class"]) <= {"behind_left", "behind_right", "free"}
-    missing = _run("studies/inspect_critics.py", str(tmp_path))
-    assert missing.returncode == 2 and "is not a train_graph.py run folder" in missing.stderr
+    capsys.readouterr()
+    assert run_recipe_cli("studies/inspect_critics.py", str(tmp_path)) == 2
+    assert "is not a train_graph.py run folder" in capsys.readouterr().err
 
 
 @pytest.mark.slow
-def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path):
+def test_sac_recipe_sb3_preset_writes_the_run_outputs(tmp_path, monkeypatch):
     """A 600-step SAC run with the sb3 preset records batch 200, 5 updates per step and learning_starts 500 in its
     resolved config, and takes its gradient steps: none before 500 env steps, then 5 per env step of every batch
     from the one that reaches 500 (batches of 20: 500, 520, ..., 600), 600 update rounds in all."""
     frames = TINY.index("--collector.total-frames") + 1
     args = [*TINY[:frames], "600", *TINY[frames + 1:]]
-    result = _run("train_sac.py", *args, "--preset", "sb3", "--logger.root", str(tmp_path))
-    assert result.returncode == 0, result.stderr[-3000:]
+    _cli_in_process(monkeypatch, "train_sac.py", *args, "--preset", "sb3", "--logger.root", str(tmp_path))
     run_dir = _only_run_dir(tmp_path, "train_sac")
     config = json.loads((run_dir / "config.json").read_text())
     assert config["buffer"]["batch_size"] == 200 and config["optim"]["updates_per_frame"] == 5.0
@@ -191,15 +193,14 @@ def test_the_command_line_prints_the_error_without_a_traceback(tmp_path):
 
 
 @pytest.mark.slow
-def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
+def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path, monkeypatch):
     """With SAC internal agents (warm-up with the task's Evaluator rule in half the environments) the run logs the
     task's evaluation quantities and ends with the swap evaluation: the QP in three node sets and the Evaluator rule
     in the Evaluators' place, each against learned (0 %), with success and return per goal class."""
     from cgraph_envs.cart_stem_contact.graph_task import METRIC_NAMES
 
-    result = _run("train_graph.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8", "--collector.warmup",
-                  "rule", "--transfer-episodes", "12", "--logger.root", str(tmp_path))
-    assert result.returncode == 0, result.stderr[-3000:]
+    _cli_in_process(monkeypatch, "train_graph.py", *TINY, "--internal", "sac", "--buffer.batch-size", "8",
+                    "--collector.warmup", "rule", "--transfer-episodes", "12", "--logger.root", str(tmp_path))
     run_dir = _only_run_dir(tmp_path, "train_graph")
     assert json.loads((run_dir / "config.json").read_text())["collector"]["warmup"] == "rule"
     metrics = {tag.removeprefix("eval/") for tag in _scalar_tags(run_dir)} & set(METRIC_NAMES)
@@ -217,12 +218,11 @@ def test_graph_recipe_with_sac_runs_the_transfer_experiment(tmp_path):
 
 
 @pytest.mark.slow
-def test_graph_recipe_stacks_seeds_in_one_process(tmp_path):
+def test_graph_recipe_stacks_seeds_in_one_process(tmp_path, monkeypatch, capsys):
     """--stack 2 (graph + QP): one process, two runs on the graph's disjoint union, each with its own learning
     curve, summary, nodes, transitions and task quantities per group; agents that read one run's node numbers are
     refused."""
-    result = _run("train_graph.py", *TINY, "--stack", "2", "--logger.root", str(tmp_path))
-    assert result.returncode == 0, result.stderr[-3000:]
+    _cli_in_process(monkeypatch, "train_graph.py", *TINY, "--stack", "2", "--logger.root", str(tmp_path))
     run_dir = _only_run_dir(tmp_path, "train_graph")
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["stack"] == 2 and len(summary["groups"]) == 2
@@ -243,9 +243,10 @@ def test_graph_recipe_stacks_seeds_in_one_process(tmp_path):
         for node, data in filled:
             assert bool((data["node"] == node).all()), (kind, node)
             assert bool((data["next", "node"] // 3 == node // 3).all()), (kind, node)
-    refused = _run("train_graph.py", *TINY, "--stack", "2", "--internal", "sac", "--collector.warmup", "rule",
-                   "--logger.root", str(tmp_path / "refused"))
-    assert refused.returncode != 0 and "--stack 2 needs --external sac and no --collector.warmup rule" in refused.stderr
+    capsys.readouterr()
+    refused = run_recipe_cli("train_graph.py", *TINY, "--stack", "2", "--internal", "sac", "--collector.warmup",
+                             "rule", "--logger.root", str(tmp_path / "refused"))
+    assert refused != 0 and "--stack 2 needs --external sac and no --collector.warmup rule" in capsys.readouterr().err
 
 
 def _events(run_dir: Path):
@@ -261,25 +262,23 @@ def _scalar_tags(run_dir: Path) -> set[str]:
 
 
 @pytest.mark.slow
-def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_path):
+def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(rod_graph_run):
     """The RodManipulator graph agent (collision Selector, SAC internal agents, expert options) through the generic
     recipe: the run outputs, the expert options' counters per start node, the task's episode metrics and the
-    per-goal-class success in TensorBoard, and the swap evaluation (the scripted turn, the Evaluator rule)."""
-    result = _run("train_graph.py", *TINY, "--task", "rod_manipulator", "--buffer.batch-size", "8",
-                  "--transfer-episodes", "8", "--logger.root", str(tmp_path))
-    assert result.returncode == 0, result.stderr[-3000:]
-    run_dir = _only_run_dir(tmp_path, "train_graph")
+    per-goal-class success in TensorBoard, and the swap evaluation (the scripted turn, the Evaluator rule). The run:
+    the session's 120-step rod_graph_run (tests/recipes/conftest.py), which test_train_graph_resume.py resumes."""
+    run_dir = rod_graph_run.run_dir
     for name in ("config.json", "summary.json", "learning_curve.png", "checkpoint.pt"):
         assert (run_dir / name).is_file(), name
     config = json.loads((run_dir / "config.json").read_text())
     assert (config["task"], config["selector"], config["internal"], config["external"]) == (
         "rod_manipulator", "contact", "sac", "expert")
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["frames"] == 100 and summary["eval_steps"] == [60, 100]
+    assert summary["frames"] == 120 and summary["eval_steps"] == [60, 120]
     assert all(-1_000.0 < value < 0.0 for value in summary["eval_mean_return"])
     tags = _scalar_tags(run_dir)
     assert "option/from_none/started" in tags
-    by_goal = {tag for tag in tags if tag.startswith("eval/success_by_goal/")}  # the classes 4 episodes drew
+    by_goal = {tag for tag in tags if tag.startswith("eval/success_by_goal/")}  # the classes 2 episodes drew
     classes = ("0-90", "90-180", "180-270", "270-360")
     assert by_goal and by_goal <= {f"eval/success_by_goal/{goals}" for goals in classes}
     assert {"eval/abs_error", "eval/angle_reached_max", "eval/options_per_episode"} <= tags
@@ -288,7 +287,7 @@ def test_graph_recipe_on_rod_manipulator_logs_options_and_episode_metrics(tmp_pa
 
 
 @pytest.mark.slow
-def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demonstrations(tmp_path):
+def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demonstrations(tmp_path, monkeypatch):
     """The one-node SAC baseline on RodManipulator with the reward's distance term switched off by an env option and
     the task's demonstrator playing the warm-up (one 30-action episode per env): its grasp and turn are in the
     buffer, the later (learned) actions are not its, and the actor's cloning of them at the warm-up's end lowered
@@ -297,11 +296,9 @@ def test_sac_recipe_on_rod_manipulator_without_the_distance_term_and_with_demons
 
     warmup = TINY.index("--collector.warmup-frames") + 1
     args = [*TINY[:warmup], "60", *TINY[warmup + 1:]]
-    result = _run("train_sac.py", *args, "--task", "rod_manipulator", "--env.options", "distance_term=false",
-                  "--collector.warmup", "demonstrator", "--optim.cloning-steps", "200", "--optim.lr", "1e-3",
-                  "--buffer.batch-size", "16",
-                  "--logger.root", str(tmp_path))
-    assert result.returncode == 0, result.stderr[-3000:]
+    _cli_in_process(monkeypatch, "train_sac.py", *args, "--task", "rod_manipulator", "--env.options",
+                    "distance_term=false", "--collector.warmup", "demonstrator", "--optim.cloning-steps", "200",
+                    "--optim.lr", "1e-3", "--buffer.batch-size", "16", "--logger.root", str(tmp_path))
     run_dir = _only_run_dir(tmp_path, "train_sac")
     config = json.loads((run_dir / "config.json").read_text())
     assert config["task"] == "rod_manipulator" and config["env"]["options"] == ["distance_term=false"]

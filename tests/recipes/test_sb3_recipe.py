@@ -1,9 +1,9 @@
 """recipes/train_sb3_sac.py: Stable-Baselines3's SAC evaluated with the kit's protocol.
 
-Tiny real runs in subprocesses (1,200 env steps, an evaluation every 150 on 10 episodes, 16x16 networks): the run
-outputs and the kit's TensorBoard tags, its last evaluation against ``evaluate_controller`` called directly on the
-saved model through SB3's own ``predict``, SB3's time-out handling in the saved buffer, resume against the same run
-uninterrupted, and bad input.
+Tiny real runs (1,200 env steps, an evaluation every 150 on 10 episodes, 16x16 networks; one in a subprocess, the
+resumed one in this process): the run outputs and the kit's TensorBoard tags, its last evaluation against
+``evaluate_controller`` called directly on the saved model through SB3's own ``predict``, SB3's time-out handling in
+the saved buffer, resume against the same run uninterrupted, and bad input.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from recipe_loader import load_recipe
+from recipe_loader import load_recipe, run_recipe_cli
 
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "train_sb3_sac.py"
 TINY = ["--collector.eval-interval", "150", "--env.eval-episodes", "10", "--sac.net-arch", "16", "16",
@@ -40,16 +40,23 @@ def _only_run_dir(root: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Run "full": 1,200 steps at once. Run "resumed": 600 steps (its cap), then --resume --extend-to 1200."""
+    """Run "full": 1,200 steps at once, the recipe's command line in a real interpreter. Run "resumed": 600 steps
+    (its cap), then --resume --extend-to 1200, through the same command line in this process (one intra-op thread,
+    as the interpreter's OMP_NUM_THREADS=1)."""
     root = tmp_path_factory.mktemp("sb3")
     full = _run(*TINY, "--collector.total-frames", "1200", "--logger.root", str(root / "full"))
     assert full.returncode == 0, full.stderr[-3000:]
-    first = _run(*TINY, "--collector.total-frames", "600", "--logger.root", str(root / "resumed"))
-    assert first.returncode == 0, first.stderr[-3000:]
-    resumed_dir = _only_run_dir(root / "resumed")
-    halfway = json.loads((resumed_dir / "summary.json").read_text())
-    second = _run("--resume", str(resumed_dir), "--extend-to", "1200")
-    assert second.returncode == 0, second.stderr[-3000:]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        recipe = load_recipe("train_sb3_sac.py")
+        assert run_recipe_cli(SCRIPT.name, *TINY, "--collector.total-frames", "600", "--logger.root",
+                              str(root / "resumed"), recipe=recipe) == 0
+        resumed_dir = _only_run_dir(root / "resumed")
+        halfway = json.loads((resumed_dir / "summary.json").read_text())
+        assert run_recipe_cli(SCRIPT.name, "--resume", str(resumed_dir), "--extend-to", "1200", recipe=recipe) == 0
+    finally:
+        torch.set_num_threads(threads)
     return SimpleNamespace(full=_only_run_dir(root / "full"), full_stdout=full.stdout, resumed=resumed_dir,
                            halfway=halfway)
 

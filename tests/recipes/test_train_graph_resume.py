@@ -178,21 +178,13 @@ def test_extend_to_continues_a_capped_run_on_the_uninterrupted_curve(recipe, str
         recipe.main(recipe.Config(resume=str(run_dir), extend_to=FRAMES // 2))
 
 
-def test_a_rod_manipulator_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, tmp_path,
-                                                                                        monkeypatch):
+def test_a_rod_manipulator_run_stopped_mid_run_and_resumed_equals_the_uninterrupted_run(recipe, rod_graph_run,
+                                                                                        tmp_path, monkeypatch):
     """The RodManipulator graph agent (collision Selector, SAC internal agents, the expert options): SIGINT at 60 of
     120 env steps, then --resume, ends with the uninterrupted run's summary and checkpoint, the simulator's state
-    (bodies, solver history, contacts) included, bit for bit."""
-
-    def config(root: Path):
-        return recipe.Config(
-            task="rod_manipulator", transfer_episodes=2, env=EnvConfig(num_envs=2, eval_episodes=2),
-            collector=CollectorConfig(total_frames=120, steps_per_batch=10, warmup_frames=20, eval_interval=60),
-            buffer=recipe.BufferConfig(batch_size=8), network=recipe.GraphNetworkConfig(num_cells=16, depth=1),
-            logger=LoggerConfig(root=str(root), progress=False, checkpoint_interval=40))
-
-    recipe.main(config(tmp_path / "straight"))
-    straight = _only_run_dir(tmp_path / "straight")
+    (bodies, solver history, contacts) included, bit for bit (the uninterrupted run: the session's rod_graph_run,
+    tests/recipes/conftest.py)."""
+    straight = rod_graph_run.run_dir
     original = recipe.train_with_progress
 
     def stopped_at(trainer, *, desc, progress):
@@ -200,7 +192,7 @@ def test_a_rod_manipulator_run_stopped_mid_run_and_resumed_equals_the_uninterrup
 
     monkeypatch.setattr(recipe, "train_with_progress", stopped_at)
     with pytest.raises(TrainingStopped, match=f"signal 2 at {STOP_AT} env steps"):
-        recipe.main(config(tmp_path / "resumed"))
+        recipe.main(rod_graph_run.config(recipe, tmp_path / "resumed"))
     run_dir = _only_run_dir(tmp_path / "resumed")
     monkeypatch.setattr(recipe, "train_with_progress", original)
     resumed = recipe.main(recipe.Config(resume=str(run_dir)))
