@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import ray  # a hard import: a broken Ray install (the README's brings Ray) fails here, it is not skipped
-from recipe_loader import load_recipe
+from recipe_loader import load_recipe, run_recipe_cli
 
 from cgraph_trl.experiments import runner
 
@@ -82,6 +82,21 @@ def ray_instance():
     assert not _alive(started, session), f"processes left behind: {_alive(started, session)}"
 
 
+@pytest.fixture(scope="module")
+def compare():
+    return load_recipe("compare.py", "compare_recipe")
+
+
+@pytest.fixture(scope="module")
+def reference(ray_instance, compare, tmp_path_factory) -> runner.RunResult:
+    """The tiny SAC run uninterrupted on this module's Ray instance, run once: the curve that the interrupted runs
+    of the tests below must end with."""
+    config = compare.Run(methods=["sac"], seeds=[0], root=str(tmp_path_factory.mktemp("reference")), **TINY)
+    (result,) = runner.run_all(compare.make_specs(config), backend="ray", report=lambda line: None)
+    assert result.status == "finished", result
+    return result
+
+
 def _wait_for(condition, timeout: float, what: str):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -114,12 +129,11 @@ def _curve(run_dir: Path) -> dict:
     return {key: summary[key] for key in ("frames", "eval_steps", "eval_success_rate", "eval_mean_return")}
 
 
-def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(ray_instance, tmp_path):
-    """Three copies of one tiny SAC run: uninterrupted; its Ray worker killed; its recipe process killed. The two
+def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(reference, compare, tmp_path):
+    """Two copies of the tiny SAC run of ``reference``: its Ray worker killed; its recipe process killed. The two
     victims are retried, resume from their first checkpoint (the same run folder, not a new one) and finish with the
     uninterrupted run's evaluations exactly; the report marks them."""
-    compare = load_recipe("compare.py", "compare_recipe")
-    roots = {name: tmp_path / name for name in ("reference", "worker", "recipe")}
+    roots = {name: tmp_path / name for name in ("worker", "recipe")}
     specs = []
     for name, root in roots.items():
         config = compare.Run(methods=["sac"], seeds=[0], root=str(root), **TINY)
@@ -131,14 +145,14 @@ def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(ray_insta
     killed = {}
     killers = [threading.Thread(target=lambda name=name, spec=spec, key=key: killed.update(
         {name: _kill_after_first_checkpoint(Path(spec.folder), key)}))
-        for name, spec, key in (("worker", specs[1], "worker_pid"), ("recipe", specs[2], "pid"))]
+        for name, spec, key in (("worker", specs[0], "worker_pid"), ("recipe", specs[1], "pid"))]
     for watcher in [thread, *killers]:
         watcher.start()
     for watcher in [*killers, thread]:
         watcher.join(timeout=600)
     assert not thread.is_alive() and set(killed) == {"worker", "recipe"}
-    reference = _curve(Path(results["reference"].run_dir))
-    assert reference["frames"] == 2400 and reference["eval_steps"][-1] == 2400
+    uninterrupted = _curve(Path(reference.run_dir))
+    assert uninterrupted["frames"] == 2400 and uninterrupted["eval_steps"][-1] == 2400
     for name, lost_status in (("worker", "lost"), ("recipe", "killed")):
         result = results[name]
         assert result.status == "finished" and result.attempts == 2, result
@@ -147,14 +161,11 @@ def test_a_lost_worker_resumes_from_its_checkpoint_with_the_same_curve(ray_insta
         assert [attempt["status"] for attempt in attempts] == [lost_status, "finished"]
         assert attempts[0]["resumed_from"] is None and attempts[1]["resumed_from"] == str(killed[name])
         assert runner.resume_marks(result.folder) == {"lost_worker": 1, "later_invocation": 0}
-        assert _curve(Path(result.run_dir)) == reference
-    assert runner.resume_marks(results["reference"].folder) == {"lost_worker": 0, "later_invocation": 0}
+        assert _curve(Path(result.run_dir)) == uninterrupted
+    assert runner.resume_marks(reference.folder) == {"lost_worker": 0, "later_invocation": 0}
 
-    page = tmp_path / "results.md"
-    report = subprocess.run([sys.executable, str(REPO / "recipes" / "compare.py"), "report", "--runs",
-                             str(roots["worker"]), "--output", str(page)], capture_output=True, text=True,
-                            timeout=300, check=False)
-    assert report.returncode == 0, report.stderr[-3000:]
+    page = tmp_path / "results.md"  # compare.py's report (files only) through its command line, in this process
+    assert run_recipe_cli("compare.py", "report", "--runs", str(roots["worker"]), "--output", str(page)) == 0
     assert "| SAC | 1 | –† |" in page.read_text() and "† resumed after a lost worker" in page.read_text()
 
 
@@ -174,9 +185,7 @@ def test_the_command_line_joins_a_running_cluster_and_reports(ray_instance, tmp_
     assert again.returncode == 0 and again.stdout.count("skipped") == 1, again.stdout
     page = tmp_path / "docs" / "results.md"
     page.parent.mkdir()
-    report = subprocess.run([sys.executable, str(REPO / "recipes" / "compare.py"), "report", "--runs", str(root),
-                             "--output", str(page)], capture_output=True, text=True, timeout=300, check=False)
-    assert report.returncode == 0, report.stderr[-3000:]
+    assert run_recipe_cli("compare.py", "report", "--runs", str(root), "--output", str(page)) == 0
     text = page.read_text()
     assert "<!-- comparison:cart_stem_contact:start -->" in text and "| SAC | 1 |" in text
     assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
@@ -194,13 +203,13 @@ def test_a_run_killed_at_every_attempt_is_lost_after_its_retries(ray_instance, t
     assert [attempt["status"] for attempt in attempts] == ["killed", "killed"]
 
 
-def test_a_signal_to_the_runner_cancels_its_ray_tasks_and_they_stop_with_their_checkpoints(ray_instance, tmp_path):
+def test_a_signal_to_the_runner_cancels_its_ray_tasks_and_they_stop_with_their_checkpoints(ray_instance, reference,
+                                                                                           compare, tmp_path):
     """SIGINT to a runner (`compare.py run`, its own process, on this module's Ray instance) once its tiny SAC run
     has checkpointed: the task reads the stop request in the run folder and stops the recipe (one SIGINT: checkpoint
     written, exit -2), the runner prints `stopped: signal 2 to the runner: 1 of 1 runs stopped` and dies by SIGINT;
     the next call (the old request ignored) resumes the run and finishes it with the uninterrupted run's evaluations.
     The signal goes to the runner's process, never to pytest's: however late it comes, it cannot stop the session."""
-    compare = load_recipe("compare.py", "compare_recipe")
     root = tmp_path / "runs"
     config = compare.Run(methods=["sac"], seeds=[0], root=str(root), **TINY)
     (spec,) = compare.make_specs(config)
@@ -228,6 +237,4 @@ def test_a_signal_to_the_runner_cancels_its_ray_tasks_and_they_stop_with_their_c
     (result,) = runner.run_all([spec], backend="ray", report=lambda line: None)
     assert result.status == "finished" and runner.resume_marks(spec.folder) == {"lost_worker": 0,
                                                                                    "later_invocation": 1}
-    uninterrupted = compare.Run(methods=["sac"], seeds=[0], root=str(tmp_path / "reference"), **TINY)
-    (reference,) = runner.run_all(compare.make_specs(uninterrupted), backend="ray", report=lambda line: None)
     assert _curve(Path(result.run_dir)) == _curve(Path(reference.run_dir))

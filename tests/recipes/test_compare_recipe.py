@@ -18,7 +18,7 @@ import cgraph_envs
 import pytest
 from cgraph_envs.cart_stem_contact.study_methods import STUDY_METHODS as CART_ROWS
 from cgraph_envs.rod_manipulator.study_methods import STUDY_METHODS as ROD_ROWS
-from recipe_loader import load_recipe
+from recipe_loader import load_recipe, run_recipe_cli
 
 from cgraph_trl.errors import ConfigError
 from cgraph_trl.experiments import methods
@@ -33,6 +33,12 @@ TINY = ["--num-cells", "16", "--depth", "1", "--eval-episodes", "10"]
 def _run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=600,
                           check=False, env=env)
+
+
+def _report(*args: str) -> int:
+    """``compare.py report <args>`` through its command line in this process (the runs' report reads files only;
+    the subcommands in a real interpreter: ``run`` in each test below)."""
+    return run_recipe_cli(SCRIPT.name, "report", *args)
 
 
 @pytest.mark.slow
@@ -53,16 +59,14 @@ def test_run_then_report_writes_the_task_section_beside_others(tmp_path):
             "<!-- comparison:other_task:end -->"
     page.write_text(f"# Results\n\nkept above\n\n{other}\n")
     for _ in range(2):  # a second report replaces its section instead of appending another
-        report = _run("report", "--runs", str(runs), "--output", str(page))
-        assert report.returncode == 0, report.stderr[-3000:]
+        assert _report("--runs", str(runs), "--output", str(page)) == 0
     text = page.read_text()
     assert text.startswith(f"# Results\n\nkept above\n\n{other}\n") and other in text
     assert text.count("<!-- comparison:cart_stem_contact:start -->") == 1
     assert "## CartStemContact: method comparison" in text
     assert "| SAC | 1 |" in text and "| graph + QP | 1 |" in text and "ratio to SAC |" in text
     assert (page.parent / "figures" / "cart_stem_contact_learning_curves.png").is_file()
-    labelled = _run("report", "--runs", str(runs), "--output", str(page), "--label", "gpu")
-    assert labelled.returncode == 0, labelled.stderr[-3000:]
+    assert _report("--runs", str(runs), "--output", str(page), "--label", "gpu") == 0
     both = page.read_text()
     assert both.startswith(text.rstrip()) and both.count("<!-- comparison:cart_stem_contact_gpu:start -->") == 1
     assert "## CartStemContact (gpu): method comparison" in both and "--label gpu`" in both
@@ -88,8 +92,7 @@ def test_stacked_sac_seeds_on_a_ray_instance_of_its_own(tmp_path):
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     page = tmp_path / "results.md"
-    report = _run("report", "--runs", str(runs), "--output", str(page))
-    assert report.returncode == 0, report.stderr[-3000:]
+    assert _report("--runs", str(runs), "--output", str(page)) == 0
     assert "| SAC | 2 |" in page.read_text()
     curves = json.loads((tmp_path / "figures" / "cart_stem_contact_comparison.json").read_text())
     assert [run["seed"] for run in curves["sac"]] == ["0.0", "0.1"]
