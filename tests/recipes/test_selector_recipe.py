@@ -1,4 +1,5 @@
-"""Smoke test of the Selector recipe: --help, and a tiny run in a subprocess that writes every run output."""
+"""Smoke test of the Selector recipe: --help (in this process), and a tiny run in a subprocess that writes every run
+output."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from recipe_loader import load_recipe
+from recipe_loader import load_recipe, run_recipe_cli
 
 from cgraph_trl.data.selector_data import load_selector, load_selector_checkpoint
 
@@ -21,14 +22,14 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           check=False)
 
 
-@pytest.mark.slow
-def test_help_documents_the_kebab_case_flags():
-    """--help works and lists the documented flags."""
-    result = _run("--help")
-    assert result.returncode == 0, result.stderr
+def test_help_documents_the_kebab_case_flags(capsys):
+    """--help works (exit 0) and lists the documented flags (its command line in this process; the tiny run below
+    goes through a real interpreter)."""
+    assert run_recipe_cli(SCRIPT.name, "--help") == 0
+    out = capsys.readouterr().out
     for flag in ("--num-states", "--num-envs", "--label", "--test-size", "--val-size", "--batch-size", "--lr",
                  "--epochs", "--seed", "--root"):
-        assert flag in result.stdout, flag
+        assert flag in out, flag
 
 
 @pytest.mark.slow
