@@ -56,6 +56,48 @@ class CheckConfig:
     """JSON file for the measured values (default: print only)"""
 
 
+
+FRICTION_PUSH_SECONDS = 0.5
+"""How long the friction scene pushes the bars [s]."""
+
+
+def friction_pushes(params: RodManipulatorParams) -> tuple[np.ndarray, np.ndarray]:
+    """Four bars alone on the floor (the fingers up) pushed along +x for :data:`FRICTION_PUSH_SECONDS` by 0.5, 0.9,
+    1.2 and 1.5 times mu m g: (those ratios, each bar's displacement [m])."""
+    sim = RodManipulatorSim(4, params=params)
+    ratios = np.array([0.5, 0.9, 1.2, 1.5])
+    force = np.zeros((4, 3), dtype=np.float32)
+    force[:, 0] = ratios * params.friction * params.bar_mass * params.gravity
+    sim.bar_force.assign(force)
+    start_x = sim.bar_markers.numpy()[:, 1, 0].copy()
+    hold = wp.zeros((4, 9), dtype=float)  # targets: every frame straight, both bases up
+    for _ in range(round(FRICTION_PUSH_SECONDS / params.action_time)):
+        sim.step(hold)
+    return ratios, (sim.bar_markers.numpy()[:, 1, 0] - start_x) * 1e-3
+
+
+def twin_runs() -> list[torch.Tensor]:
+    """The observations [5, 2, 23] of two envs built alike (seed 5) and driven alike by 5 random actions (seed 9)."""
+    generator = torch.Generator().manual_seed(9)
+    actions = [torch.rand(2, 9, generator=generator) * 2 - 1 for _ in range(5)]
+    runs = []
+    for _ in range(2):
+        twin = RodManipulatorEnv(2, seed=5)
+        twin.reset_tensors()
+        runs.append(torch.stack([twin.step_tensors(action)["observation"] for action in actions]))
+    return runs
+
+
+def floor_tip_heights(finger1_floor_contact: bool) -> np.ndarray:
+    """Both fingers' tip heights [mm] after three actions pushing the bases 40 mm down, the bar moved out of the way
+    (the floor's collision groups: with ``finger1_floor_contact`` False finger 1 goes through the floor)."""
+    floor = RodManipulatorSim(1, params=RodManipulatorParams(finger1_floor_contact=finger1_floor_contact))
+    floor.place_bar(np.array([[0.0, 150.0, -142.5]]), np.array([0.0]))
+    down = wp.array(np.array([[0.0] * 8 + [-40.0]], dtype=np.float32), dtype=float)
+    for _ in range(3):
+        floor.step(down)
+    return floor.effectors.numpy()[0, [0, 3], 2]
+
 def play(env, actions) -> list[dict[str, torch.Tensor]]:
     return [env.step_tensors(torch.tensor([action], dtype=torch.float32)) for action in actions]
 
@@ -178,20 +220,12 @@ def main(config: CheckConfig) -> dict:
     values["expert_start_node"] = node
     values["expert_trace"] = trace
 
-    sim = RodManipulatorSim(4)
-    mass, mu, g, duration = 0.2, 0.7, 9.81, 0.5
-    ratios = np.array([0.5, 0.9, 1.2, 1.5])
-    force = np.zeros((4, 3), dtype=np.float32)
-    force[:, 0] = ratios * mu * mass * g
-    sim.bar_force.assign(force)
-    start_x = sim.bar_markers.numpy()[:, 1, 0].copy()
-    hold = wp.array(np.tile(np.array([0.0] * 9, dtype=np.float32), (4, 1)), dtype=float)
-    for _ in range(round(duration / (sim.params.dt * sim.params.substeps))):
-        sim.step(hold)
-    moved = (sim.bar_markers.numpy()[:, 1, 0] - start_x) * 1e-3
+    ratios, moved = friction_pushes(RodManipulatorParams())
+    mu, g = RodManipulatorParams().friction, RodManipulatorParams().gravity
     values["friction_push_ratios"] = ratios.tolist()
     values["friction_displacement_mm"] = (moved * 1e3).round(4).tolist()
-    values["friction_mu_recovered"] = ((ratios[2:] * mu * g - 2 * moved[2:] / duration**2) / g).round(4).tolist()
+    values["friction_mu_recovered"] = ((ratios[2:] * mu * g - 2 * moved[2:] / FRICTION_PUSH_SECONDS**2) / g).round(
+        4).tolist()
 
     turn = RodManipulatorEnv(1, seed=0)
     turn.reset_tensors(goal=torch.tensor([12.0]))
@@ -202,20 +236,9 @@ def main(config: CheckConfig) -> dict:
     values["rigid_turn_terminated"] = bool(out["terminated"].item())
 
     for contact in (True, False):
-        floor = RodManipulatorSim(1, params=RodManipulatorParams(finger1_floor_contact=contact))
-        floor.place_bar(np.array([[0.0, 150.0, -142.5]]), np.array([0.0]))
-        down = wp.array(np.array([[0.0] * 8 + [-40.0]], dtype=np.float32), dtype=float)
-        for _ in range(3):
-            floor.step(down)
-        values[f"floor_tips_z_mm_{'both' if contact else 'reference'}"] = floor.effectors.numpy()[0, [0, 3], 2].tolist()
+        values[f"floor_tips_z_mm_{'both' if contact else 'reference'}"] = floor_tip_heights(contact).tolist()
 
-    generator = torch.Generator().manual_seed(9)
-    actions = [torch.rand(2, 9, generator=generator) * 2 - 1 for _ in range(5)]
-    runs = []
-    for _ in range(2):
-        twin = RodManipulatorEnv(2, seed=5)
-        twin.reset_tensors()
-        runs.append(torch.stack([twin.step_tensors(a)["observation"] for a in actions]))
+    runs = twin_runs()
     values["cpu_rerun_bitwise_equal"] = bool(torch.equal(runs[0], runs[1]))
 
     if config.calibration:

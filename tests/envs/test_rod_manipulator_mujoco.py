@@ -9,6 +9,7 @@ import pytest
 import warp as wp
 from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, SQUEEZE_TURN
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim
+from recipe_loader import load_recipe
 
 MUJOCO = RodManipulatorParams.for_engine("mujoco")
 GRASP_TURN = [*SQUEEZE_GRASP, *SQUEEZE_TURN]
@@ -71,17 +72,9 @@ def test_bar_sticks_below_the_friction_bound_and_slides_by_coulomb_above():
     """Horizontal forces of 0.5 and 0.9 mu m g leave the bar on the floor in place (under 0.3 mm in 0.5 s); at 1.2 and
     1.5 mu m g it slides with the Coulomb acceleration: the friction coefficient recovered from the distance is 0.7
     within 3 %."""
-    sim = RodManipulatorSim(4, params=MUJOCO)
-    p = sim.params
-    ratios = np.array([0.5, 0.9, 1.2, 1.5])
-    force = np.zeros((4, 3), dtype=np.float32)
-    force[:, 0] = ratios * p.friction * p.bar_mass * p.gravity
-    sim.bar_force.assign(force)
-    start = sim.bar_markers.numpy()[:, 1, 0].copy()
-    duration = 0.5
-    for _ in range(round(duration / p.action_time)):
-        sim.step(targets([0.0] * 8 + [-1.0], 4))
-    moved = (sim.bar_markers.numpy()[:, 1, 0] - start) * 1e-3
+    checks = load_recipe("studies/check_rod_manipulator.py")
+    ratios, moved = checks.friction_pushes(MUJOCO)
+    p, duration = MUJOCO, checks.FRICTION_PUSH_SECONDS
     assert np.all(np.abs(moved[:2]) < 0.3e-3)
     recovered = (ratios[2:] * p.friction * p.gravity - 2.0 * moved[2:] / duration**2) / p.gravity
     assert recovered == pytest.approx([p.friction, p.friction], rel=0.03)

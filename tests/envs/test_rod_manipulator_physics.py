@@ -13,6 +13,7 @@ import warp as wp
 from cgraph_envs import RodManipulatorEnv
 from cgraph_envs.rod_manipulator.experts import SQUEEZE_GRASP, SQUEEZE_TURN, expert_table
 from cgraph_envs.rod_manipulator.sim import RodManipulatorParams, RodManipulatorSim
+from recipe_loader import load_recipe
 
 REST = [0.0] * 8 + [-1.0]
 """Every frame straight, both bases up."""
@@ -114,32 +115,17 @@ def test_an_expert_trajectory_changes_the_node(env):
     assert nodes[-1] in (1, 2, 3, 4) and nodes[-1] != start
 
 
-@pytest.fixture(scope="module")
-def floor_sim():
-    """Four bars alone on the floor (the fingers stay up): friction tests."""
-    return RodManipulatorSim(4)
-
-
-def test_bar_sticks_below_the_friction_bound_and_slides_by_coulomb_above(floor_sim):
+def test_bar_sticks_below_the_friction_bound_and_slides_by_coulomb_above():
     """A horizontal force of 0.5 and 0.9 times mu m g leaves the bar in place (under 0.3 mm in 0.5 s); at 1.2 and
     1.5 times it slides as Coulomb's law says: the friction coefficient recovered from the distance is 0.7 within
     3 %."""
-    sim = floor_sim
-    sim.reset()
-    mass, mu, g, duration = 0.2, 0.7, 9.81, 0.5
-    ratios = np.array([0.5, 0.9, 1.2, 1.5])
-    force = np.zeros((4, 3), dtype=np.float32)
-    force[:, 0] = ratios * mu * mass * g
-    sim.bar_force.assign(force)
-    start = sim.bar_markers.numpy()[:, 1, 0].copy()
-    hold = wp.array(np.tile(np.array(REST[:8] + [0.0], dtype=np.float32), (4, 1)), dtype=float)
-    for _ in range(round(duration / sim.params.dt / sim.params.substeps)):
-        sim.step(hold)
-    sim.bar_force.zero_()
-    moved = (sim.bar_markers.numpy()[:, 1, 0] - start) * 1e-3
+    checks = load_recipe("studies/check_rod_manipulator.py")
+    p = RodManipulatorParams()
+    ratios, moved = checks.friction_pushes(p)
+    duration = checks.FRICTION_PUSH_SECONDS
     assert np.all(np.abs(moved[:2]) < 0.3e-3)
-    recovered = (ratios[2:] * mu * g - 2.0 * moved[2:] / duration**2) / g
-    assert recovered == pytest.approx([mu, mu], rel=0.03)
+    recovered = (ratios[2:] * p.friction * p.gravity - 2.0 * moved[2:] / duration**2) / p.gravity
+    assert recovered == pytest.approx([p.friction, p.friction], rel=0.03)
 
 
 def test_a_rigid_clockwise_turn_adds_to_the_angle_and_can_end_the_episode():
@@ -159,13 +145,8 @@ def test_a_rigid_clockwise_turn_adds_to_the_angle_and_can_end_the_episode():
 def test_floor_collision_groups(finger1_floor_contact):
     """By default both fingers stand on the floor when pushed down; with the reference's groups finger 1 goes through
     it while finger 0 still stands on it (the bar moved out of the way)."""
-    sim = RodManipulatorSim(1, params=RodManipulatorParams(finger1_floor_contact=finger1_floor_contact))
-    sim.place_bar(np.array([[0.0, 150.0, -142.5]]), np.array([0.0]))
-    down = wp.array(np.array([[0.0] * 8 + [-40.0]], dtype=np.float32), dtype=float)
-    for _ in range(3):
-        sim.step(down)
-    tip_z = sim.effectors.numpy()[0, [0, 3], 2]
-    floor = sim.params.floor_z
+    tip_z = load_recipe("studies/check_rod_manipulator.py").floor_tip_heights(finger1_floor_contact)
+    floor = RodManipulatorParams().floor_z
     assert tip_z[0] > floor - 1.0
     if finger1_floor_contact:
         assert tip_z[1] > floor - 1.0
@@ -175,14 +156,8 @@ def test_floor_collision_groups(finger1_floor_contact):
 
 def test_same_seed_same_actions_same_run_on_the_cpu():
     """Two envs built alike and driven alike agree bit for bit (same machine; not a cross-machine claim)."""
-    generator = torch.Generator().manual_seed(9)
-    actions = [torch.rand(2, 9, generator=generator) * 2 - 1 for _ in range(5)]
-    runs = []
-    for _ in range(2):
-        env = RodManipulatorEnv(2, seed=5)
-        env.reset_tensors()
-        runs.append(torch.stack([env.step_tensors(action)["observation"] for action in actions]))
-    assert torch.equal(runs[0], runs[1])
+    first, second = load_recipe("studies/check_rod_manipulator.py").twin_runs()
+    assert first.shape == (5, 2, 23) and torch.equal(first, second)
 
 
 def test_substeps_refine_the_time_step_and_keep_the_motion_timing():
