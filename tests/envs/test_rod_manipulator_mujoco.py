@@ -98,6 +98,7 @@ def test_contact_penetration_matches_the_bar_height():
         assert depth[kind].max() == 0.0
 
 
+@pytest.mark.slow
 def test_a_snapshot_replays_exactly_and_a_partial_reset_leaves_the_other_world():
     """save_state after the grasp, two turn actions, restore, the same two actions: the same state bit for bit (one
     process); a reset of world 0 only brings it back to the settled start and leaves world 1 as it was."""
