@@ -335,6 +335,7 @@ def _evaluation_header(config: Config, flag: str, started: float) -> dict:
     episodes = "" if config.demonstrator_episodes == Config.demonstrator_episodes else \
         f" --demonstrator-episodes {config.demonstrator_episodes}"
     episodes += "".join(f" --{name} {value}" for name, value in config.solver().items())
+    episodes += "" if config.engine == "vbd" else f" --engine {config.engine}"
     return {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
             "command": f"OMP_NUM_THREADS=1 python recipes/studies/measure_rod_single_grasp.py {flag}{episodes}",
             "episodes": config.demonstrator_episodes, "eval_seed": TrainerConfig.eval_seed,
