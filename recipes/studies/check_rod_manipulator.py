@@ -11,6 +11,7 @@ adds random-action statistics (diverged worlds, deepest contact violations) over
 Run:
     python recipes/studies/check_rod_manipulator.py
     python recipes/studies/check_rod_manipulator.py --calibration --stress-worlds 32 --stress-steps 90
+    python recipes/studies/check_rod_manipulator.py --engine mujoco
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -52,6 +54,9 @@ class CheckConfig:
     solver_study: bool = False
     """also measure how the solver settings shape the response: the finger-weight sag, and per action the bending
     and the loaded-tip responses for damping 0.1 / 0.3 / 0.5 s at 5 iterations and for 40 iterations"""
+    engine: Literal["vbd", "mujoco"] = "vbd"
+    """the simulator's engine of the checks' scenes (docs/envs/rod_manipulator.md#engines; the calibration and the
+    solver study are VBD's)"""
     output: Path | None = None
     """JSON file for the measured values (default: print only)"""
 
@@ -76,13 +81,14 @@ def friction_pushes(params: RodManipulatorParams) -> tuple[np.ndarray, np.ndarra
     return ratios, (sim.bar_markers.numpy()[:, 1, 0] - start_x) * 1e-3
 
 
-def twin_runs() -> list[torch.Tensor]:
-    """The observations [5, 2, 23] of two envs built alike (seed 5) and driven alike by 5 random actions (seed 9)."""
+def twin_runs(params: RodManipulatorParams | None = None) -> list[torch.Tensor]:
+    """The observations [5, 2, 23] of two envs built alike (seed 5, ``params``) and driven alike by 5 random actions
+    (seed 9)."""
     generator = torch.Generator().manual_seed(9)
     actions = [torch.rand(2, 9, generator=generator) * 2 - 1 for _ in range(5)]
     runs = []
     for _ in range(2):
-        twin = RodManipulatorEnv(2, seed=5)
+        twin = RodManipulatorEnv(2, seed=5, params=params)
         twin.reset_tensors()
         runs.append(torch.stack([twin.step_tensors(action)["observation"] for action in actions]))
     return runs
@@ -167,8 +173,9 @@ def solver_study() -> dict[str, object]:
 
 
 def main(config: CheckConfig) -> dict:
-    values: dict[str, object] = {}
-    env = RodManipulatorEnv(1, seed=0)
+    values: dict[str, object] = {"engine": config.engine}
+    params = RodManipulatorParams.for_engine(config.engine)
+    env = RodManipulatorEnv(1, seed=0, params=params)
 
     env.reset_tensors(goal=torch.tensor([90.0]))
     out = play(env, [REST])[-1]
@@ -220,14 +227,14 @@ def main(config: CheckConfig) -> dict:
     values["expert_start_node"] = node
     values["expert_trace"] = trace
 
-    ratios, moved = friction_pushes(RodManipulatorParams())
-    mu, g = RodManipulatorParams().friction, RodManipulatorParams().gravity
+    ratios, moved = friction_pushes(params)
+    mu, g = params.friction, params.gravity
     values["friction_push_ratios"] = ratios.tolist()
     values["friction_displacement_mm"] = (moved * 1e3).round(4).tolist()
     values["friction_mu_recovered"] = ((ratios[2:] * mu * g - 2 * moved[2:] / FRICTION_PUSH_SECONDS**2) / g).round(
         4).tolist()
 
-    turn = RodManipulatorEnv(1, seed=0)
+    turn = RodManipulatorEnv(1, seed=0, params=params)
     turn.reset_tensors(goal=torch.tensor([12.0]))
     turn.sim.place_bar(turn.sim.bar_markers.numpy()[:, 1], np.array([-10.0]))
     turn.sim.relax(0)
@@ -235,10 +242,11 @@ def main(config: CheckConfig) -> dict:
     out = turn.step_tensors(torch.tensor([REST]))
     values["rigid_turn_terminated"] = bool(out["terminated"].item())
 
-    for contact in (True, False):
-        values[f"floor_tips_z_mm_{'both' if contact else 'reference'}"] = floor_tip_heights(contact).tolist()
+    if config.engine == "vbd":  # the authors' collision groups (finger 1 through the floor) are VBD's alone
+        for contact in (True, False):
+            values[f"floor_tips_z_mm_{'both' if contact else 'reference'}"] = floor_tip_heights(contact).tolist()
 
-    runs = twin_runs()
+    runs = twin_runs(params)
     values["cpu_rerun_bitwise_equal"] = bool(torch.equal(runs[0], runs[1]))
 
     if config.calibration:
@@ -250,7 +258,7 @@ def main(config: CheckConfig) -> dict:
                                  for case, value in measured.items()}
 
     if config.stress_worlds > 0:
-        stress = RodManipulatorEnv(config.stress_worlds, seed=0)
+        stress = RodManipulatorEnv(config.stress_worlds, seed=0, params=params)
         generator = torch.Generator().manual_seed(1)
         td = stress.reset()
         diverged, worst = 0, {}
