@@ -11,6 +11,7 @@ Run:
     python recipes/evaluate.py runs/train_graph/<timestamp> --goal -4.5 2   # CartStemContact: goal x [cm]
     python recipes/evaluate.py runs/train_graph/<timestamp> --transfer      # the paper's transfer experiment
     python recipes/evaluate.py runs/train_graph/<timestamp> --no-fixed --goal 280 --out my_check
+    python recipes/evaluate.py runs/train_graph/<timestamp> --no-fixed --export my_policy  # a policy folder
 
 Writes in ``--out`` (default: the run folder):
     evaluation.json (also printed): the checkpoint's agent on the task's fixed evaluation episodes (those of
@@ -27,6 +28,8 @@ Writes in ``--out`` (default: the run folder):
     with ``--transfer``: transfer.json, the transfer experiment (each agent the task offers swapped into some
         nodes of a run with SAC internal agents, the task's Evaluator rule in the Evaluators' place) on the run's
         --transfer-episodes fixed episodes.
+    with ``--export DIR``: DIR/config.json and DIR/checkpoint.pt, the run as a policy folder (the controller's
+        networks and the Selector, a few MB) that ``evaluate.py DIR`` plays as it plays the run; not resumable.
 A stacked run (``--stack G``) is refused: evaluate each seed's own run.
 """
 
@@ -77,6 +80,10 @@ class Config:
     """also run the transfer experiment and write transfer.json"""
     transfer_episodes: int | None = None
     """with --transfer: its fixed episodes (None: the run's --transfer-episodes)"""
+    export: Path | None = None
+    """write the run as a policy folder here (its config.json and a checkpoint.pt of the controller alone: the
+    Selector, the Evaluators' and the agents' policies; no critics, optimisers or replay buffers) that evaluate.py
+    plays like a run folder"""
     out: Path | None = None
     """folder of the outputs (None: the run folder)"""
     device: str | None = None
@@ -197,9 +204,22 @@ def check_goals(config: Config, task: GraphTask, goal_env) -> None:
         goal_env.pin_goals(None)
 
 
+def export_policy(folder: Path, run_dir: Path, state: dict[str, Any], controller) -> Path:
+    """Writes ``folder``/config.json (the run's) and ``folder``/checkpoint.pt holding the checkpoint's format, its
+    env steps and the controller's state alone; returns the folder."""
+    if folder.resolve() == run_dir.resolve():
+        raise ConfigError(f"--export {folder}: that is the run folder itself; export to a new folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "config.json").write_bytes((run_dir / "config.json").read_bytes())
+    torch.save({"format": state["format"], "frames": state["frames"], "controller": controller.state_dict()},
+               folder / "checkpoint.pt")
+    print(f"policy folder {folder}: {(folder / 'checkpoint.pt').stat().st_size / 1e6:.2f} MB")
+    return folder
+
+
 def main(config: Config) -> dict:
-    if not (config.fixed or config.goal or config.transfer):
-        raise ConfigError("nothing to evaluate: --no-fixed needs --goal or --transfer")
+    if not (config.fixed or config.goal or config.transfer or config.export):
+        raise ConfigError("nothing to evaluate: --no-fixed needs --goal, --transfer or --export")
     for name in ("episodes", "transfer_episodes"):
         value = getattr(config, name)
         if value is not None and value < 1:
@@ -231,6 +251,8 @@ def main(config: Config) -> dict:
                           f"{str(error).splitlines()[0]}") from None
     controller = agent.controller
     result: dict[str, Any] = {"run_dir": str(run_dir), "frames": state["frames"]}
+    if config.export is not None:
+        result["export"] = str(export_policy(config.export, run_dir, state, controller))
 
     # ---------------------------------------------------------------- the fixed evaluation episodes
     if config.fixed:

@@ -145,7 +145,7 @@ def _folder(tmp_path: Path, *, config: dict | None = None, checkpoint: bool = Tr
     ({"config": {"preset": "sb3"}}, (), "is not a train_graph.py run's config"),
     ({"config": {"stack": 2}}, (), "stacks 2 runs (--stack 2); evaluate.py evaluates one run"),
     ({"config": {}}, (), "is not a valid checkpoint"),
-    ({"config": {}}, ("--no-fixed",), "nothing to evaluate: --no-fixed needs --goal or --transfer"),
+    ({"config": {}}, ("--no-fixed",), "nothing to evaluate: --no-fixed needs --goal, --transfer or --export"),
 ])
 def test_a_folder_that_is_not_a_saved_run_is_a_one_line_error(recipe, tmp_path, monkeypatch, capsys, setup, args,
                                                               message):
@@ -174,3 +174,20 @@ def test_a_config_of_an_older_run_with_the_retired_transfer_only_flag_still_load
     (tmp_path / "config.json").write_text(json.dumps({**saved, "transfer_everything": True}))
     with pytest.raises(ConfigError, match="transfer_everything"):
         load_config(GraphRunConfig, tmp_path / "config.json")
+
+
+@pytest.mark.slow
+def test_an_exported_policy_folder_plays_as_the_run_without_its_training_state(recipe, run_dir, tmp_path):
+    """--export writes config.json and a checkpoint of the controller alone (no critics, optimisers, buffers:
+    smaller than the run's), which evaluate.py plays with the run's evaluation, to the figure; exporting onto the
+    run folder is refused."""
+    recipe.main(recipe.Config(run=run_dir, fixed=False, export=tmp_path / "policy"))
+    saved = torch.load(tmp_path / "policy" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert set(saved) == {"format", "frames", "controller"} and saved["frames"] == 160
+    assert (tmp_path / "policy" / "checkpoint.pt").stat().st_size < (run_dir / "checkpoint.pt").stat().st_size
+    played = recipe.main(recipe.Config(run=tmp_path / "policy", out=tmp_path / "played"))
+    original = recipe.main(recipe.Config(run=run_dir, out=tmp_path / "original"))
+    assert json.dumps(played["evaluation"]["success_by_goal"]) == json.dumps(original["evaluation"]["success_by_goal"])
+    assert played["evaluation"]["mean_return"] == original["evaluation"]["mean_return"]
+    with pytest.raises(ConfigError, match="the run folder itself"):
+        recipe.main(recipe.Config(run=run_dir, fixed=False, export=run_dir))
