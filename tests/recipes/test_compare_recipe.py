@@ -109,7 +109,7 @@ def test_ctrl_c_stops_the_runs_with_their_checkpoints_and_the_same_command_resum
 
     runs = tmp_path / "runs"
     command = [sys.executable, str(SCRIPT), "run", "--backend", "local", "--methods", "sac", "--seeds", "0", "1",
-               "--jobs", "1", "--root", str(runs), "--frames", "sac=1200", "--checkpoint-interval", "600", *TINY]
+               "--jobs", "1", "--root", str(runs), "--frames", "sac=2400", "--checkpoint-interval", "600", *TINY]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
     deadline = time.monotonic() + 240
