@@ -60,7 +60,7 @@ def test_a_hopeless_trial_is_stopped_and_reported(tmp_path):
     attempts.json and in the report's table, which is written into the page between its markers."""
     root = tmp_path / "sweep"
     result = _run("run", "--backend", "local", "--method", "sac", "--updates-per-frame", "0.25", "--num-cells", "16",
-                  "--depth", "1", "--seeds", "0", "--frames", "2400", "--stop-below", "1.01", "--stop-poll-s", "1",
+                  "--depth", "1", "--seeds", "0", "--frames", "4800", "--stop-below", "1.01", "--stop-poll-s", "1",
                   "--eval-episodes", "10", "--root", str(root))
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert "stopped-early upf_0.25-cells_16/seed_0" in result.stdout
@@ -74,4 +74,4 @@ def test_a_hopeless_trial_is_stopped_and_reported(tmp_path):
     assert text.startswith("# Sweeps\n\nkept\n") and "<!-- sweep:cart_stem_contact:sac:start -->" in text
     row = next(line for line in text.splitlines() if line.startswith("| 0.25 | 16 |"))
     assert row.split("|")[8].strip() == "1"  # stopped early
-    assert json.loads((root / "sweep.json").read_text())["cap"] == 2400
+    assert json.loads((root / "sweep.json").read_text())["cap"] == 4800
