@@ -275,6 +275,7 @@ def measure_markers(
     frame_body: wp.array[int],
     frame_driver: wp.array[int],
     rest_rotation: wp.quat,
+    command: wp.array2d[float],
     effectors: wp.array2d[wp.vec3],
     sensors: wp.array2d[wp.vec3],
     bar_markers: wp.array2d[wp.vec3],
@@ -286,8 +287,8 @@ def measure_markers(
     ``effectors`` [6]: the three axis points of finger 0 then finger 1 (body-local offsets [m] on their bodies);
     ``sensors`` [8]: the four surface sensors of each finger; ``bar_markers`` [3]: the bar ends A (local -x), the
     centre and B (+x); ``sensor_distance`` [2]: per finger, the smallest distance from its sensors to the segment AB
-    [mm]; ``frame_error`` [4]: the angle between each imposed frame's body and its driver (mid 0, tip 0, mid 1, tip 1)
-    [deg], i.e. how well the orientation is imposed (0 where the frame has no driver).
+    [mm]; ``frame_error`` [4]: the angle between each imposed frame's body and its commanded orientation (mid 0, tip 0,
+    mid 1, tip 1) [deg], i.e. how well the orientation is imposed (0 where the frame has no driver).
     """
     world = wp.tid()
     first = world * bodies_per_world
@@ -308,12 +309,14 @@ def measure_markers(
             sensors[world, i] = point
             nearest = wp.min(nearest, point_segment_distance(point, a, b))
         sensor_distance[world, finger] = nearest
+    commands = Command()
+    for channel in range(NUM_CHANNELS):
+        commands[channel] = command[world, channel]
     for i in range(frame_body.shape[0]):
         error = float(0.0)
         if frame_driver[i] >= 0:
             actual = wp.transform_get_rotation(body_q[first + frame_body[i]]) * wp.quat_inverse(rest_rotation)
-            commanded = wp.transform_get_rotation(body_q[first + frame_driver[i]])
-            error = rotation_angle_deg(wp.quat_inverse(commanded) * actual)
+            error = rotation_angle_deg(wp.quat_inverse(commanded_frame(commands, i)) * actual)
         frame_error[world, i] = error
 
 

@@ -970,7 +970,7 @@ class RodManipulatorSim:
         wp.launch(kernels.measure_markers, dim=self.num_envs, inputs=[
             self.state.body_q, layout.bodies_per_world, self._effector_body, self._effector_offset,
             self._sensor_body, self._sensor_offset, layout.bar_body, 0.5 * p.bar_size[0] * MM, self._frame_body,
-            self._frame_driver, self._rest_rotation],
+            self._frame_driver, self._rest_rotation, self.command],
             outputs=[self.effectors, self.sensors, self.bar_markers, self.sensor_distance, self.frame_error])
         self._accumulate_contacts()
         wp.launch(kernels.label_contact_configuration, dim=self.num_envs,
