@@ -9,8 +9,9 @@ actuator with the active contacts kept, and each action solves
     minimise_u  0.5 ||y0 + S u - y_goal||^2 + 0.5 eps ||u||^2   subject to  lower <= u <= upper,
 
 i.e. H = S^T S + eps I, g = S^T (y0 - y_goal), with ProxSuite's dense solver, all environments in one
-``proxsuite.proxqp.dense.BatchQP`` solved by ``solve_in_parallel`` (C++ threads). An environment package wraps
-:class:`QPInternalAgent` into a tensordict module that reads its own effector, sensitivity and bounds.
+``proxsuite.proxqp.dense.BatchQP`` solved by ``solve_in_parallel`` (C++ threads), or (``backend="torch"``) with a
+batched projected Newton method in torch on the inputs' device, without a host round trip. An environment package
+wraps :class:`QPInternalAgent` into a tensordict module that reads its own effector, sensitivity and bounds.
 """
 
 from __future__ import annotations
@@ -19,11 +20,16 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["QPInternalAgent"]
+__all__ = ["BACKENDS", "QPInternalAgent"]
+
+
+BACKENDS = ("proxsuite", "torch")
+STEP_HALVINGS = 12
+"""Step lengths 1, 1/2, ... 1/2^11 tried at once along each projected Newton direction of the torch backend."""
 
 
 class QPInternalAgent(nn.Module):
-    """Batched box-constrained least-squares moves solved with ProxSuite (one dense QP per environment).
+    """Batched box-constrained least-squares moves solved with ProxSuite (one dense QP per environment) or in torch.
 
     A problem that cannot be solved (non-finite input, empty box, solver failure, a result outside the box) gets the
     zero move projected onto the box, ``clamp(0, lower, upper)`` (0 where the bounds are unusable), is counted in
@@ -37,6 +43,12 @@ class QPInternalAgent(nn.Module):
         max_iter: ProxSuite's iteration cap per QP (a QP that reaches it falls back).
         bound_tolerance: How far outside the box a returned u may lie before it counts as a failure.
         num_threads: Threads of ``solve_in_parallel`` (None: ProxSuite's default, the OpenMP maximum).
+        backend: "proxsuite" (the reference) or "torch": projected Newton steps on the inputs' device (a Newton step
+            on the free variables with the epsilon-active bounds fixed, the best of :data:`STEP_HALVINGS` step
+            lengths along it projected onto the box), ``max_iter`` of them at most (``4 m + 8`` when that is fewer),
+            then ``m + 1`` exact solves on the bounds the iterate sits on; a QP whose projected gradient is not
+            under ``eps_abs`` (relative to its gradient's scale) after them falling back; no host synchronisation
+            (docs/method.md#qp-internal-agent).
 
     Example:
         >>> agent = QPInternalAgent()
@@ -53,8 +65,12 @@ class QPInternalAgent(nn.Module):
         max_iter: int = 1000,
         bound_tolerance: float = 1e-6,
         num_threads: int | None = None,
+        backend: str = "proxsuite",
     ) -> None:
         super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}.")
+        self.backend = backend
         if not eps > 0.0:
             raise ValueError(f"eps must be positive (it makes the QP strictly convex), got {eps!r}.")
         if not eps_abs > 0.0 or not bound_tolerance >= 0.0:
@@ -105,6 +121,8 @@ class QPInternalAgent(nn.Module):
                                    ("upper", upper, (n, m))):
             if tuple(value.shape) != shape:
                 raise ValueError(f"{name} must have shape {list(shape)}, got {list(value.shape)}.")
+        if self.backend == "torch":
+            return self._solve_in_torch(y0, sensitivity, y_goal, lower, upper)
         import proxsuite  # lazy: `import cgraph_trl` must not load ProxSuite
 
         def as_numpy(value: torch.Tensor) -> np.ndarray:
@@ -148,3 +166,55 @@ class QPInternalAgent(nn.Module):
         self.last_fallback = fallback
         self.fallbacks += int(fallback.sum())
         return torch.from_numpy(move).to(device=sensitivity.device, dtype=sensitivity.dtype)
+
+    def _solve_in_torch(self, y0: torch.Tensor, sensitivity: torch.Tensor, y_goal: torch.Tensor, lower: torch.Tensor,
+                        upper: torch.Tensor) -> torch.Tensor:
+        """The torch backend: projected Newton steps for every QP at once, in float64 on the inputs' device."""
+        s, y0_, goal, lo, up = (v.detach().to(torch.float64) for v in (sensitivity, y0, y_goal, lower, upper))
+        n, _, m = s.shape
+        eye = torch.eye(m, dtype=torch.float64, device=s.device).expand(n, m, m)
+        hessian = s.transpose(1, 2) @ s + self.eps * eye
+        gradient = (s.transpose(1, 2) @ (y0_ - goal)[..., None])[..., 0]
+        finite_box = torch.isfinite(lo).all(-1) & torch.isfinite(up).all(-1) & (lo <= up).all(-1)
+        solvable = finite_box & torch.isfinite(hessian).flatten(1).all(-1) & torch.isfinite(gradient).all(-1)
+        usable = solvable[:, None]
+        hessian = torch.where(usable[..., None], hessian, eye)  # an unusable QP becomes min 0.5 |u|^2 in [0, 0]
+        gradient = torch.where(usable, gradient, 0.0)
+        lo, up = torch.where(usable, lo, 0.0), torch.where(usable, up, 0.0)
+        u = torch.clamp(torch.linalg.solve(hessian, -gradient), lo, up)
+        steps = 0.5 ** torch.arange(STEP_HALVINGS, dtype=torch.float64, device=s.device)
+
+        def objective(x: torch.Tensor) -> torch.Tensor:  # [n, k, m] -> [n, k]
+            return 0.5 * torch.einsum("nki,nij,nkj->nk", x, hessian, x) + torch.einsum("nki,ni->nk", x, gradient)
+
+        for _ in range(min(self.max_iter, 4 * m + 8)):
+            grad = (hessian @ u[..., None])[..., 0] + gradient
+            # bounds within the projected gradient's reach count as active (Bertsekas' epsilon-active set)
+            reach = (u - torch.clamp(u - grad, lo, up)).abs().amax(-1, keepdim=True).clamp(max=1e-3)
+            active = ((u <= lo + reach) & (grad > 0.0)) | ((u >= up - reach) & (grad < 0.0))
+            free = ~active
+            system = torch.where(free[:, :, None] & free[:, None, :], hessian, eye)
+            newton = torch.linalg.solve(system, torch.where(free, -grad, 0.0))
+            # the direction: a Newton step on the free variables, the projected gradient on the active ones
+            direction = torch.where(free, newton, -grad)
+            trials = torch.clamp(u[:, None] + steps[None, :, None] * direction[:, None], lo[:, None], up[:, None])
+            trials = torch.cat([u[:, None], trials], dim=1)
+            best = objective(trials).argmin(-1)
+            u = trials[torch.arange(n, device=s.device), best]
+        for _ in range(m + 1):  # polish: the KKT system of the bounds the iterate sits on, solved exactly
+            grad = (hessian @ u[..., None])[..., 0] + gradient
+            active = ((u <= lo) & (grad > 0.0)) | ((u >= up) & (grad < 0.0))
+            free = ~active
+            system = torch.where(free[:, :, None] & free[:, None, :], hessian, eye)
+            fixed = (torch.where(active[:, None, :], hessian, 0.0) @ u[..., None])[..., 0]
+            u = torch.clamp(torch.linalg.solve(system, torch.where(free, -(gradient + fixed), u)), lo, up)
+        grad = (hessian @ u[..., None])[..., 0] + gradient
+        projected = (u - torch.clamp(u - grad, lo, up)).abs().amax(-1)
+        scale = 1.0 + gradient.abs().amax(-1)
+        fallback = ~(solvable & (projected <= self.eps_abs * scale))
+        u = torch.where(fallback[:, None], torch.clamp(torch.zeros_like(u), lo, up), u)
+        self.last_fallback = fallback
+        if self.fallbacks.device != fallback.device:
+            self.fallbacks = self.fallbacks.to(fallback.device)
+        self.fallbacks += fallback.sum()
+        return u.to(dtype=sensitivity.dtype)

@@ -80,3 +80,43 @@ def test_bad_shapes_are_rejected():
                           torch.ones(2, 1))
     with pytest.raises(ValueError, match="eps"):
         QPInternalAgent(eps=0.0)
+
+
+def test_the_torch_backend_matches_the_closed_form_and_proxsuite():
+    """backend="torch" (projected Newton in torch): 1,000 1-D QPs within 1e-6 of the closed form, and 500 QPs each of
+    m = 3, p = 2 (a near-singular Hessian: rank 2 plus eps) and m = 4, p = 6 within 1e-6 of ProxSuite, none falling
+    back."""
+    rng = np.random.default_rng(0)
+    n = 1000
+    y0, goal, s = rng.uniform(-10, 10, n), rng.uniform(-10, 10, n), rng.uniform(-1.5, 1.5, n)
+    lower, upper = -rng.uniform(0.1, 1.0, n), rng.uniform(0.1, 1.0, n)
+    agent = QPInternalAgent(eps=EPS, backend="torch")
+    u = agent(torch.tensor(y0)[:, None], torch.tensor(s)[:, None, None], torch.tensor(goal)[:, None],
+              torch.tensor(lower)[:, None], torch.tensor(upper)[:, None])
+    assert np.abs(u[:, 0].numpy() - closed_form(y0, s, goal, lower, upper)).max() < 1e-6
+    for m, p in ((3, 2), (4, 6)):
+        problem = (torch.tensor(rng.normal(size=(500, p))), torch.tensor(rng.normal(size=(500, p, m))),
+                   torch.tensor(rng.normal(size=(500, p)) * 3), -torch.tensor(rng.uniform(0.1, 1.0, (500, m))),
+                   torch.tensor(rng.uniform(0.1, 1.0, (500, m))))
+        reference = QPInternalAgent(eps=EPS)(*problem)
+        torch_agent = QPInternalAgent(eps=EPS, backend="torch")
+        torch.testing.assert_close(torch_agent(*problem), reference, atol=1e-6, rtol=0)
+        assert int(torch_agent.fallbacks) == 0
+    assert int(agent.fallbacks) == 0
+
+
+def test_the_torch_backend_falls_back_where_proxsuite_does():
+    """NaN data and an empty box: the same fallback flags and clamped zero moves as ProxSuite's, counted."""
+    y0 = torch.tensor([[0.0], [float("nan")], [0.0], [0.0]], dtype=torch.float64)
+    s = torch.ones(4, 1, 1, dtype=torch.float64)
+    goal = torch.ones(4, 1, dtype=torch.float64)
+    lower = torch.tensor([[-1.0], [-1.0], [0.5], [0.2]], dtype=torch.float64)
+    upper = torch.tensor([[1.0], [1.0], [-0.5], [1.0]], dtype=torch.float64)
+    reference, agent = QPInternalAgent(eps=EPS), QPInternalAgent(eps=EPS, backend="torch")
+    expected = reference(y0, s, goal, lower, upper)
+    u = agent(y0, s, goal, lower, upper)
+    assert agent.last_fallback.tolist() == reference.last_fallback.tolist() == [False, True, True, False]
+    assert int(agent.fallbacks) == 2 and torch.isfinite(u).all()
+    torch.testing.assert_close(u, expected, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        QPInternalAgent(backend="cvxpy")
