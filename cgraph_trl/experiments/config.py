@@ -178,6 +178,10 @@ class EvaluatorConfig:
     warmup_rule_share: float = 0.5
     """with --collector.warmup rule: the share of the training environments whose Evaluator choices the task's rule
     makes in the warm-up, in [0, 1]"""
+    learn: bool = True
+    """--evaluator.no-learn: the Evaluators keep their initial networks, never updated and their transitions not
+    stored, so they keep exploring while the other agents learn (the effective behaviour of the authors' released
+    RodManipulator script, whose Evaluator updates never run: docs/method.md#frozen-evaluators)"""
 
 
 @dataclasses.dataclass

@@ -143,7 +143,8 @@ class GraphAgent:
     Attributes:
         graph: The run's graph (with ``config.stack`` runs, their disjoint union: run g owns nodes [g L, (g + 1) L)).
         selector: The Selector (a :class:`BlockSelector` over stacked runs).
-        kinds: The learned agent kinds (loss, updater, buffers) by name, in construction order.
+        kinds: The learned agent kinds (loss, updater, buffers) by name, in construction order (no "evaluator" with
+            ``--evaluator.no-learn``).
         policies: Their collection policies by name (``"evaluator"`` always; ``"internal"``, ``"external"`` when SAC).
         internal: The internal agent of every node.
         external: The external agent of every node.
@@ -190,6 +191,8 @@ def build_graph_agent(config: GraphRunConfig, task: GraphTask, env: EnvBase) -> 
         kinds[name], policies[name] = make_sac_agent_kind(
             name, graph, obs_dim=sizes.obs_dim, action_dim=sizes.action_dim, settings=kind_settings,
             evaluator=evaluator_settings(config.evaluator), device=device)
+    if not config.evaluator.learn:  # drawn as above (the same initial networks), then left out of the learned kinds
+        del kinds["evaluator"]
     internal = policies.get("internal") or task.internal_agents[config.internal].make(env)
     external = policies.get("external") or task.external_agents[config.external].make(env)
     controller = HierarchicalController(graph, selector, policies["evaluator"], [internal] * graph.num_nodes,

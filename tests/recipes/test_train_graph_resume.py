@@ -199,3 +199,44 @@ def test_a_rod_manipulator_run_stopped_mid_run_and_resumed_equals_the_uninterrup
     assert resumed["frames"] == 120 and _checkpoint(run_dir)["frames"] == 120
     assert _summary(run_dir) == _summary(straight)
     _assert_same(_checkpoint(run_dir), _checkpoint(straight))
+
+
+@pytest.mark.slow
+def test_frozen_evaluators_keep_their_initial_networks_while_the_agents_learn(tmp_path):
+    """--evaluator.no-learn (the authors' untrained Evaluators): after training, the Evaluators' networks equal the
+    ones the same seed draws before training, the Evaluator is no learned kind, and the SAC agents did learn."""
+    import dataclasses
+
+    import cgraph_envs
+    import torch
+
+    from cgraph_trl.experiments.config import CollectorConfig, EnvConfig, LoggerConfig
+    from cgraph_trl.experiments.graph_agent import build_graph_agent
+    from cgraph_trl.experiments.training import load_task, make_env
+    from cgraph_trl.trainer import seed_everything
+
+    train = load_recipe("train_graph.py", "train_graph_frozen_evaluators_test")
+    config = train.Config(
+        internal="sac", evaluator=dataclasses.replace(train.Config().evaluator, learn=False),
+        env=EnvConfig(num_envs=2, eval_episodes=4),
+        collector=CollectorConfig(total_frames=120, steps_per_batch=10, warmup_frames=20, eval_interval=120),
+        buffer=train.BufferConfig(batch_size=8), network=train.GraphNetworkConfig(num_cells=16, depth=1),
+        logger=LoggerConfig(root=str(tmp_path), progress=False), transfer_episodes=0)
+    train.main(config)
+    (run,) = (tmp_path / "train_graph").iterdir()
+    state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
+    resolved = train.resolve(config, load_task(config.task, cgraph_envs.make_task))
+    task = load_task(resolved.task, cgraph_envs.make_task)
+    seed_everything(resolved.seed)
+    env = make_env(task, resolved.env, resolved.env.num_envs, seed=10 * resolved.seed,
+                   features=task.env_features(resolved.internal, resolved.external))
+    fresh = build_graph_agent(resolved, task, env)
+    assert "evaluator" not in fresh.kinds and set(fresh.kinds) == {"external", "internal"}
+    initial = fresh.controller.state_dict()
+    trained = state["controller"]
+    evaluator = [key for key in initial if key.startswith("evaluator.actor.net")]
+    agents = [key for key in initial if key.startswith("agents.") and ".actor." in key]
+    assert evaluator and agents
+    for key in evaluator:
+        torch.testing.assert_close(trained[key], initial[key], rtol=0, atol=0)
+    assert any(not torch.equal(trained[key], initial[key]) for key in agents)
