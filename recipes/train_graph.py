@@ -79,8 +79,8 @@ def main(config: Config) -> dict:
     sizes, controller, report = agent.sizes, agent.controller, agent.report
     router = TransitionRouter(agent.graph, env.batch_size[0], obs_dim=sizes.obs_dim, action_dim=sizes.action_dim,
                               max_episode_steps=sizes.max_episode_steps, penalty=config.penalty,
-                              her_rewards=config.her_rewards, gamma=config.optim.gamma,
-                              option_discount=config.option_discount,
+                              penalty_mode=config.penalty_mode, her_rewards=config.her_rewards,
+                              gamma=config.optim.gamma, option_discount=config.option_discount,
                               option_lengths=controller.option_lengths.tolist(), device=device)
 
     # ---------------------------------------------------------------- trainer (collector, schedule, logging)

@@ -74,7 +74,10 @@ class GraphRunConfig(TrainingRunConfig):
     with each agent the task offers swapped into some nodes (the paper's transfer experiment) and with the task's
     Evaluator rule in the Evaluators' place (0 skips; recipes/evaluate.py --transfer runs it on a saved run)"""
     penalty: float = -1.0
-    """Evaluator reward when a 'stay' step crosses into another node (replaces the reward)"""
+    """the boundary penalty: the Evaluator's reward when a 'stay' step crosses into another node"""
+    penalty_mode: Literal["replace", "add", "none"] = "replace"
+    """how the boundary penalty enters such a step's reward: 'replace' it (the authors' code), 'add' to it, or 'none'
+    (the reward as it is: the authors' RodManipulator script uses no penalty)"""
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
     """external relabelling rewards (step, success, failure)"""
     option_discount: Literal["none", "smdp"] = "none"

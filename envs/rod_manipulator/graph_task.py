@@ -64,13 +64,17 @@ class RodManipulatorOptions:
     """the solver's accuracy: VBD iterations per substep or MuJoCo's iteration cap (None: the engine's default)"""
     engine: Literal["vbd", "mujoco"] = "vbd"
     """the simulator's engine: Newton's VBD or MuJoCo Warp (docs/envs/rod_manipulator.md#engines)"""
+    contact_tolerance: float | None = None
+    """the contact label's band: a finger-bar gap below this [mm] counts as contact (None:
+    ``RodManipulatorParams.contact_tolerance``, 0.5; the authors' SOFA scene counts constraint rows up to its 5 mm
+    alarm distance)"""
 
 
 def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | None = None,
              features: frozenset[str] = frozenset(), blocks: int = 1, reference_floor_grouping: bool = False,
              distance_term: bool = True, clip_angle_reward: bool = False,
              start: Literal["rest", "grasped"] = "rest", substeps: int | None = None, iterations: int | None = None,
-             engine: Literal["vbd", "mujoco"] = "vbd"):
+             engine: Literal["vbd", "mujoco"] = "vbd", contact_tolerance: float | None = None):
     """A batched ``RodManipulatorEnv``. Feature ``"reset_nonfinite"`` is accepted: this env always resets and flags
     a diverged world inside the step. ``engine``, ``substeps`` / ``iterations``: the solver's, None keeping the
     engine's default."""
@@ -81,7 +85,8 @@ def make_env(num_envs: int, *, device: str | torch.device = "cpu", seed: int | N
     if unknown:
         raise ValueError(f"RodManipulator offers the env feature 'reset_nonfinite' only, got {sorted(unknown)}")
     params = RodManipulatorParams.for_engine(engine, finger1_floor_contact=not reference_floor_grouping,
-                                             substeps=substeps, iterations=iterations)
+                                             substeps=substeps, iterations=iterations,
+                                             contact_tolerance=contact_tolerance)
     return RodManipulatorEnv(num_envs, device=device, seed=seed, blocks=blocks, params=params, on_diverged="reset",
                              distance_term=distance_term, clip_angle_reward=clip_angle_reward, start=start)
 

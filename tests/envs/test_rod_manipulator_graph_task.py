@@ -98,3 +98,12 @@ def test_the_engine_is_an_env_option_with_its_own_solver_defaults():
         "MujocoRodManipulatorSim", "mujoco", 50, 100)
     with pytest.raises(ValueError, match="engine"):
         parse_env_options(task, ["engine=physx"])
+
+
+
+def test_the_contact_band_is_an_env_option():
+    """``--env.options contact_tolerance=5`` widens the contact label's band to the authors' alarm distance."""
+    task = make_task()
+    options = parse_env_options(task, ["contact_tolerance=5.0"])
+    assert task.make_env(1, seed=0, **options).sim.params.contact_tolerance == 5.0
+    assert task.make_env(1, seed=0).sim.params.contact_tolerance == 0.5
