@@ -18,7 +18,7 @@ def test_task_describes_the_reference_graph():
     assert set(task.external_agents) == {"expert"} and task.gym_id == "cgraph/RodManipulator-v0"
     assert parse_env_options(task, {"reference_floor_grouping": "true", "distance_term": "false"}) == {
         "reference_floor_grouping": True, "distance_term": False, "clip_angle_reward": False, "start": "rest",
-        "substeps": None, "iterations": None}
+        "substeps": None, "iterations": None, "engine": "vbd", "contact_tolerance": None}
     assert parse_env_options(task, ["start=grasped"])["start"] == "grasped"
     with pytest.raises(ValueError, match="'start' must be one of"):
         parse_env_options(task, ["start=held"])
