@@ -58,6 +58,18 @@ RECIPE = Path(__file__).stem
 class Config(GraphRunConfig):
     """Configuration-graph agent on a task."""
 
+    task: str = "cart_stem_contact"
+    """the task (cgraph_envs.TASKS: cart_stem_contact, rod_manipulator; or 'package.module:make_task')"""
+    selector: str | None = None
+    """Selector: one the task offers (cart_stem_contact: rule, contact; rod_manipulator: contact) or 'learned'
+    (None: the task's default)"""
+    internal: str | None = None
+    """internal agents: 'sac' or one the task offers (cart_stem_contact: qp; rod_manipulator: turn) (None: the
+    task's default)"""
+    external: str | None = None
+    """external agents: 'sac' (goal-conditioned, HER) or one the task offers (rod_manipulator: expert)
+    (None: the task's default)"""
+
 
 def main(config: Config) -> dict:
     # ---------------------------------------------------------------- run folder, config, seeding

@@ -78,3 +78,14 @@ def test_the_simulators_and_their_torchrl_and_gymnasium_faces_load_nothing_of_th
                             check=False)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.strip().splitlines()[-1] == "[]", result.stdout
+
+
+def test_no_kit_module_names_an_environment():
+    """No ``cgraph_trl/`` source names an environment of ``envs/`` (its package, its classes or its facts by name,
+    in code, docstrings or comments): environment facts belong to ``envs/<env>/``, recipes name them."""
+    import re
+
+    names = re.compile(r"cart_?stem|rod_?manip", re.IGNORECASE)
+    offenders = [f"{path.relative_to(KIT)}:{number}" for path in sorted(KIT.rglob("*.py"))
+                 for number, line in enumerate(path.read_text().splitlines(), start=1) if names.search(line)]
+    assert offenders == []

@@ -122,7 +122,7 @@ class NetworkConfig:
     preset; paper: 3)"""
     scale_observation: bool = True
     """multiply the observation by the task's fixed observation_scale at the SAC networks' and Evaluators' input
-    (RodManipulator: tot_ang and the goal, in degrees, by 1/180; docs/method.md#decision-7-observation-scale);
+    (docs/method.md#decision-7-observation-scale);
     false: raw inputs, as the authors' code"""
     critic_layer_norm: bool = False
     """layer normalisation in every SAC and Evaluator critic's hidden layers (not the authors' code's), which bounds the
@@ -180,8 +180,8 @@ class EvaluatorConfig:
     makes in the warm-up, in [0, 1]"""
     learn: bool = True
     """--evaluator.no-learn: the Evaluators keep their initial networks, never updated and their transitions not
-    stored, so they keep exploring while the other agents learn (the effective behaviour of the authors' released
-    RodManipulator script, whose Evaluator updates never run: docs/method.md#frozen-evaluators)"""
+    stored, so they keep exploring while the other agents learn (the authors' code's effective behaviour in one of
+    its experiments: docs/method.md#frozen-evaluators)"""
 
 
 @dataclasses.dataclass

@@ -53,22 +53,20 @@ class GraphRunConfig(TrainingRunConfig):
     transfer experiment of a saved run is ``recipes/evaluate.py --transfer`` now); a saved run is read without
     them (:func:`~cgraph_trl.experiments.run_folder.load_config`)."""
 
-    task: str = "cart_stem_contact"
-    """the task (cgraph_envs.TASKS: cart_stem_contact, rod_manipulator; or 'package.module:make_task')"""
+    task: str = ""
+    """the task: a name of the recipe's task registry or 'package.module:make_task' (the recipe sets the default)"""
     seed: int = 0
     """run seed (torch, numpy, python; the training env uses 10 * seed as the authors' code)"""
     selector: str | None = None
-    """Selector: one the task offers (cart_stem_contact: rule, contact; rod_manipulator: contact) or 'learned'
-    (None: the task's default)"""
+    """Selector: one the task offers or 'learned' (None: the task's default)"""
     selector_states: int = 50_000
     """labelled states collected for the learned Selector [states]"""
     selector_checkpoint: str | None = None
     """with --selector learned: a selector.pt of recipes/train_selector.py to load, not train"""
     internal: str | None = None
-    """internal agents: 'sac' or one the task offers (cart_stem_contact: qp) (None: the task's default)"""
+    """internal agents: 'sac' or one the task offers (None: the task's default)"""
     external: str | None = None
-    """external agents: 'sac' (goal-conditioned, HER) or one the task offers (rod_manipulator: expert)
-    (None: the task's default)"""
+    """external agents: 'sac' (goal-conditioned, HER) or one the task offers (None: the task's default)"""
     transfer_episodes: int = 1000
     """with --internal sac: after training, evaluate on this many fixed episodes with the learned internal agents,
     with each agent the task offers swapped into some nodes (the paper's transfer experiment) and with the task's
@@ -77,7 +75,7 @@ class GraphRunConfig(TrainingRunConfig):
     """the boundary penalty: the Evaluator's reward when a 'stay' step crosses into another node"""
     penalty_mode: Literal["replace", "add", "none"] = "replace"
     """how the boundary penalty enters such a step's reward: 'replace' it (the authors' code), 'add' to it, or 'none'
-    (the reward as it is: the authors' RodManipulator script uses no penalty)"""
+    (the reward as it is)"""
     her_rewards: tuple[float, float, float] = (-1.0, 20.0, -2.0)
     """external relabelling rewards (step, success, failure)"""
     option_discount: Literal["none", "smdp"] = "none"

@@ -1,8 +1,8 @@
 """Expert-trajectory options: fixed waypoint sequences played as external agents
-(docs/method.md#rodmanipulator-experiment).
+(docs/method.md#expert-options).
 
 An expert option plays, from its start node and a direction fixed when it starts, waypoints A_1 .. A_W, each held
-``hold`` actions (RodManipulator's experts in the authors' code: A1 A1 A2 A2 A3 A3 A4 A4, so T = 8). The table and the
+``hold`` actions (e.g. A1 A1 A2 A2 A3 A3 A4 A4 for four waypoints held twice, T = 8). The table and the
 direction rule are the environment's (its task description offers the agent); the controller runs the option for its
 ``option_length`` actions, across the nodes it passes, or until it reaches its goal node.
 """
@@ -27,7 +27,7 @@ class ExpertTrajectoryAgent(TensorDictModuleBase):
     option, 0 on its first) and ``("option", "direction")`` [N] when present. The direction is ``direction_fn``'s on
     the option's first step and the carried one after it (fixed for the whole option; recomputed at every step where
     the key is not carried); it is written to ``("option", "direction")`` and ``("next", "option", "direction")``.
-    Steps past the last waypoint keep the last waypoint. Why: docs/method.md#rodmanipulator-experiment.
+    Steps past the last waypoint keep the last waypoint. Why: docs/method.md#expert-options.
 
     Args:
         table: Waypoint actions, shape [num_nodes, num_directions, num_waypoints, action_dim].
