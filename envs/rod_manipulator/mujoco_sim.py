@@ -172,12 +172,8 @@ class MujocoRodManipulatorSim(RodManipulatorSim):
         self._driver_dof = wp.array([int(qd_start[j]) for j in driver_joints], dtype=int)
         self._driver_position = wp.array([(x * MM, 0.0, z * MM) for x in FINGER_X for z in (MID_FRAME_Z, TIP_FRAME_Z)],
                                          dtype=wp.vec3)
-        self._bar_joint_coord = int(q_start[self._bar_joint()])
-
-    def _bar_joint(self) -> int:
-        """World 0's joint (a free joint that Newton adds) whose child is the bar."""
-        child = self.model.joint_child.numpy()
-        return int(np.flatnonzero(child == self.layout.bar_body)[0])
+        bar_joint = int(np.flatnonzero(self.model.joint_child.numpy() == bar)[0])  # the free joint Newton adds
+        self._bar_coord, self._bar_dof = int(q_start[bar_joint]), int(qd_start[bar_joint])
 
     def _solver_slots(self) -> list[tuple[str, wp.array, int]]:
         n, slots = self.num_envs, []
@@ -223,9 +219,9 @@ class MujocoRodManipulatorSim(RodManipulatorSim):
         rotation = np.stack([np.zeros_like(half_yaw), np.zeros_like(half_yaw), np.sin(half_yaw), np.cos(half_yaw)],
                             axis=-1)
         q, qd = self.state.joint_q.numpy(), self.state.joint_qd.numpy()
-        coords = np.arange(self.num_envs)[:, None] * self._coords_per_world + self._bar_joint_coord + np.arange(7)
+        coords = np.arange(self.num_envs)[:, None] * self._coords_per_world + self._bar_coord + np.arange(7)
         q[coords] = np.concatenate([position, rotation], axis=-1)
-        dofs = np.arange(self.num_envs)[:, None] * self._dofs_per_world + self._bar_joint_dof() + np.arange(6)
+        dofs = np.arange(self.num_envs)[:, None] * self._dofs_per_world + self._bar_dof + np.arange(6)
         qd[dofs] = 0.0
         self.state.joint_q.assign(q)
         self.state.joint_qd.assign(qd)
@@ -233,9 +229,6 @@ class MujocoRodManipulatorSim(RodManipulatorSim):
         bars = np.arange(self.num_envs) * self.layout.bodies_per_world + self.layout.bar_body
         poses[bars] = np.concatenate([position, rotation], axis=-1)
         self.state.body_q.assign(poses)
-
-    def _bar_joint_dof(self) -> int:
-        return int(self.model.joint_qd_start.numpy()[self._bar_joint()])
 
     def contact_penetration(self) -> dict[str, np.ndarray]:
         data = self.solver.mjw_data

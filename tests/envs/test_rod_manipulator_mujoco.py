@@ -135,3 +135,15 @@ def test_settings_the_engine_does_not_model_are_refused_by_name(changes, message
 def test_an_unknown_engine_is_named():
     with pytest.raises(ValueError, match="engine must be one of"):
         RodManipulatorParams(engine="physx")
+
+
+def test_a_rigid_turn_of_the_bar_adds_to_its_angle():
+    """place_bar turns the bar rigidly by -10 degrees about +z (through its free joint's coordinates): the next
+    measurement counts +10 in tot_ang, and the bar rests where it was put."""
+    sim = RodManipulatorSim(2, params=MUJOCO)
+    centre = sim.bar_markers.numpy()[:, 1].copy()
+    sim.place_bar(centre, np.array([-10.0, 0.0]))
+    sim.relax(0)
+    assert sim.bar_angle.numpy() == pytest.approx([10.0, 0.0], abs=1e-3)
+    sim.relax(5)
+    assert sim.bar_markers.numpy()[:, 1] == pytest.approx(centre, abs=0.05)
