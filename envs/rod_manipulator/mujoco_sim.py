@@ -18,7 +18,16 @@ import numpy as np
 import warp as wp
 
 from . import kernels
-from .sim import FINGER_X, MID_FRAME_Z, MM, TIP_FRAME_Z, RodManipulatorSim, _Layout, add_finger_segments
+from .sim import (
+    FINGER_X,
+    MID_FRAME_Z,
+    MM,
+    TIP_FRAME_Z,
+    RodManipulatorSim,
+    _Layout,
+    add_finger_segments,
+    deepest_penetration,
+)
 
 __all__ = ["ARMATURE_TIME", "CONTACT_SOLREF", "MujocoRodManipulatorSim"]
 
@@ -232,18 +241,9 @@ class MujocoRodManipulatorSim(RodManipulatorSim):
 
     def contact_penetration(self) -> dict[str, np.ndarray]:
         data = self.solver.mjw_data
-        depth = {kind: np.zeros(self.num_envs) for kind in ("finger-bar", "finger-finger", "bar-floor", "finger-floor")}
         n = int(data.nacon.numpy()[0])
-        if n == 0:
-            return depth
         geoms, dist = data.contact.geom.numpy()[:n], data.contact.dist.numpy()[:n]
         world = data.contact.worldid.numpy()[:n]
         shapes = self.solver.mjc_geom_to_newton_shape.numpy()[world[:, None], geoms]
         role = np.where(shapes >= 0, self._shape_role.numpy()[np.maximum(shapes, 0)], -1)
-        kind_class = np.array([0, 1, 1, 2])[role + 1]  # floor 0, finger 1, bar 2 (roles -1, 0 and 1, 2)
-        low, high = np.sort(kind_class, axis=1).T
-        codes = {"finger-bar": (1, 2), "finger-finger": (1, 1), "bar-floor": (0, 2), "finger-floor": (0, 1)}
-        for kind, deepest in depth.items():
-            selected = (low == codes[kind][0]) & (high == codes[kind][1]) & (dist < 0.0)
-            np.maximum.at(deepest, world[selected], -dist[selected] / MM)
-        return depth
+        return deepest_penetration(self.num_envs, world, role[:, 0], role[:, 1], dist / MM)

@@ -366,6 +366,21 @@ def add_finger_segments(builder, params: RodManipulatorParams, finger: int, shap
     return bodies, shapes
 
 
+def deepest_penetration(num_envs: int, world: np.ndarray, role0: np.ndarray, role1: np.ndarray,
+                        gap: np.ndarray) -> dict[str, np.ndarray]:
+    """Per world, the deepest penetration [mm] (>= 0) of each pair kind ("finger-bar", "finger-finger", "bar-floor",
+    "finger-floor") among contacts given by their world, their shapes' roles (-1 floor, 0 / 1 fingers, 2 bar) and
+    their gaps [mm] (negative: penetrating)."""
+    kind_class = np.array([0, 1, 1, 2])  # floor 0, finger 1, bar 2 (roles -1, 0 and 1, 2)
+    low, high = np.sort(np.stack([kind_class[role0 + 1], kind_class[role1 + 1]]), axis=0)
+    codes = {"finger-bar": (1, 2), "finger-finger": (1, 1), "bar-floor": (0, 2), "finger-floor": (0, 1)}
+    depth = {kind: np.zeros(num_envs) for kind in codes}
+    for kind, deepest in depth.items():
+        selected = (low == codes[kind][0]) & (high == codes[kind][1]) & (gap < 0.0)
+        np.maximum.at(deepest, world[selected], -gap[selected])
+    return depth
+
+
 @dataclass(frozen=True)
 class SegmentBody:
     """One rigid body of a finger chain, as :meth:`RodManipulatorParams.segment_bodies` gives it.
@@ -852,10 +867,9 @@ class RodManipulatorSim:
         substep, by pair kind ("finger-bar", "finger-finger", "bar-floor", "finger-floor"): float [N] each, 0 where
         there is none. A host copy of the contact buffer (diagnostics and tests)."""
         c = self.contacts
-        depth = {kind: np.zeros(self.num_envs) for kind in ("finger-bar", "finger-finger", "bar-floor", "finger-floor")}
         n = int(c.rigid_contact_count.numpy()[0])
         if n == 0:
-            return depth
+            return deepest_penetration(self.num_envs, *(np.zeros(0, dtype=int) for _ in range(3)), np.zeros(0))
         shape0, shape1 = c.rigid_contact_shape0.numpy()[:n], c.rigid_contact_shape1.numpy()[:n]
         shape_body, role = self.model.shape_body.numpy(), self._shape_role.numpy()
         poses = self.state.body_q.numpy()
@@ -872,16 +886,9 @@ class RodManipulatorSim:
         p1 = world_points(shape1, c.rigid_contact_point1.numpy()[:n])
         gap = (np.einsum("ij,ij->i", p1 - p0, c.rigid_contact_normal.numpy()[:n]) - c.rigid_contact_margin0.numpy()[:n]
                - c.rigid_contact_margin1.numpy()[:n]) / MM
-        kind_class = np.array([0, 1, 1, 2])[role + 1]  # floor 0, finger 1, bar 2 (roles -1, 0 and 1, 2)
-        pair = np.sort(np.stack([kind_class[shape0], kind_class[shape1]]), axis=0)
-        low, high = pair
-        codes = {"finger-bar": (1, 2), "finger-finger": (1, 1), "bar-floor": (0, 2), "finger-floor": (0, 1)}
         worlds = self.model.shape_world.numpy()
         world = np.where(worlds[shape0] >= 0, worlds[shape0], worlds[shape1])
-        for kind, deepest in depth.items():
-            selected = (low == codes[kind][0]) & (high == codes[kind][1]) & (gap < 0.0)
-            np.maximum.at(deepest, world[selected], -gap[selected])
-        return depth
+        return deepest_penetration(self.num_envs, world, role[shape0], role[shape1], gap)
 
     def scene_geometry(self):
         """The finger capsules (body frames), the bar's size and the floor height [mm], for the renderer."""
